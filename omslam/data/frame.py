@@ -1,0 +1,80 @@
+"""Frames and lazily loaded sequences."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Callable, Sequence as Seq
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One RGB-D frame.
+
+    color: [H x W x 3] uint8 RGB; depth: [H x W] float32 metres (0 = invalid);
+    K: [3 x 3] intrinsics shared by colour and depth; pose: [4 x 4] camera-to-world or None.
+    ``index`` is the frame's position in the full sequence, before any subsampling.
+    """
+
+    index: int
+    timestamp: float
+    color: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+    pose: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """What is known about a frame without decoding its images."""
+
+    index: int
+    timestamp: float
+    name: str
+    pose: np.ndarray | None = None
+
+
+@dataclass
+class Sequence:
+    """An RGB-D sequence whose images are decoded only when a frame is asked for.
+
+    ``load(record)`` returns (color, depth) for a record; readers provide it.
+    """
+
+    name: str
+    root: str
+    K: np.ndarray
+    records: list[FrameRecord]
+    load: Callable[[FrameRecord], tuple[np.ndarray, np.ndarray]] = field(repr=False)
+    dataset: str = "tum"
+    depth_scale: float = 5000.0
+    groundtruth_path: str | None = None
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, i: int) -> Frame:
+        rec = self.records[i]
+        color, depth = self.load(rec)
+        return Frame(rec.index, rec.timestamp, color, depth, self.K, rec.pose)
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self[i]
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        return np.array([r.timestamp for r in self.records])
+
+    @property
+    def has_groundtruth(self) -> bool:
+        return any(r.pose is not None for r in self.records)
+
+    def subsample(self, stride: int = 1, start: int = 0, end: int | None = None,
+                  max_frames: int | None = None) -> "Sequence":
+        """Frames start, start+stride, ... before ``end`` (exclusive), at most ``max_frames``."""
+        picked: Seq[FrameRecord] = self.records[start:end:stride]
+        if max_frames is not None:
+            picked = picked[:max_frames]
+        return replace(self, records=list(picked))

@@ -1,0 +1,63 @@
+"""Evaluating trajectory files end to end: read, match, align, measure, write outputs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rich.console import Console
+
+from ..errors import OmslamError
+from ..io import write_json
+from ..trajectory import Trajectory, read_tum
+from .alignment import ALIGNMENTS
+from .association import ASSOCIATIONS
+from .metrics import AteResult, ate, match, rpe
+from .report import plot_ate, result_dict, stats_table, write_evo_zip
+
+
+def check_options(align: str, association: str, max_diff: float) -> None:
+    if align not in ALIGNMENTS:
+        raise OmslamError("--align", f"unknown alignment {align!r}; choose from {', '.join(ALIGNMENTS)}")
+    if association not in ASSOCIATIONS:
+        raise OmslamError("--association", f"unknown rule {association!r}; choose tum or evo")
+    if not max_diff > 0:
+        raise OmslamError("--max-diff", "must be positive")
+
+
+def evaluate(est: Trajectory, gt: Trajectory, *, align="se3", max_diff=0.02, offset=0.0, association="tum",
+             delta=1.0, delta_unit="frames", all_pairs=False, est_name="estimate", gt_name="ground truth"):
+    check_options(align, association, max_diff)
+    m = match(gt, est, max_diff, offset, association, gt_name=gt_name, est_name=est_name)
+    a = ate(m, align)
+    r = rpe(m, delta, delta_unit, all_pairs) if len(m.gt) > 1 else None
+    d = result_dict(a, r, gt_name, est_name)
+    d["notes"] = [f"{est_name}: {n}" for n in est.notes] + [f"{gt_name}: {n}" for n in gt.notes]
+    return d, a, r
+
+
+def evaluate_files(est_path: Path, gt_path: Path, *, json_path=None, plot=None, evo_zip=None, **kw):
+    est, gt = read_tum(est_path), read_tum(gt_path)
+    d, a, r = evaluate(est, gt, est_name=str(est_path), gt_name=str(gt_path), **kw)
+    if json_path:
+        write_json(json_path, d)
+    if plot:
+        plot_ate(plot, a, title=f"{Path(est_path).name} vs {Path(gt_path).name}")
+    if evo_zip:
+        write_evo_zip(evo_zip, a, str(gt_path), str(est_path))
+    return d, a, r
+
+
+def print_evaluation(console: Console, d: dict, a: AteResult) -> None:
+    s = d["settings"]
+    console.print(f"[bold]ATE[/] {s['align']} alignment, {s['association']} association, "
+                  f"max diff {s['max_diff']} s, offset {s['offset']} s", highlight=False)
+    console.print(stats_table("", {"ATE (m)": a.stats}))
+    if "rpe" in d:
+        from .metrics import Stats
+
+        r = d["rpe"]
+        console.print(f"[bold]RPE[/] delta {r['delta']:g} {r['delta_unit']}", highlight=False)
+        console.print(stats_table("",
+                                  {"trans (m)": Stats(**r["trans_m"]), "rot (deg)": Stats(**r["rot_deg"])}))
+    for note in d.get("notes", []):
+        console.print(f"[yellow]note:[/] {note}")

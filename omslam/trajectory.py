@@ -1,0 +1,112 @@
+"""Trajectories and the TUM trajectory file format (``timestamp tx ty tz qx qy qz qw``).
+
+Rules for files found in the wild (documented in the README):
+- ``#`` comments and blank lines are skipped; spaces, tabs and commas all separate fields.
+- A line without exactly 8 numbers, or with NaN/inf, is an error naming the line.
+- Quaternions are renormalized when their norm is within 1 % of 1 (rounding in files);
+  further off, the file is rejected (usually a wrong column order or corrupt data).
+- Unsorted stamps are sorted (and a note says so); duplicate stamps are an error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import OmslamError
+from .geometry import make_pose, matrix_to_quat, quat_to_matrix
+from .io import write_text
+
+QUAT_NORM_TOLERANCE = 0.01
+
+
+@dataclass
+class Trajectory:
+    """stamps [N] (seconds), positions [N x 3], quats [N x 4] (x y z w), camera-to-world."""
+
+    stamps: np.ndarray
+    positions: np.ndarray
+    quats: np.ndarray
+    notes: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.stamps)
+
+    @classmethod
+    def from_poses(cls, stamps, poses) -> "Trajectory":
+        poses = np.asarray(poses, dtype=float).reshape(-1, 4, 4)
+        return cls(np.asarray(stamps, dtype=float), poses[:, :3, 3].copy(), matrix_to_quat(poses[:, :3, :3]))
+
+    def poses(self) -> np.ndarray:
+        """[N x 4 x 4] camera-to-world matrices."""
+        R = quat_to_matrix(self.quats).reshape(-1, 3, 3)
+        return np.stack([make_pose(r, t) for r, t in zip(R, self.positions)]) if len(self) else np.zeros((0, 4, 4))
+
+    def subset(self, idx) -> "Trajectory":
+        return Trajectory(self.stamps[idx], self.positions[idx], self.quats[idx], list(self.notes))
+
+    def path_length(self) -> float:
+        return float(np.linalg.norm(np.diff(self.positions, axis=0), axis=1).sum()) if len(self) > 1 else 0.0
+
+
+def parse_tum(text: str, path: str | Path = "<trajectory>") -> Trajectory:
+    rows, lines = [], []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = line.replace(",", " ").split()
+        if len(fields) != 8:
+            raise OmslamError(path, f"line {lineno}: expected 8 values (timestamp tx ty tz qx qy qz qw), "
+                              f"found {len(fields)}")
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            raise OmslamError(path, f"line {lineno}: not a number in {line[:60]!r}") from None
+        if not all(np.isfinite(values)):
+            raise OmslamError(path, f"line {lineno}: NaN or infinite value")
+        rows.append(values)
+        lines.append(lineno)
+    if not rows:
+        raise OmslamError(path, "no poses found (empty file or only comments)")
+    data = np.array(rows)
+    stamps, positions, quats = data[:, 0], data[:, 1:4], data[:, 4:8]
+    norms = np.linalg.norm(quats, axis=1)
+    bad = np.flatnonzero(np.abs(norms - 1.0) > QUAT_NORM_TOLERANCE)
+    if bad.size:
+        raise OmslamError(path, f"line {lines[bad[0]]}: quaternion norm {norms[bad[0]]:.4f} is not 1 "
+                          "(expected qx qy qz qw)")
+    quats = quats / norms[:, None]
+    notes = []
+    order = np.argsort(stamps, kind="stable")
+    if np.any(np.diff(stamps) < 0):
+        notes.append("stamps were not sorted; poses were sorted by time")
+    stamps, positions, quats = stamps[order], positions[order], quats[order]
+    dup = np.flatnonzero(np.diff(stamps) == 0)
+    if dup.size:
+        raise OmslamError(path, f"duplicate timestamp {stamps[dup[0]]:.6f}")
+    return Trajectory(stamps, positions, quats, notes)
+
+
+def read_tum(path: str | Path) -> Trajectory:
+    path = Path(path)
+    if not path.is_file():
+        raise OmslamError(path, "trajectory file is missing")
+    try:
+        text = path.read_text(errors="strict")
+    except UnicodeDecodeError:
+        raise OmslamError(path, "not a text file") from None
+    return parse_tum(text, path)
+
+
+def format_tum(traj: Trajectory) -> str:
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    for s, p, q in zip(traj.stamps, traj.positions, traj.quats):
+        lines.append(f"{s:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}")
+    return "\n".join(lines) + "\n"
+
+
+def write_tum(path: str | Path, traj: Trajectory) -> None:
+    write_text(path, format_tum(traj))

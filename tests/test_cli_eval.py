@@ -1,0 +1,74 @@
+import json
+import zipfile
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from omslam.cli import app
+from omslam.trajectory import Trajectory, read_tum, write_tum
+
+from conftest import FR1
+
+runner = CliRunner()
+
+
+@pytest.fixture
+def est_file(tmp_path):
+    gt = read_tum(FR1 / "groundtruth.txt")
+    sub = gt.subset(np.arange(0, len(gt), 10))
+    rng = np.random.default_rng(0)
+    est = Trajectory(sub.stamps, sub.positions + rng.normal(scale=0.01, size=sub.positions.shape), sub.quats)
+    path = tmp_path / "est.txt"
+    write_tum(path, est)
+    return path
+
+
+def test_eval_outputs(tmp_path, est_file):
+    res = runner.invoke(app, ["eval", str(est_file), str(FR1 / "groundtruth.txt"), "--json", str(tmp_path / "r.json"),
+                              "--plot", str(tmp_path / "p.png"), "--evo-zip", str(tmp_path / "r.zip")])
+    assert res.exit_code == 0, res.output
+    assert "rmse" in res.output
+    d = json.loads((tmp_path / "r.json").read_text())
+    assert 0.005 < d["ate_m"]["rmse"] < 0.03 and d["ate_m"]["count"] > 200
+    assert d["settings"]["align"] == "se3" and len(d["alignment"]["matrix_sim3"]) == 4
+    assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+    from evo.tools import file_interface
+
+    r = file_interface.load_res_file(str(tmp_path / "r.zip"))
+    assert r.stats["rmse"] == pytest.approx(d["ate_m"]["rmse"])
+    assert len(r.np_arrays["error_array"]) == d["ate_m"]["count"]
+
+
+@pytest.mark.parametrize("make, msg", [
+    (lambda p: None, "trajectory file is missing"),
+    (lambda p: p.write_text(""), "no poses found"),
+    (lambda p: p.write_text("garbage here\n"), "expected 8 values"),
+    (lambda p: p.write_text("1 0 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n3 0 0 0 0 0 0 1\n"), "only 0 poses match"),
+])
+def test_eval_bad_input(tmp_path, make, msg):
+    p = tmp_path / "bad.txt"
+    make(p)
+    res = runner.invoke(app, ["eval", str(p), str(FR1 / "groundtruth.txt")])
+    assert res.exit_code == 2
+    assert msg in res.output and "Traceback" not in res.output
+    assert str(p) in res.output
+
+
+def test_eval_fewer_than_three(tmp_path):
+    gt = read_tum(FR1 / "groundtruth.txt")
+    p = tmp_path / "two.txt"
+    write_tum(p, gt.subset([0, 5]))
+    res = runner.invoke(app, ["eval", str(p), str(FR1 / "groundtruth.txt")])
+    assert res.exit_code == 2 and "at least 3" in res.output
+
+
+def test_eval_unknown_alignment(est_file):
+    res = runner.invoke(app, ["eval", str(est_file), str(FR1 / "groundtruth.txt"), "--align", "weird"])
+    assert res.exit_code == 2 and "unknown alignment" in res.output
+
+
+def test_help_reads_well():
+    assert runner.invoke(app, ["--help"]).exit_code == 0
+    h = runner.invoke(app, ["eval", "--help"])
+    assert h.exit_code == 0 and "--align" in h.output
