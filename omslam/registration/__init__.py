@@ -1,0 +1,1 @@
+"""Pairwise registration: lifting matches to 3D, Kabsch filtering, Gauss-Newton/LM, ICP."""

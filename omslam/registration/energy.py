@@ -1,0 +1,239 @@
+"""The joint registration energy and its Levenberg-Marquardt solver.
+
+Variables live on manifolds and are updated through a local parameter vector; residual blocks
+are functions of the variables. Jacobians come from torch's forward-mode autodiff, so a new block
+(the object term, with 9-DoF object variables) is a new class, not a new solver.
+
+Frame i is the identity; the camera variable ``"camera"`` is T_ij, mapping frame-j points into i.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch.func import jacfwd
+
+DTYPE = torch.float64
+
+
+def _skew(w: torch.Tensor) -> torch.Tensor:
+    z = torch.zeros((), dtype=w.dtype)
+    return torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]),
+                        torch.stack([-w[1], w[0], z])])
+
+
+def so3_exp(w: torch.Tensor) -> torch.Tensor:
+    """Rodrigues' formula, smooth at zero (needed for Jacobians at the identity)."""
+    theta2 = (w * w).sum()
+    K = _skew(w)
+    small = theta2 < 1e-12
+    theta = torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))
+    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / (theta * theta))
+    return torch.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
+
+
+def euler_xyz(angles: torch.Tensor) -> torch.Tensor:
+    """R = Rx(a) Ry(b) Rz(c), the ObjectMatch parametrization."""
+    a, b, c = angles[0], angles[1], angles[2]
+    one, zero = torch.ones((), dtype=angles.dtype), torch.zeros((), dtype=angles.dtype)
+    Rx = torch.stack([torch.stack([one, zero, zero]), torch.stack([zero, torch.cos(a), -torch.sin(a)]),
+                      torch.stack([zero, torch.sin(a), torch.cos(a)])])
+    Ry = torch.stack([torch.stack([torch.cos(b), zero, torch.sin(b)]), torch.stack([zero, one, zero]),
+                      torch.stack([-torch.sin(b), zero, torch.cos(b)])])
+    Rz = torch.stack([torch.stack([torch.cos(c), -torch.sin(c), zero]),
+                      torch.stack([torch.sin(c), torch.cos(c), zero]), torch.stack([zero, zero, one])])
+    return Rx @ Ry @ Rz
+
+
+def matrix_to_euler_xyz(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    # Intrinsic XYZ: R = Rx Ry Rz.
+    return Rotation.from_matrix(R).as_euler("XYZ")
+
+
+class PoseVariable:
+    """A rigid pose (R, t). ``rotation='lie'``: R <- exp(d) R; ``'euler'``: angles <- angles + d."""
+
+    dim = 6
+
+    def __init__(self, T: np.ndarray, rotation: str = "lie"):
+        if rotation not in ("lie", "euler"):
+            raise ValueError("rotation must be 'lie' or 'euler'")
+        self.rotation = rotation
+        self.R = torch.tensor(T[:3, :3], dtype=DTYPE)
+        self.t = torch.tensor(T[:3, 3], dtype=DTYPE)
+        self.angles = torch.tensor(matrix_to_euler_xyz(T[:3, :3]), dtype=DTYPE)
+
+    def at(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(R, t) after the local update ``d`` [6] = [rotation 3, translation 3]."""
+        if self.rotation == "lie":
+            return so3_exp(d[:3]) @ self.R, self.t + d[3:]
+        return euler_xyz(self.angles + d[:3]), self.t + d[3:]
+
+    def update(self, d: np.ndarray) -> None:
+        d = torch.as_tensor(d, dtype=DTYPE)
+        if self.rotation == "lie":
+            self.R, self.t = self.at(d)
+        else:
+            self.angles = self.angles + d[:3]
+            self.R, self.t = euler_xyz(self.angles), self.t + d[3:]
+
+    def state(self):
+        return (self.R.clone(), self.t.clone(), self.angles.clone())
+
+    def restore(self, s) -> None:
+        self.R, self.t, self.angles = (v.clone() for v in s)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.R.numpy()
+        T[:3, 3] = self.t.numpy()
+        return T
+
+
+class KeypointBlock:
+    """Residual w (R p_j + t - p_i) per kept match, w = 1 / N (ObjectMatch's E_c).
+
+    p_i, p_j: [N x 3] matched points in frames i and j.
+    """
+
+    name = "keypoints"
+
+    def __init__(self, p_i: np.ndarray, p_j: np.ndarray, weight: float = 1.0, camera: str = "camera"):
+        self.p_i = torch.tensor(p_i, dtype=DTYPE)
+        self.p_j = torch.tensor(p_j, dtype=DTYPE)
+        self.active = torch.ones(len(p_i), dtype=torch.bool)
+        self.weight = weight
+        self.camera = camera
+
+    def _diff(self, values: dict) -> torch.Tensor:
+        R, t = values[self.camera]
+        return self.p_j @ R.T + t - self.p_i
+
+    def residuals(self, values: dict) -> torch.Tensor:
+        n = max(int(self.active.sum()), 1)
+        diff = self._diff(values)[self.active]
+        return (self.weight / n) * diff.reshape(-1)
+
+    def errors(self, values: dict) -> torch.Tensor:
+        """[N] metric error of every correspondence (also inactive ones)."""
+        return torch.linalg.norm(self._diff(values), dim=1)
+
+    @property
+    def n_active(self) -> int:
+        return int(self.active.sum())
+
+
+@dataclass
+class SolveReport:
+    iterations: int
+    initial_cost: float
+    final_cost: float
+    rejected: dict = field(default_factory=dict)
+    converged: bool = False
+
+
+class Problem:
+    """Variables and residual blocks; ``solve`` runs LM with Marquardt damping."""
+
+    def __init__(self):
+        self.variables: dict[str, PoseVariable] = {}
+        self.blocks: list = []
+
+    def add_variable(self, name: str, var) -> None:
+        self.variables[name] = var
+
+    def add_block(self, block) -> None:
+        self.blocks.append(block)
+
+    def _slices(self):
+        out, k = {}, 0
+        for name, v in self.variables.items():
+            out[name] = slice(k, k + v.dim)
+            k += v.dim
+        return out, k
+
+    def _values(self, d: torch.Tensor, slices) -> dict:
+        return {name: v.at(d[slices[name]]) for name, v in self.variables.items()}
+
+    def residual_vector(self, d: torch.Tensor, slices) -> torch.Tensor:
+        values = self._values(d, slices)
+        parts = [b.residuals(values) for b in self.blocks]
+        return torch.cat(parts) if parts else torch.zeros(0, dtype=DTYPE)
+
+    def cost(self) -> float:
+        slices, n = self._slices()
+        r = self.residual_vector(torch.zeros(n, dtype=DTYPE), slices)
+        return float((r * r).sum())
+
+    def current_values(self) -> dict:
+        slices, n = self._slices()
+        return self._values(torch.zeros(n, dtype=DTYPE), slices)
+
+    def solve(self, iterations: int = 30, lambda0: float = 1e-5, tol: float = 1e-12) -> SolveReport:
+        slices, n = self._slices()
+        zero = torch.zeros(n, dtype=DTYPE)
+        lam = lambda0
+        r = self.residual_vector(zero, slices)
+        cost0 = cost = float((r * r).sum())
+        converged = False
+        it = 0
+        for it in range(1, iterations + 1):
+            J = jacfwd(lambda d: self.residual_vector(d, slices))(zero)
+            JtJ = J.T @ J
+            g = J.T @ r
+            A = JtJ + lam * torch.diag(torch.clamp(torch.diagonal(JtJ), min=1e-12))
+            try:
+                step = -torch.linalg.solve(A, g)
+            except RuntimeError:
+                break
+            saved = {k: v.state() for k, v in self.variables.items()}
+            for name, v in self.variables.items():
+                v.update(step[slices[name]])
+            r_new = self.residual_vector(zero, slices)
+            cost_new = float((r_new * r_new).sum())
+            if cost_new <= cost:
+                gain = cost - cost_new
+                r, cost, lam = r_new, cost_new, max(lam / 10.0, 1e-12)
+                if gain <= tol * max(cost, 1e-30) or float(step.abs().max()) < 1e-10:
+                    converged = True
+                    break
+            else:
+                for k, v in self.variables.items():
+                    v.restore(saved[k])
+                lam *= 10.0
+                if lam > 1e8:
+                    converged = True
+                    break
+        return SolveReport(it, cost0, cost, converged=converged)
+
+    def solve_robust(self, reject_schedule=(0.15,), rounds: int = 3, min_active: int = 5, **kw) -> SolveReport:
+        """Solve, then for each distance of ``reject_schedule`` (metres, decreasing) deactivate the
+        correspondences whose error exceeds it and re-solve.
+
+        A schedule, not one distance: admitting matches at 30 cm and keeping all under 15 cm (the
+        paper) left TUM fr3/cabinet pairs 14 cm off on average; tightening in steps to 5 cm brought them
+        to 3.5 cm (BENCHMARKS.md). Errors are recomputed from all correspondences every round, so a
+        match dropped early returns once the estimate improves; a distance that would leave fewer than
+        ``min_active`` correspondences in a block is not applied to it.
+        """
+        report = self.solve(**kw)
+        for distance in reject_schedule:
+            for _ in range(rounds):
+                values = self.current_values()
+                changed = False
+                for b in self.blocks:
+                    keep = b.errors(values) <= distance
+                    if int(keep.sum()) >= min_active and not torch.equal(keep, b.active):
+                        b.active = keep
+                        changed = True
+                if not changed:
+                    break
+                report = self.solve(**kw)
+        report.rejected = {b.name: int((~b.active).sum()) for b in self.blocks}
+        return report
