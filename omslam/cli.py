@@ -74,6 +74,131 @@ def eval_cmd(
     print_evaluation(console, d, ate)
 
 
+def _build_config(data: Path, preset_name: Optional[str], config: Optional[Path], stride, start, end, max_frames,
+                  matcher, max_keypoints, robust, loop_filters, objects, mesh):
+    from .config import apply_overrides, load_config_file, preset
+    from .data.open import detect_layout
+
+    if preset_name is None:
+        preset_name = "scannet" if detect_layout(Path(data)) in ("scannet", "sens") else "tum"
+    conf = preset(preset_name)
+    if config is not None:
+        conf = load_config_file(config, conf)
+    overrides = {"stride": stride, "start": start, "end": end, "max_frames": max_frames, "objects": objects,
+                 "mesh": mesh}
+    apply_overrides(conf, {k: v for k, v in overrides.items() if v is not None})
+    if matcher is not None:
+        conf.features.extractor = matcher
+    if max_keypoints is not None:
+        conf.features.max_keypoints = max_keypoints
+    if robust is not None:
+        conf.graph.robust = robust
+    if loop_filters is not None:
+        conf.graph.loop_filters = loop_filters
+    conf.features.extractor_conf()  # validates the matcher name
+    from .graph.posegraph import ROBUST
+
+    if conf.graph.robust not in ROBUST:
+        raise OmslamError("--robust", f"unknown choice {conf.graph.robust!r}; choose from {', '.join(ROBUST)}")
+    if conf.objects != "none":
+        raise OmslamError("--objects", f"object source {conf.objects!r} is not available yet; use --objects none")
+    return conf
+
+
+def _intrinsics(value: Optional[str]):
+    if value is None:
+        return None
+    from .data.intrinsics import parse_intrinsics_option
+
+    return parse_intrinsics_option(value)
+
+
+StrideOpt = typer.Option(None, help="Use every N-th frame (preset: 30 for TUM, 20 for ScanNet).")
+MatcherOpt = typer.Option(None, "--matcher", help="Keypoints: aliked (default), disk (both + LightGlue) or sift.")
+
+
+@app.command("run")
+@cli_errors
+def run_cmd(
+    data: Path = typer.Argument(..., help="TUM folder, ScanNet export folder or .sens file."),
+    out: Optional[Path] = typer.Option(None, help="Run folder (default runs/<sequence>-<stride>)."),
+    preset_name: Optional[str] = typer.Option(None, "--preset", help="tum or scannet (default: from the data)."),
+    config: Optional[Path] = typer.Option(None, help="YAML file overriding preset settings (e.g. a config.yaml)."),
+    stride: Optional[int] = StrideOpt,
+    start: Optional[int] = typer.Option(None, help="First frame index."),
+    end: Optional[int] = typer.Option(None, help="Stop before this frame index."),
+    max_frames: Optional[int] = typer.Option(None, help="Use at most this many keyframes."),
+    matcher: Optional[str] = MatcherOpt,
+    max_keypoints: Optional[int] = typer.Option(None, help="Keypoints per frame (default 1024)."),
+    robust: Optional[str] = typer.Option(None, help="Loop-closure robustness: gnc (default), cauchy, huber, dcs, none."),
+    loop_filters: Optional[bool] = typer.Option(None, "--loop-filters/--no-loop-filters",
+                                                help="The paper's loop-closure translation filters (ScanNet preset: on)."),
+    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (available now)."),
+    mesh: Optional[bool] = typer.Option(None, "--mesh/--no-mesh", help="Fuse a mesh after the run (when available)."),
+    intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file, overriding the data's."),
+):
+    """Register a sequence at a low frame rate: trajectory, pose graph, edges, ATE report.
+
+    Example: omslam run rgbd_dataset_freiburg1_desk --stride 30
+    A rerun with the same --out reuses cached features and pair results (resume after a kill).
+    """
+    from .data import open_sequence
+    from .pipeline.run import run, summary_table
+
+    conf = _build_config(data, preset_name, config, stride, start, end, max_frames, matcher, max_keypoints, robust,
+                         loop_filters, objects, mesh)
+    K = _intrinsics(intrinsics)
+    full = open_sequence(data, K)
+    out = out or Path("runs") / f"{full.name}-{conf.stride}"
+    summary = run(conf, data, out, K=K, console=err_console, full_sequence=full)
+    console.print(summary_table(summary))
+
+
+@app.command("demo")
+@cli_errors
+def demo_cmd(out: Path = typer.Option(Path("runs/demo"), help="Run folder.")):
+    """Run the whole pipeline on the TUM fr1/desk frames that ship with omslam and print the ATE."""
+    from .data import open_sequence
+    from .pipeline.run import run, summary_table
+
+    data = Path(__file__).resolve().parents[1] / "data" / "tum" / "fr1_desk9"
+    if not (data / "rgb.txt").is_file():
+        raise OmslamError(data, "the demo data is missing (run omslam demo from a checkout of the repository)")
+    conf = _build_config(data, "tum", None, 2, None, None, None, None, None, None, None, None, None)
+    summary = run(conf, data, out, console=err_console, full_sequence=open_sequence(data))
+    console.print(summary_table(summary))
+
+
+@app.command("pairs")
+@cli_errors
+def pairs_cmd(
+    data: Path = typer.Argument(..., help="A sequence, or a folder of ScanNet scenes for 'scene id0 id1' lines."),
+    pairs: Path = typer.Option(..., "--pairs", help="Pairs file: 'i j [overlap]' or 'scene id0 id1 [overlap]'."),
+    matcher: Optional[str] = MatcherOpt,
+    max_keypoints: Optional[int] = typer.Option(None, help="Keypoints per frame (default 1024)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Per-pair records and recall tables as JSON."),
+    cache: Optional[Path] = typer.Option(None, help="Cache folder for features and results (default: none)."),
+    intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
+    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (available now)."),
+):
+    """Register frame pairs and report pose recall at 5/10, 10/20 and 15/30 (deg/cm), by overlap."""
+    from .io import write_json
+    from .pipeline.pairs import json_ready, parse_pairs, recall_table, run_pairs
+    from .pipeline.run import _progress
+
+    if not pairs.is_file():
+        raise OmslamError(pairs, "pairs file is missing")
+    specs = parse_pairs(pairs.read_text(), pairs)
+    layout_probe = data if specs[0].scene is None else data / specs[0].scene
+    conf = _build_config(layout_probe, None, None, None, None, None, None, matcher, max_keypoints, None, None,
+                         objects, None)
+    with _progress(err_console) as progress:
+        res = run_pairs(conf, data, specs, cache, K=_intrinsics(intrinsics), progress=progress, pairs_path=str(pairs))
+    console.print(recall_table(res, f"pose recall, {conf.features.extractor}, {len(specs)} pairs, {res.seconds:.1f} s"))
+    if json_path:
+        write_json(json_path, json_ready(res))
+
+
 def main() -> None:
     app()
 

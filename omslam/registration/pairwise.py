@@ -11,12 +11,14 @@ from ..config import FeatureConfig, RegistrationConfig
 from ..data.frame import Frame
 from ..features import Features, match
 from ..geometry import pose_error, rotation_angle_deg
+from ..graph.information import point_information
 from .energy import KeypointBlock, PoseVariable, Problem
 from .icp import frame_cloud, icp
 from .kabsch import kabsch_filter
 from .lifting import lift_matches
 
 CONTEXTS = ("pair", "odometry", "loop")
+MIN_ICP_CORRESPONDENCES = 50  # fewer: the edge's information comes from the keypoint inliers
 
 
 @dataclass
@@ -117,12 +119,15 @@ def register_pair(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: Re
     problem.solve_robust(tuple(conf.gn_reject), min_active=conf.min_inliers, iterations=conf.gn_iterations)
     T = problem.variables["camera"].matrix
     timings["gn"] = time.perf_counter() - t0
-    result = PairResult(i, j, T, True, "", context, n_matches, n_valid, {"keypoints": kp.n_active}, timings=timings)
+    result = PairResult(i, j, T, True, "", context, n_matches, n_valid, {"keypoints": kp.n_active}, timings=timings,
+                        information=point_information(kp.p_i[kp.active].numpy()))
     if conf.icp:
         t0 = time.perf_counter()
         r = icp(b.cloud, a.cloud, T, conf.icp_max_correspondence)
         dt_cm, dr = pose_error(r.T, T)
-        result.icp_fitness, result.icp_rmse, result.information = r.fitness, r.inlier_rmse, r.information
+        result.icp_fitness, result.icp_rmse = r.fitness, r.inlier_rmse
+        if r.n_correspondences >= MIN_ICP_CORRESPONDENCES:
+            result.information = r.information
         # ICP must not contradict the keypoints: trusted blindly it moved TUM fr1 pairs by 1 cm on
         # average away from ground truth (BENCHMARKS.md). Its pose is kept only inside the keypoint
         # pose's 95 % confidence region, so it refines pairs with few or noisy keypoints.

@@ -1,0 +1,58 @@
+"""Which frame pairs to register: every consecutive pair, plus loop-closure candidates.
+
+While the number of pairs is affordable, every pair is tried. Beyond ``max_all_pairs`` each frame
+gets at most ``candidates_per_frame`` earlier partners, ranked by appearance (bag of words on the
+already-extracted descriptors) and by proximity in the odometry estimate, so the number of pairs
+grows linearly with the sequence instead of quadratically.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.cluster.vq import kmeans2
+
+
+def odometry_pairs(n: int) -> list[tuple[int, int]]:
+    return [(k, k + 1) for k in range(n - 1)]
+
+
+def bag_of_words(descriptors: list[np.ndarray], words: int = 64, seed: int = 0,
+                 sample_per_frame: int = 200) -> np.ndarray:
+    """tf-idf histograms [N x words] (L2-normalized) over a vocabulary learnt from these frames."""
+    rng = np.random.default_rng(seed)
+    sample = [d[rng.choice(len(d), min(len(d), sample_per_frame), replace=False)] for d in descriptors if len(d)]
+    if not sample:
+        return np.zeros((len(descriptors), words))
+    data = np.concatenate(sample).astype(np.float64)
+    words = min(words, len(data))
+    centroids, _ = kmeans2(data, words, minit="++", seed=seed)
+    hist = np.zeros((len(descriptors), words))
+    for k, d in enumerate(descriptors):
+        if len(d):
+            idx = np.argmin(((d[:, None, :] - centroids[None]) ** 2).sum(-1), axis=1)
+            hist[k] = np.bincount(idx, minlength=words)
+    df = (hist > 0).sum(0)
+    idf = np.log((len(descriptors) + 1) / (df + 1))
+    tfidf = hist / np.maximum(hist.sum(1, keepdims=True), 1) * idf
+    return tfidf / np.maximum(np.linalg.norm(tfidf, axis=1, keepdims=True), 1e-12)
+
+
+def loop_candidates(n: int, descriptors: list[np.ndarray], positions: np.ndarray | None,
+                    max_all_pairs: int, per_frame: int, seed: int = 0) -> list[tuple[int, int]]:
+    """Non-consecutive pairs (i < j - 1) to try as loop closures."""
+    all_pairs = [(i, j) for j in range(n) for i in range(j - 1)]
+    if len(all_pairs) <= max_all_pairs:
+        return all_pairs
+    bow = bag_of_words(descriptors, seed=seed)
+    sim = bow @ bow.T
+    chosen: set[tuple[int, int]] = set()
+    half = max(1, per_frame // 2)
+    for j in range(2, n):
+        earlier = np.arange(j - 1)
+        by_look = earlier[np.argsort(-sim[j, earlier], kind="stable")][:half]
+        chosen.update((int(i), j) for i in by_look)
+        if positions is not None:
+            dist = np.linalg.norm(positions[earlier] - positions[j], axis=1)
+            near = [int(i) for i in earlier[np.argsort(dist, kind="stable")] if (int(i), j) not in chosen]
+            chosen.update((i, j) for i in near[: per_frame - half])
+    return sorted(chosen, key=lambda p: (p[1], p[0]))

@@ -1,0 +1,1 @@
+"""Pipeline stages over a sequence: cached features and pair results, ``omslam run``, ``omslam pairs``."""

@@ -1,0 +1,119 @@
+"""On-disk caches that make a rerun skip finished work (and a killed run resume).
+
+Features: ``<cache>/features/<feature key>/<frame name>.npz``.
+Pairs: ``<cache>/pairs/<registration key>/<frame i>-<frame j>-<context>.json``.
+Keys hash the configuration that determines the content, so a changed setting never reuses
+stale results. Files are written atomically: an interrupted write leaves no entry.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections import OrderedDict
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..config import FeatureConfig, RegistrationConfig
+from ..data.frame import Sequence
+from ..features import Features, extract
+from ..io import atomic_path, write_json
+from ..registration.pairwise import FrameData, PairResult, prepare_frame, register_pair
+
+
+def registration_key(feat: FeatureConfig, reg: RegistrationConfig, extra: str = "") -> str:
+    blob = json.dumps({"f": feat.key(), "r": asdict(reg), "x": extra}, sort_keys=True, default=str).encode()
+    return hashlib.sha1(blob).hexdigest()[:12]
+
+
+class FeatureStore:
+    def __init__(self, root: Path | None, conf: FeatureConfig):
+        self.conf = conf
+        self.extractor_conf = conf.extractor_conf()
+        self.dir = None if root is None else Path(root) / "features" / conf.key()
+
+    def path(self, name: str) -> Path | None:
+        return None if self.dir is None else self.dir / f"{name}.npz"
+
+    def has(self, name: str) -> bool:
+        p = self.path(name)
+        return p is not None and p.is_file()
+
+    def get(self, name: str, color: Callable[[], np.ndarray]) -> Features:
+        """Cached features of frame ``name``; ``color()`` decodes the image only when needed."""
+        p = self.path(name)
+        if p is not None and p.is_file():
+            with np.load(p) as d:
+                return Features.from_npz(d)
+        f = extract(color(), self.extractor_conf)
+        if p is not None:
+            with atomic_path(p) as tmp:
+                with open(tmp, "wb") as fh:
+                    np.savez(fh, **f.to_npz())
+        return f
+
+
+class PairStore:
+    def __init__(self, root: Path | None, key: str):
+        self.dir = None if root is None else Path(root) / "pairs" / key
+
+    def path(self, a: str, b: str, context: str) -> Path | None:
+        return None if self.dir is None else self.dir / f"{a}-{b}-{context}.json"
+
+    def get(self, a: str, b: str, context: str) -> PairResult | None:
+        p = self.path(a, b, context)
+        if p is None or not p.is_file():
+            return None
+        return PairResult.from_dict(json.loads(p.read_text()))
+
+    def put(self, a: str, b: str, context: str, r: PairResult) -> None:
+        p = self.path(a, b, context)
+        if p is not None:
+            write_json(p, r.to_dict())
+
+
+class FrameProvider:
+    """Frames of a sequence with their features and ICP clouds, decoded on demand and kept in a
+    bounded LRU so memory stays flat over long sequences."""
+
+    def __init__(self, seq: Sequence, features: FeatureStore, reg: RegistrationConfig, capacity: int = 48):
+        self.seq, self.features, self.reg, self.capacity = seq, features, reg, capacity
+        self._lru: OrderedDict[int, FrameData] = OrderedDict()
+
+    def name(self, k: int) -> str:
+        return self.seq.records[k].name
+
+    def features_of(self, k: int) -> Features:
+        rec = self.seq.records[k]
+        if k in self._lru:
+            return self._lru[k].features
+        if self.features.has(rec.name):
+            return self.features.get(rec.name, lambda: self.seq[k].color)
+        return self[k].features
+
+    def __getitem__(self, k: int) -> FrameData:
+        if k in self._lru:
+            self._lru.move_to_end(k)
+            return self._lru[k]
+        frame = self.seq[k]
+        fd = prepare_frame(frame, self.features.get(self.seq.records[k].name, lambda: frame.color), self.reg)
+        self._lru[k] = fd
+        if len(self._lru) > self.capacity:
+            self._lru.popitem(last=False)
+        return fd
+
+
+def registered(frames: FrameProvider, pairs: PairStore, i: int, j: int, context: str, feat: FeatureConfig,
+               reg: RegistrationConfig) -> tuple[PairResult, bool]:
+    """The pair result for keyframes (i, j), from the cache when present. Returns (result, was_cached)."""
+    a, b = frames.name(i), frames.name(j)
+    cached = pairs.get(a, b, context)
+    if cached is not None:
+        cached.i, cached.j = i, j
+        return cached, True
+    r = register_pair(frames[i], frames[j], feat, reg, context, i=i, j=j)
+    pairs.put(a, b, context, r)
+    return r, False

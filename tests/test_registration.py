@@ -1,0 +1,117 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from omslam.config import FeatureConfig, RegistrationConfig
+from omslam.data import open_sequence
+from omslam.data.frame import Frame
+from omslam.features import extract
+from omslam.geometry import make_pose, pose_error, relative
+from omslam.registration.energy import KeypointBlock, PoseVariable, Problem
+from omslam.registration.kabsch import kabsch, kabsch_filter
+from omslam.registration.pairwise import prepare_frame, register_pair
+
+from conftest import FR1, FR3
+
+
+def random_pose(seed=0, angle=30.0, shift=0.5):
+    rng = np.random.default_rng(seed)
+    R = Rotation.from_rotvec(np.radians(angle) * Rotation.random(random_state=seed).as_rotvec() /
+                             np.linalg.norm(Rotation.random(random_state=seed).as_rotvec())).as_matrix()
+    return make_pose(R, rng.uniform(-shift, shift, 3))
+
+
+def scene_points(n=200, seed=1):
+    rng = np.random.default_rng(seed)
+    return rng.uniform([-1, -1, 1], [1, 1, 3], (n, 3))
+
+
+def test_kabsch_exact():
+    T = random_pose()
+    src = scene_points()
+    dst = src @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_allclose(kabsch(src, dst), T, atol=1e-10)
+
+
+def test_kabsch_filter_rejects_outliers():
+    rng = np.random.default_rng(2)
+    T = random_pose(3)
+    src = scene_points(300)
+    dst = src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.005, size=src.shape)
+    bad = rng.choice(300, 90, replace=False)  # 30 % outliers
+    dst[bad] += rng.uniform(0.3, 1.0, (90, 3)) * rng.choice([-1, 1], (90, 3))
+    res = kabsch_filter(src, dst, 0.05)
+    assert res.success
+    assert not res.inliers[bad].any()
+    assert res.inliers.sum() >= 200
+    dt, dr = pose_error(res.T, T)
+    assert dt < 0.3 and dr < 0.2
+
+
+def test_kabsch_filter_degenerate_and_too_few():
+    src = np.stack([np.linspace(0, 1, 20), np.zeros(20), np.ones(20) * 2], 1)
+    res = kabsch_filter(src, src.copy(), 0.2)
+    assert not res.success and "collinear" in res.reason
+    res = kabsch_filter(src[:4], src[:4], 0.2)
+    assert not res.success and "needed" in res.reason
+
+
+@pytest.mark.parametrize("rotation", ["euler", "lie"])
+def test_gauss_newton_converges_from_perturbed_start(rotation):
+    rng = np.random.default_rng(4)
+    T = random_pose(5, angle=20, shift=0.3)
+    p_j = scene_points(150)
+    p_i = p_j @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.002, size=p_j.shape)
+    p_i[:15] += 0.5  # outliers the robust schedule must drop
+    start = T @ make_pose(Rotation.from_rotvec([0.1, -0.08, 0.05]).as_matrix(), [0.1, -0.05, 0.08])
+    prob = Problem()
+    prob.add_variable("camera", PoseVariable(start, rotation))
+    block = KeypointBlock(p_i, p_j)
+    prob.add_block(block)
+    prob.solve_robust((0.15, 0.10, 0.05))
+    assert not block.active[:15].any() and block.active[15:].all()
+    # Converged to the least-squares optimum over the inliers (which Kabsch gives in closed form).
+    np.testing.assert_allclose(prob.variables["camera"].matrix, kabsch(p_j[15:], p_i[15:]), atol=1e-7)
+    dt, dr = pose_error(prob.variables["camera"].matrix, T)
+    assert dt < 0.3 and dr < 0.1
+
+
+@pytest.fixture(scope="module")
+def fr1():
+    return open_sequence(FR1)
+
+
+def prepared(frame, extractor="aliked", conf=None):
+    conf = conf or RegistrationConfig()
+    return prepare_frame(frame, extract(frame.color, FeatureConfig(extractor).extractor_conf()), conf)
+
+
+@pytest.mark.parametrize("extractor", ["aliked", "sift"])
+def test_fr1_desk_pair_matches_ground_truth(fr1, extractor):
+    a, b = fr1[0], fr1[4]
+    r = register_pair(prepared(a, extractor), prepared(b, extractor), FeatureConfig(extractor), RegistrationConfig())
+    assert r.success, r.reason
+    dt, dr = pose_error(r.T_ij, relative(a.pose, b.pose))
+    assert dt < 2.0 and dr < 1.0, (dt, dr)
+    assert r.inliers["keypoints"] >= 50 and r.icp_fitness > 0.5
+    assert np.all(np.linalg.eigvalsh(r.information) > 0)
+    assert set(r.timings) >= {"match", "filter", "gn", "icp"}
+
+
+def test_no_overlap_reports_failure(fr1):
+    """Frames of two different rooms must not produce a pose."""
+    other = open_sequence(FR3)[0]
+    a = fr1[0]
+    b = Frame(1, 0.0, other.color, other.depth, a.K, None)
+    r = register_pair(prepared(a), prepared(b), FeatureConfig("aliked"), RegistrationConfig())
+    assert not r.success and r.reason
+
+
+def test_textureless_and_depthless_frames_fail_with_reason(fr1):
+    a = fr1[0]
+    flat = Frame(1, 0.0, np.full_like(a.color, 128), a.depth, a.K, None)
+    r = register_pair(prepared(a, "sift"), prepared(flat, "sift"), FeatureConfig("sift"), RegistrationConfig())
+    assert not r.success and "keypoint" in r.reason
+    nodepth = Frame(2, 0.0, fr1[1].color, np.zeros_like(a.depth), a.K, None)
+    r = register_pair(prepared(a, "sift"), prepared(nodepth, "sift"), FeatureConfig("sift"), RegistrationConfig())
+    assert not r.success and "depth" in r.reason

@@ -1,0 +1,176 @@
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from omslam.cli import app
+from omslam.config import preset
+from omslam.data import open_sequence
+from omslam.errors import OmslamError
+from omslam.geometry import make_pose
+from omslam.graph.posegraph import Edge, optimize
+from omslam.pipeline import run as run_mod
+from omslam.pipeline.run import run
+from omslam.trajectory import read_tum
+
+from conftest import FR1
+
+runner = CliRunner()
+
+
+def sift_conf(stride=2):
+    conf = preset("tum")
+    conf.stride = stride
+    conf.features.extractor = "sift"
+    return conf
+
+
+def test_end_to_end_fr1_desk9_aliked(tmp_path):
+    """Every output of the run folder, and an ATE well under the off-the-shelf baselines' scale.
+
+    Bound: on these 9 frames Open3D odometry, a SIFT chain and Open3D multiway reach 0.23-0.30 cm
+    (peers.md) and a motionless camera 3.6 cm; 1 cm separates working from broken with margin.
+    """
+    res = runner.invoke(app, ["run", str(FR1), "--stride", "2", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "r"
+    for name in ("trajectory.txt", "config.yaml", "pose_graph.g2o", "edges.csv", "report.json", "report.md",
+                 "trajectory.png"):
+        assert (out / name).is_file(), name
+    traj = read_tum(out / "trajectory.txt")
+    assert len(traj) == 5
+    seq = open_sequence(FR1)
+    np.testing.assert_allclose(traj.stamps, seq.timestamps[::2], atol=1e-6)
+    report = json.loads((out / "report.json").read_text())
+    ate = report["evaluation"]["ate_m"]["rmse"]
+    assert ate < 0.01, ate
+    assert report["summary"]["pairs_tried"] == 10  # all pairs of 5 frames
+    rows = list(csv.DictReader((out / "edges.csv").open()))
+    assert len(rows) == 10 and all(r["decided_by"] for r in rows)
+    assert "ATE rmse" in res.output
+    import gtsam
+
+    graph, values = gtsam.readG2o(str(out / "pose_graph.g2o"), True)
+    assert values.size() == 5 and graph.size() >= 4
+
+
+def test_rerun_resumes_and_is_deterministic(tmp_path, monkeypatch):
+    conf = sift_conf()
+    full = open_sequence(FR1)
+    calls = {"n": 0}
+    real = run_mod.registered
+
+    def dying(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt  # the run is killed while registering pairs
+        return real(*a, **kw)
+
+    monkeypatch.setattr(run_mod, "registered", dying)
+    with pytest.raises(KeyboardInterrupt):
+        run(conf, FR1, tmp_path / "r", full_sequence=full)
+    assert not (tmp_path / "r" / "trajectory.txt").exists()
+    monkeypatch.setattr(run_mod, "registered", real)
+    s = run(conf, FR1, tmp_path / "r", full_sequence=full)
+    assert s.pairs_cached == 3 and s.pairs_tried == 10
+    first = (tmp_path / "r" / "trajectory.txt").read_text()
+    s2 = run(conf, FR1, tmp_path / "r", full_sequence=full)
+    assert s2.pairs_cached == s2.pairs_tried
+    assert (tmp_path / "r" / "trajectory.txt").read_text() == first
+    fresh = run(conf, FR1, tmp_path / "fresh", full_sequence=full)
+    assert (tmp_path / "fresh" / "trajectory.txt").read_text() == first
+    assert fresh.pairs_cached == 0
+
+
+def test_unregistrable_frame_still_gives_complete_trajectory(tmp_path):
+    import cv2
+
+    d = tmp_path / "fr1_broken"
+    shutil.copytree(FR1, d)
+    rgb = sorted((d / "rgb").glob("*.png"))
+    cv2.imwrite(str(rgb[4]), np.full((480, 640, 3), 90, np.uint8))  # keyframe 2: no texture at all
+    s = run(sift_conf(), d, tmp_path / "r", full_sequence=open_sequence(d))
+    traj = read_tum(tmp_path / "r" / "trajectory.txt")
+    assert len(traj) == 5 and np.all(np.isfinite(traj.positions))
+    assert s.odometry_failed == 2 and s.constant_velocity == 1
+    rows = {(r["i"], r["j"]): r for r in csv.DictReader((tmp_path / "r" / "edges.csv").open())}
+    assert rows[("1", "2")]["success"] == "0" and "keypoint" in rows[("1", "2")]["reason"]
+    assert s.ate_rmse_m is not None and s.ate_rmse_m < 0.05
+
+
+def test_gnc_rejects_an_injected_false_loop_closure():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    n = 12
+    step = make_pose(Rotation.from_rotvec([0, 0.15, 0]).as_matrix(), [0.1, 0, 0.02])
+    gt = [np.eye(4)]
+    for _ in range(n - 1):
+        gt.append(gt[-1] @ step)
+    gt = np.stack(gt)
+    info = np.diag([1 / 0.005**2] * 3 + [1 / 0.01**2] * 3)
+
+    def noisy(T):
+        return T @ make_pose(Rotation.from_rotvec(rng.normal(scale=0.003, size=3)).as_matrix(),
+                             rng.normal(scale=0.005, size=3))
+
+    edges = [Edge(k, k + 1, noisy(np.linalg.inv(gt[k]) @ gt[k + 1]), info, True, "odometry") for k in range(n - 1)]
+    edges += [Edge(0, 11, np.linalg.inv(gt[0]) @ gt[11], info, False, "loop"),
+              Edge(2, 9, np.linalg.inv(gt[2]) @ gt[9], info, False, "loop")]
+    false = make_pose(Rotation.from_rotvec([0.4, 0, 0]).as_matrix(), [0.8, -0.5, 0.3])
+    edges.append(Edge(3, 8, false, info, False, "loop"))
+    g = optimize(n, edges, "gnc")
+    assert g.weights[(3, 8)] < 0.5
+    assert g.weights[(0, 11)] > 0.5 and g.weights[(2, 9)] > 0.5
+    err = np.linalg.norm(g.poses[:, :3, 3] - gt[:, :3, 3], axis=1).max()
+    plain = optimize(n, edges, "none")
+    err_plain = np.linalg.norm(plain.poses[:, :3, 3] - gt[:, :3, 3], axis=1).max()
+    assert err < 0.05 < err_plain
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--stride", "20"], "leaves 1 of 9 frames"),
+    (["--stride", "0"], "at least 1"),
+    (["--matcher", "orb"], "unknown matcher"),
+    (["--objects", "gt"], "not available yet"),
+])
+def test_run_bad_options(tmp_path, args, msg):
+    res = runner.invoke(app, ["run", str(FR1), "--out", str(tmp_path / "r"), *args])
+    assert res.exit_code == 2, res.output
+    assert msg in res.output and "Traceback" not in res.output
+
+
+def test_run_bad_inputs(tmp_path):
+    empty = tmp_path / "fr1_empty"
+    empty.mkdir()
+    (empty / "rgb.txt").write_text("# nothing\n")
+    (empty / "depth.txt").write_text("# nothing\n")
+    res = runner.invoke(app, ["run", str(empty)])
+    assert res.exit_code == 2 and "lists no images" in res.output
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    res = runner.invoke(app, ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--out", str(blocker / "r")])
+    assert res.exit_code == 2 and "not writable" in res.output
+    res = runner.invoke(app, ["run", str(tmp_path / "missing")])
+    assert res.exit_code == 2 and "does not exist" in res.output
+
+
+def test_pairs_command(tmp_path):
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("# i j overlap\n0 2 0.9\n0 8 0.6\n3 7\n")
+    res = runner.invoke(app, ["pairs", str(FR1), "--pairs", str(pairs), "--matcher", "sift",
+                              "--json", str(tmp_path / "p.json")])
+    assert res.exit_code == 0, res.output
+    d = json.loads((tmp_path / "p.json").read_text())
+    assert len(d["pairs"]) == 3
+    assert all(p["success"] and p["trans_err_cm"] < 3 and p["rot_err_deg"] < 2 for p in d["pairs"])
+    assert d["recall"]["all"]["15deg_30cm"] == 1.0
+    assert d["recall"][">=30%"]["pairs"] == 2
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0 99\n")
+    res = runner.invoke(app, ["pairs", str(FR1), "--pairs", str(bad), "--matcher", "sift"])
+    assert res.exit_code == 2 and "outside 0..8" in res.output
