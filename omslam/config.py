@@ -67,6 +67,12 @@ class GraphConfig:
     max_all_pairs: int = 300  # register every pair while the count stays below this
     candidates_per_frame: int = 6  # beyond that budget: loop candidates per frame
     min_loop_fitness: float = 0.3  # ICP fitness a loop closure needs (0 disables)
+    # A loop closure may disagree with the odometry chain only by what the chain's drift explains:
+    # base + drift x (path length, accumulated turn) between the two frames.
+    chain_check: bool = True
+    chain_base_m: float = 0.15
+    chain_base_deg: float = 10.0
+    chain_drift: float = 0.15
     information_scale: float = 1.0
     bridge_gap: int = 2  # a failed odometry pair is bridged by trying frames up to this far ahead
 

@@ -7,7 +7,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from ..config import GraphConfig
+from ..geometry import pose_error
 from ..registration.pairwise import PairResult
 
 
@@ -21,7 +24,16 @@ class EdgeDecision:
     decided_by: str
 
 
-def decide(i: int, j: int, r: PairResult, conf: GraphConfig) -> EdgeDecision:
+def chain_disagreement(T_ij: np.ndarray, expected: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation deg) between a measured edge and the odometry chain's relative pose."""
+    dt_cm, dr = pose_error(T_ij, expected)
+    return dt_cm / 100.0, dr
+
+
+def decide(i: int, j: int, r: PairResult, conf: GraphConfig, expected: np.ndarray | None = None,
+           path_m: float = 0.0, turn_deg: float = 0.0) -> EdgeDecision:
+    """``expected``: T_ij from the odometry chain; ``path_m``/``turn_deg``: the chain's travel between
+    i and j, which bounds how far its drift can explain a disagreement."""
     consecutive = j == i + 1
     kind = "odometry" if consecutive else "loop"
     if not r.success:
@@ -33,7 +45,15 @@ def decide(i: int, j: int, r: PairResult, conf: GraphConfig) -> EdgeDecision:
             return EdgeDecision(i, j, kind, True, False, f"odometry > {conf.odometry_uncertain_above} m: uncertain")
         return EdgeDecision(i, j, kind, True, True, "odometry")
     if conf.min_loop_fitness > 0 and r.icp_fitness < conf.min_loop_fitness:
-        return EdgeDecision(i, j, kind, False, False, f"ICP fitness {r.icp_fitness:.2f} < {conf.min_loop_fitness}")
+        return EdgeDecision(i, j, kind, False, False, f"ICP fitness: {r.icp_fitness:.2f} < {conf.min_loop_fitness}")
+    if expected is not None and conf.chain_check:
+        dt, dr = chain_disagreement(r.T_ij, expected)
+        max_t = conf.chain_base_m + conf.chain_drift * path_m
+        max_r = conf.chain_base_deg + conf.chain_drift * turn_deg
+        if dt > max_t or dr > max_r:
+            return EdgeDecision(i, j, kind, False, False,
+                                f"odometry consistency: {dt:.2f} m / {dr:.0f} deg off the chain "
+                                f"(allowed {max_t:.2f} m / {max_r:.0f} deg)")
     if conf.loop_filters:
         near = (j - i) <= conf.loop_near_frames
         limit = conf.loop_near_max_translation if near else conf.loop_far_max_translation

@@ -86,7 +86,22 @@ def optimize(n: int, edges: list[Edge], robust: str = "gnc", initial: np.ndarray
         iterations = opt.iterations()
         weights = {pair: 1.0 for pair in uncertain_idx.values()}
     poses = np.stack([result.atPose3(k).matrix() for k in range(n)])
-    return GraphResult(poses, weights, iterations, graph, result)
+    return GraphResult(poses, weights, iterations, gaussian_graph(graph), result)
+
+
+def gaussian_graph(graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
+    """The same factors with robust wrappers removed: g2o files hold Gaussian information only."""
+    plain = gtsam.NonlinearFactorGraph()
+    for k in range(graph.size()):
+        f = graph.at(k)
+        model = f.noiseModel()
+        if isinstance(model, gtsam.noiseModel.Robust):
+            model = model.noise()
+        if isinstance(f, gtsam.BetweenFactorPose3):
+            plain.add(gtsam.BetweenFactorPose3(f.keys()[0], f.keys()[1], f.measured(), model))
+        else:
+            plain.add(f)
+    return plain
 
 
 def write_g2o(path, result: GraphResult) -> None:

@@ -21,6 +21,7 @@ from ..config import RunConfig, dump_config
 from ..data import open_sequence
 from ..data.frame import Sequence
 from ..errors import OmslamError
+from ..geometry import relative, rotation_angle_deg
 from ..graph.filters import EdgeDecision, decide
 from ..graph.information import edge_information
 from ..graph.pairs import loop_candidates, odometry_pairs
@@ -31,7 +32,7 @@ from ..trajectory import Trajectory, read_tum, write_tum
 from .cache import FeatureStore, FrameProvider, PairStore, registered, registration_key
 
 CONSTANT_VELOCITY_SIGMA = (np.radians(20.0), 0.5)  # (rad, m): a guess, weak enough to be overruled
-EDGE_SIGMA_T = 0.02  # m, translation tolerance of a registered edge (sets the information scale)
+EDGE_SIGMA_T = 0.05  # m, translation tolerance of a registered edge (sets the information scale)
 
 
 @dataclass
@@ -140,9 +141,12 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
         decisions: dict[tuple[int, int], EdgeDecision] = {}
         edges: list[Edge] = []
 
-        def add(i, j, kind=None):
+        def add(i, j, kind=None, chain=None):
             r = results[(i, j)]
-            d = decide(i, j, r, conf.graph)
+            if chain is not None and j > i + 1:
+                d = decide(i, j, r, conf.graph, relative(chain[i], chain[j]), *travel(chain, i, j))
+            else:
+                d = decide(i, j, r, conf.graph)
             if kind:
                 d.kind = kind
             decisions[(i, j)] = d
@@ -174,7 +178,7 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
             task = progress.add_task("loop-closure pairs", total=len(cands))
             for i, j in cands:
                 reg(i, j, "loop", progress, task)
-                add(i, j)
+                add(i, j, chain=initial)
         summary.timings["loops"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -189,7 +193,7 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
             if d.accepted:
                 summary.loops_kept += 1
             else:
-                rule = d.decided_by.split(":")[0].split(" (")[0]
+                rule = d.decided_by.split(":")[0].split(" (")[0].split(" <")[0]
                 summary.loops_rejected[rule] = summary.loops_rejected.get(rule, 0) + 1
 
     t0 = time.perf_counter()
@@ -220,6 +224,13 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
     if gt is None:
         write_text(out / "report.md", summary_markdown(summary))
     return summary
+
+
+def travel(chain: np.ndarray, i: int, j: int) -> tuple[float, float]:
+    """Path length (m) and accumulated turn (deg) of the chain from keyframe i to j."""
+    steps = [relative(chain[k], chain[k + 1]) for k in range(i, j)]
+    return (float(sum(np.linalg.norm(T[:3, 3]) for T in steps)),
+            float(sum(rotation_angle_deg(T[:3, :3]) for T in steps)))
 
 
 def full_sequence_groundtruth(full: Sequence | None, seq: Sequence) -> Trajectory | None:
