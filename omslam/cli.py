@@ -199,6 +199,35 @@ def pairs_cmd(
         write_json(json_path, json_ready(res))
 
 
+@app.command("synth")
+@cli_errors
+def synth_cmd(
+    out: Path = typer.Argument(..., help="Output folder."),
+    scene_seed: int = typer.Option(0, help="Seed of the room, furniture, path and noise (same seed, same data)."),
+    frames: int = typer.Option(60, help="Number of frames."),
+    fps: float = typer.Option(30.0, help="Frame rate of the rendered sequence."),
+    speed: float = typer.Option(0.3, help="Camera speed: m/s for walk and orbit, rad/s for look."),
+    path: str = typer.Option("walk", help="Camera path: walk (around the room), orbit (an object), look (turn in place)."),
+    layout: str = typer.Option("tum", help="tum (rgb/, depth/ /5000, rgb.txt ...) or scannet (color/, depth/ mm, pose/)."),
+    width: int = typer.Option(640),
+    height: int = typer.Option(480),
+    pairs: int = typer.Option(0, help="Pair mode: sample N pairs per overlap bin into pairs.txt."),
+    clean: bool = typer.Option(False, help="Turn every noise source off (exact data)."),
+):
+    """Render a synthetic RGB-D room with furniture: exact poses, instance masks, NOCs, objects.json.
+
+    Example: omslam synth runs/synth0 --scene-seed 0 --frames 300 --fps 30 --pairs 20
+    """
+    from .pipeline.run import _progress
+    from .synth.generate import SynthConfig, generate
+
+    conf = SynthConfig(scene_seed, frames, fps, speed, path, layout, width, height, pairs=pairs, clean=clean)
+    with _progress(err_console) as progress:
+        info = generate(conf, out, progress)
+    console.print(f"wrote {frames} frames ({layout} layout, {info['objects']} objects"
+                  + (f", {info['pairs']} pairs" if "pairs" in info else "") + f") to {out}")
+
+
 def main() -> None:
     app()
 

@@ -1,0 +1,1 @@
+"""``omslam synth``: synthetic RGB-D rooms with furniture, exact ground truth and object annotations."""

@@ -1,0 +1,140 @@
+"""Writing a synthetic sequence to disk in the TUM or ScanNet layout (formats in data/README.md)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import OmslamError
+from ..io import atomic_path, ensure_writable_dir, write_json, write_text
+from ..trajectory import Trajectory, format_tum
+from .camera import PATHS, trajectory
+from .overlap import sample_pairs
+from .render import Renderer
+from .scene import make_room
+from .sensor import SensorModel, apply_color, apply_depth
+
+LAYOUTS = ("tum", "scannet")
+
+
+@dataclass
+class SynthConfig:
+    scene_seed: int = 0
+    frames: int = 60
+    fps: float = 30.0
+    speed: float = 0.3  # m/s (walk, orbit) or rad/s (look)
+    path: str = "walk"
+    layout: str = "tum"
+    width: int = 640
+    height: int = 480
+    fx: float = 525.0
+    fy: float = 525.0
+    pairs: int = 0  # pairs per overlap bin (pair mode)
+    clean: bool = False
+
+    def check(self) -> None:
+        if self.frames < 1:
+            raise OmslamError("--frames", "must be at least 1")
+        if not self.fps > 0:
+            raise OmslamError("--fps", "must be positive")
+        if self.layout not in LAYOUTS:
+            raise OmslamError("--layout", f"unknown layout {self.layout!r}; choose tum or scannet")
+        if self.path not in PATHS:
+            raise OmslamError("--path", f"unknown path {self.path!r}; choose {', '.join(PATHS)}")
+        if self.width < 16 or self.height < 16:
+            raise OmslamError("--width/--height", "images must be at least 16x16")
+        if self.pairs < 0:
+            raise OmslamError("--pairs", "must be >= 0")
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, (self.width - 1) / 2], [0, self.fy, (self.height - 1) / 2], [0, 0, 1.0]])
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp.with_suffix(".png")) if tmp.suffix != ".png" else str(tmp), img):
+            raise OmslamError(path, "cannot write image")
+
+
+def frame_paths(out: Path, layout: str, k: int, stamp: float) -> dict[str, Path]:
+    stem = f"{stamp:.6f}" if layout == "tum" else str(k)
+    color_dir = "rgb" if layout == "tum" else "color"
+    return {"color": out / color_dir / f"{stem}.png", "depth": out / "depth" / f"{stem}.png",
+            "instance": out / "instance" / f"{stem}.png", "noc": out / "noc" / f"{stem}.png"}
+
+
+def encode_noc(noc: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    """16-bit, value round((noc + 0.5) * 65535); channels R, G, B = x, y, z (returned BGR for OpenCV)."""
+    v = np.round((np.clip(noc, -0.5, 0.5) + 0.5) * 65535).astype(np.uint16)
+    v[instance == 0] = 0
+    return v[..., ::-1].copy()
+
+
+def decode_noc(bgr16: np.ndarray) -> np.ndarray:
+    return bgr16[..., ::-1].astype(np.float64) / 65535.0 - 0.5
+
+
+def generate(conf: SynthConfig, out: Path, progress=None) -> dict:
+    conf.check()
+    out = ensure_writable_dir(out)
+    rng = np.random.default_rng(conf.scene_seed)
+    room = make_room(conf.scene_seed)
+    poses = trajectory(room, conf.path, conf.frames, conf.fps, conf.speed, np.random.default_rng(conf.scene_seed + 1))
+    sensor = SensorModel.clean() if conf.clean else SensorModel()
+    gains = np.exp(np.cumsum(rng.normal(scale=sensor.exposure, size=conf.frames))) if sensor.exposure else \
+        np.ones(conf.frames)
+    renderer = Renderer(room, conf.K, conf.width, conf.height, conf.scene_seed)
+    depth_scale = 5000.0 if conf.layout == "tum" else 1000.0
+    stamps = np.arange(conf.frames) / conf.fps
+    clean_depths = []
+    task = progress.add_task("rendering", total=conf.frames) if progress is not None else None
+    for k in range(conf.frames):
+        r = renderer.render(poses[k])
+        clean_depths.append(r.depth[::2, ::2].copy() if conf.pairs else None)
+        frng = np.random.default_rng([conf.scene_seed, k])
+        depth = apply_depth(r.depth, r.normal_dot, sensor, frng)
+        color = apply_color(r.color, gains[k], sensor, frng)
+        paths = frame_paths(out, conf.layout, k, stamps[k])
+        for p in paths.values():
+            p.parent.mkdir(parents=True, exist_ok=True)
+        _write_png(paths["color"], cv2.cvtColor(color, cv2.COLOR_RGB2BGR))
+        _write_png(paths["depth"], np.clip(np.round(depth * depth_scale), 0, 65535).astype(np.uint16))
+        _write_png(paths["instance"], r.instance)
+        _write_png(paths["noc"], encode_noc(r.noc, r.instance))
+        if progress is not None:
+            progress.advance(task)
+    K = conf.K
+    if conf.layout == "tum":
+        names = [frame_paths(out, "tum", k, s) for k, s in enumerate(stamps)]
+        write_text(out / "rgb.txt", "# timestamp filename\n" + "".join(
+            f"{s:.6f} rgb/{p['color'].name}\n" for s, p in zip(stamps, names)))
+        write_text(out / "depth.txt", "# timestamp filename\n" + "".join(
+            f"{s:.6f} depth/{p['depth'].name}\n" for s, p in zip(stamps, names)))
+        write_text(out / "groundtruth.txt", format_tum(Trajectory.from_poses(stamps, poses)))
+        write_text(out / "intrinsics.txt", f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
+    else:
+        M = np.eye(4)
+        M[:3, :3] = K
+        for k in range(conf.frames):
+            write_text(out / "pose" / f"{k}.txt", "\n".join(" ".join(f"{v:.9f}" for v in row) for row in poses[k]) + "\n")
+        for name in ("intrinsic_depth.txt", "intrinsic_color.txt"):
+            write_text(out / "intrinsic" / name, "\n".join(" ".join(f"{v:.6f}" for v in row) for row in M) + "\n")
+        for name in ("extrinsic_depth.txt", "extrinsic_color.txt"):
+            write_text(out / "intrinsic" / name, "\n".join(" ".join(f"{v:.6f}" for v in row) for row in np.eye(4)) + "\n")
+    write_json(out / "objects.json", {"objects": [o.as_json() for o in room.objects],
+                                      "room": {"size": room.size.tolist()}})
+    info = {"config": asdict(conf), "intrinsics": K.tolist(), "objects": len(room.objects)}
+    if conf.pairs:
+        K2 = K.copy()
+        K2[:2] /= 2.0
+        pairs = sample_pairs(clean_depths, poses, K2, conf.pairs, np.random.default_rng(conf.scene_seed + 2))
+        write_text(out / "pairs.txt", "# frame_i frame_j overlap (indices in the order of the frame list)\n"
+                   + "".join(f"{i} {j} {o:.4f}\n" for i, j, o in pairs))
+        info["pairs"] = len(pairs)
+    write_json(out / "synth.json", info)
+    return info

@@ -1,0 +1,203 @@
+"""Rooms and furniture built from primitives, each object with a canonical frame and 9-DoF pose.
+
+World: z up, floor at z = 0, metres. Object canonical frame: y up (as ShapeNet / Scan2CAD), the
+object's bounding box centred at the origin, so NOC = p_object / extent lies in [-0.5, 0.5]^3.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+
+CLASSES = ("bathtub", "bed", "bin", "bookcase", "cabinet", "chair", "display", "sofa", "table")
+SYMMETRIES = ("none", "2-fold", "4-fold", "infinite")
+
+# object (y up) -> world (z up)
+Y_UP_TO_Z_UP = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+
+
+@dataclass
+class Part:
+    """A primitive in the object's canonical frame: a box (size 3, centre 3) or a y-axis cylinder."""
+
+    kind: str
+    size: np.ndarray  # box: (x, y, z) full sizes; cylinder: (radius, height, 0)
+    centre: np.ndarray
+
+    def mesh(self) -> o3d.geometry.TriangleMesh:
+        if self.kind == "box":
+            m = o3d.geometry.TriangleMesh.create_box(*self.size)
+            m.translate(self.centre - self.size / 2)
+        else:
+            m = o3d.geometry.TriangleMesh.create_cylinder(radius=self.size[0], height=self.size[1], resolution=48)
+            # Open3D's cylinder runs along z; the canonical up is y.
+            m.rotate(np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]), center=(0, 0, 0))
+            m.translate(self.centre)
+        return m
+
+
+@dataclass
+class SceneObject:
+    id: int
+    cls: str
+    symmetry: str
+    parts: list[Part]
+    extent: np.ndarray  # (3) full bounding-box size in the canonical frame
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))  # object -> world
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def class_id(self) -> int:
+        return CLASSES.index(self.cls)
+
+    def to_world(self, p: np.ndarray) -> np.ndarray:
+        return p @ self.rotation.T + self.translation
+
+    def to_object(self, p: np.ndarray) -> np.ndarray:
+        return (p - self.translation) @ self.rotation
+
+    def footprint_radius(self) -> float:
+        return 0.5 * float(np.hypot(self.extent[0], self.extent[2]))
+
+    def as_json(self) -> dict:
+        return {"id": self.id, "class": self.cls, "class_id": self.class_id, "symmetry": self.symmetry,
+                "rotation": self.rotation.tolist(), "translation": self.translation.tolist(),
+                "extent": self.extent.tolist()}
+
+
+def _box(sx, sy, sz, cx=0.0, cy=0.0, cz=0.0) -> Part:
+    return Part("box", np.array([sx, sy, sz], float), np.array([cx, cy, cz], float))
+
+
+def _centred(parts: list[Part]) -> tuple[list[Part], np.ndarray]:
+    """Shift parts so the bounding box is centred at the origin; return parts and the extent."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for p in parts:
+        if p.kind == "box":
+            a, b = p.centre - p.size / 2, p.centre + p.size / 2
+        else:
+            r, h = p.size[0], p.size[1]
+            a, b = p.centre + [-r, -h / 2, -r], p.centre + [r, h / 2, r]
+        lo, hi = np.minimum(lo, a), np.maximum(hi, b)
+    c = (lo + hi) / 2
+    for p in parts:
+        p.centre = p.centre - c
+    return parts, hi - lo
+
+
+def build_object(cls: str, rng: np.random.Generator) -> tuple[list[Part], str]:
+    """Primitive parts (canonical frame, y up, front towards +z) and the symmetry they have."""
+    u = rng.uniform
+    if cls == "table":
+        h, top = u(0.7, 0.8), 0.04
+        shape = rng.choice(["round", "square", "rect"])
+        if shape == "round":
+            r = u(0.4, 0.6)
+            return [Part("cyl", np.array([r, top, 0]), np.array([0, h - top / 2, 0])),
+                    Part("cyl", np.array([0.05, h - top, 0]), np.array([0, (h - top) / 2, 0])),
+                    Part("cyl", np.array([0.3, 0.03, 0]), np.array([0, 0.015, 0]))], "infinite"
+        w = u(0.8, 1.2)
+        d = w if shape == "square" else w * u(0.5, 0.75)
+        legs = [_box(0.06, h - top, 0.06, sx * (w / 2 - 0.05), (h - top) / 2, sz * (d / 2 - 0.05))
+                for sx in (-1, 1) for sz in (-1, 1)]
+        return [_box(w, top, d, 0, h - top / 2, 0), *legs], ("4-fold" if shape == "square" else "2-fold")
+    if cls == "chair":
+        s, h = u(0.4, 0.5), u(0.42, 0.48)
+        legs = [_box(0.04, h, 0.04, sx * (s / 2 - 0.03), h / 2, sz * (s / 2 - 0.03)) for sx in (-1, 1) for sz in (-1, 1)]
+        back = _box(s, u(0.4, 0.5), 0.04, 0, h + 0.22, -s / 2 + 0.02)
+        return [_box(s, 0.05, s, 0, h, 0), *legs, back], "none"
+    if cls == "sofa":
+        w, d, h = u(1.6, 2.2), u(0.8, 0.95), u(0.4, 0.45)
+        return [_box(w, h, d, 0, h / 2, 0), _box(w, 0.45, 0.2, 0, h + 0.225, -d / 2 + 0.1),
+                _box(0.2, 0.25, d, -w / 2 + 0.1, h + 0.125, 0), _box(0.2, 0.25, d, w / 2 - 0.1, h + 0.125, 0)], "none"
+    if cls == "bed":
+        w, l, h = u(1.4, 1.8), u(1.9, 2.1), u(0.45, 0.55)
+        return [_box(w, h, l, 0, h / 2, 0), _box(w, u(0.9, 1.1), 0.08, 0, 0.5, -l / 2 - 0.04),
+                _box(w * 0.35, 0.12, 0.4, -w * 0.22, h + 0.06, -l / 2 + 0.3)], "none"
+    if cls == "bookcase":
+        w, h, d, t = u(0.8, 1.2), u(1.6, 2.0), u(0.3, 0.4), 0.03
+        n = int(rng.integers(3, 6))
+        shelves = [_box(w - 2 * t, t, d, 0, k * (h - t) / n + t / 2, 0) for k in range(n + 1)]
+        return [_box(t, h, d, -w / 2 + t / 2, h / 2, 0), _box(t, h, d, w / 2 - t / 2, h / 2, 0),
+                _box(w, h, t, 0, h / 2, -d / 2 + t / 2), *shelves], "none"
+    if cls == "cabinet":
+        w, h, d = u(0.6, 1.0), u(0.8, 1.1), u(0.45, 0.6)
+        return [_box(w, h, d, 0, h / 2, 0), _box(0.15, 0.03, 0.03, 0, h * 0.8, d / 2 + 0.015),
+                _box(w, 0.06, d + 0.02, 0, h + 0.03, 0.01)], "none"
+    if cls == "display":
+        w, hh = u(0.5, 0.7), u(0.3, 0.45)
+        base = u(0.75, 0.8)  # on a desk height
+        return [_box(w, hh, 0.04, 0, base + 0.1 + hh / 2, 0), _box(0.06, 0.1 + 0.02, 0.04, 0, base + 0.06, 0),
+                _box(0.25, 0.02, 0.2, 0, base + 0.01, 0), _box(0.3, base, 0.3, 0, base / 2, 0)], "none"
+    if cls == "bin":
+        r, h = u(0.12, 0.2), u(0.3, 0.45)
+        return [Part("cyl", np.array([r, h, 0]), np.array([0, h / 2, 0]))], "infinite"
+    if cls == "bathtub":
+        w, l, h, t = u(0.7, 0.8), u(1.5, 1.7), u(0.5, 0.6), 0.06
+        return [_box(w, t, l, 0, t / 2, 0), _box(t, h, l, -w / 2 + t / 2, h / 2, 0), _box(t, h, l, w / 2 - t / 2, h / 2, 0),
+                _box(w, h, t, 0, h / 2, -l / 2 + t / 2), _box(w, h, t, 0, h / 2, l / 2 - t / 2)], "2-fold"
+    raise ValueError(cls)
+
+
+@dataclass
+class Room:
+    size: np.ndarray  # (x, y, height)
+    objects: list[SceneObject]
+    door: tuple | None = None
+
+
+def room_meshes(room: Room) -> list[tuple[str, o3d.geometry.TriangleMesh]]:
+    """Floor, ceiling and walls as thin boxes (names are surface kinds for texturing)."""
+    X, Y, H = room.size
+    t = 0.05
+    parts = [("floor", [X, Y, t], [0, 0, -t / 2]), ("ceiling", [X, Y, t], [0, 0, H + t / 2]),
+             ("wall", [t, Y, H], [-X / 2 - t / 2, 0, H / 2]), ("wall", [t, Y, H], [X / 2 + t / 2, 0, H / 2]),
+             ("wall", [X, t, H], [0, -Y / 2 - t / 2, H / 2]), ("wall", [X, t, H], [0, Y / 2 + t / 2, H / 2])]
+    out = []
+    for name, size, c in parts:
+        m = o3d.geometry.TriangleMesh.create_box(*size)
+        m.translate(np.array(c) - np.array(size) / 2)
+        out.append((name, m))
+    if room.door is not None:
+        # A door panel slightly proud of a wall, and a window frame on another.
+        (wx, wy), (vx, vy) = room.door
+        for name, (cx, cy), size in (("door", (wx, wy), [0.9, 0.02, 2.0]), ("window", (vx, vy), [1.2, 0.02, 0.9])):
+            m = o3d.geometry.TriangleMesh.create_box(*size)
+            z0 = 0.0 if name == "door" else 1.0
+            m.translate(np.array([cx - size[0] / 2, cy - 0.01, z0]))
+            out.append((name, m))
+    return out
+
+
+def make_room(seed: int, n_objects: tuple[int, int] = (6, 10)) -> Room:
+    """A random room with furniture placed on the floor without overlap (random yaw)."""
+    rng = np.random.default_rng(seed)
+    size = np.array([rng.uniform(4.0, 6.5), rng.uniform(4.0, 6.5), rng.uniform(2.6, 3.0)])
+    count = int(rng.integers(n_objects[0], n_objects[1] + 1))
+    classes = list(CLASSES) + list(rng.choice(CLASSES, max(0, count - len(CLASSES))))
+    rng.shuffle(classes)
+    classes = classes[:count]
+    placed: list[SceneObject] = []
+    for cls in classes:
+        parts, sym = build_object(cls, rng)
+        parts, extent = _centred(parts)
+        obj = SceneObject(len(placed) + 1, cls, sym, parts, extent)
+        r = obj.footprint_radius()
+        for _ in range(200):
+            xy = rng.uniform(-size[:2] / 2 + r + 0.1, size[:2] / 2 - r - 0.1)
+            if all(np.linalg.norm(xy - o.translation[:2]) > r + o.footprint_radius() + 0.15 for o in placed) \
+                    and np.linalg.norm(xy) > r + 0.6:  # keep the middle free for the camera
+                yaw = rng.uniform(-np.pi, np.pi)
+                c, s = np.cos(yaw), np.sin(yaw)
+                obj.rotation = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ Y_UP_TO_Z_UP
+                obj.translation = np.array([xy[0], xy[1], extent[1] / 2])
+                placed.append(obj)
+                break
+    X, Y = size[:2]
+    door = ((rng.uniform(-X / 2 + 0.6, X / 2 - 0.6), Y / 2 - 0.011),
+            (rng.uniform(-X / 2 + 0.8, X / 2 - 0.8), -Y / 2 + 0.011))
+    for k, o in enumerate(placed, start=1):
+        o.id = k
+    return Room(size, placed, door)

@@ -1,0 +1,134 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from omslam.cli import app
+from omslam.data import open_sequence
+from omslam.geometry import backproject, invert, make_pose
+from omslam.synth.camera import look_at, trajectory
+from omslam.synth.generate import SynthConfig, decode_noc, generate
+from omslam.synth.overlap import bin_of, overlap
+from omslam.synth.scene import make_room
+
+W, H = 160, 120
+
+
+@pytest.fixture(scope="module")
+def clean_tum(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "room"
+    conf = SynthConfig(scene_seed=3, frames=6, fps=2.0, width=W, height=H, fx=130, fy=130, clean=True)
+    generate(conf, out)
+    return out, conf
+
+
+def test_reader_takes_tum_layout_without_options(clean_tum):
+    out, conf = clean_tum
+    seq = open_sequence(out)
+    assert len(seq) == 6
+    np.testing.assert_allclose(seq.K, conf.K)
+    assert all(r.pose is not None for r in seq.records)
+
+
+def test_groundtruth_is_the_rendered_poses(clean_tum):
+    out, conf = clean_tum
+    room = make_room(conf.scene_seed)
+    poses = trajectory(room, conf.path, conf.frames, conf.fps, conf.speed, np.random.default_rng(conf.scene_seed + 1))
+    seq = open_sequence(out)
+    for r, P in zip(seq.records, poses):
+        np.testing.assert_allclose(r.pose, P, atol=2e-6)
+
+
+def test_noc_and_depth_agree_with_object_poses(clean_tum):
+    """Back-projected depth equals R (noc * extent) + t in the camera frame within 1 mm."""
+    out, conf = clean_tum
+    seq = open_sequence(out)
+    objects = {o["id"]: o for o in json.loads((out / "objects.json").read_text())["objects"]}
+    checked = 0
+    for k in range(len(seq)):
+        f = seq[k]
+        name = seq.records[k].name
+        inst = cv2.imread(str(out / "instance" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+        noc = decode_noc(cv2.imread(str(out / "noc" / f"{name}.png"), cv2.IMREAD_UNCHANGED))
+        v, u = np.nonzero((inst > 0) & (f.depth > 0))
+        p_cam = backproject(u.astype(float), v.astype(float), f.depth[v, u].astype(float), f.K)
+        for oid in np.unique(inst[v, u]):
+            o = objects[int(oid)]
+            m = inst[v, u] == oid
+            R, t, e = np.array(o["rotation"]), np.array(o["translation"]), np.array(o["extent"])
+            world = (noc[v[m], u[m]] * e) @ R.T + t
+            cam = world @ invert(f.pose)[:3, :3].T + invert(f.pose)[:3, 3]
+            err = np.linalg.norm(cam - p_cam[m], axis=1)
+            # depth is stored in 1/5000 m steps; rays hit pixel corners (integer pixel coordinates)
+            assert np.percentile(err, 99) < 1e-3, (oid, np.percentile(err, 99))
+            checked += m.sum()
+    assert checked > 1000
+
+
+def test_depth_reprojects_consistently(clean_tum):
+    out, _ = clean_tum
+    seq = open_sequence(out)
+    a, b = seq[0], seq[1]
+    v, u = np.nonzero(b.depth > 0)
+    p = backproject(u.astype(float), v.astype(float), b.depth[v, u].astype(float), b.K)
+    T = invert(a.pose) @ b.pose
+    q = p @ T[:3, :3].T + T[:3, 3]
+    front = q[:, 2] > 0.1
+    uu = np.floor(a.K[0, 0] * q[front, 0] / q[front, 2] + a.K[0, 2] + 0.5).astype(int)
+    vv = np.floor(a.K[1, 1] * q[front, 1] / q[front, 2] + a.K[1, 2] + 0.5).astype(int)
+    inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+    za = a.depth[vv[inside], uu[inside]]
+    zq = q[front][inside, 2]
+    close = np.abs(za - zq) < 0.02
+    assert inside.sum() > 1000 and close.mean() > 0.8  # the rest: occlusion and pixel rounding at edges
+
+
+def test_overlap_on_hand_built_cases():
+    K = np.array([[100.0, 0, 49.5], [0, 100, 39.5], [0, 0, 1]])
+    wall = np.full((80, 100), 2.0, np.float32)
+    P = np.eye(4)
+    assert overlap(wall, P, wall, P, K) == pytest.approx(1.0)
+    behind = look_at(np.zeros(3), np.array([0, 0, -1.0]), up=np.array([0, -1.0, 0]))
+    assert overlap(wall, P, wall, behind, K) == 0.0
+    # shifted sideways by half the view width at 2 m: half of each view is shared
+    shift = make_pose(np.eye(3), [1.0, 0, 0])  # view width at 2 m = 2 * 2 * 49.5 / 100 = 1.98 m
+    o = overlap(wall, P, wall, shift, K)
+    assert 0.45 < o < 0.55 and bin_of(o) == ">=30%"
+    assert bin_of(0.05) == "<=10%" and bin_of(0.2) == "10-30%"
+
+
+def test_scannet_layout_and_pairs(tmp_path):
+    out = tmp_path / "scene"
+    info = generate(SynthConfig(scene_seed=5, frames=8, fps=1.0, width=W, height=H, fx=130, fy=130,
+                                layout="scannet", pairs=2), out)
+    seq = open_sequence(out)
+    assert len(seq) == 8 and seq.dataset == "scannet"
+    assert (out / "instance" / "0.png").is_file() and (out / "noc" / "7.png").is_file()
+    lines = [l.split() for l in (out / "pairs.txt").read_text().splitlines() if not l.startswith("#")]
+    assert len(lines) == info["pairs"] >= 2
+    assert all(0 <= int(i) < int(j) < 8 and 0 < float(o) <= 1 for i, j, o in lines)
+
+
+def test_deterministic(tmp_path):
+    conf = SynthConfig(scene_seed=9, frames=2, width=W, height=H, fx=130, fy=130)
+    generate(conf, tmp_path / "a")
+    generate(conf, tmp_path / "b")
+    for sub in ("rgb", "depth", "noc", "instance"):
+        for fa in sorted((tmp_path / "a" / sub).iterdir()):
+            assert fa.read_bytes() == (tmp_path / "b" / sub / fa.name).read_bytes()
+
+
+@pytest.mark.parametrize("args, msg", [(["--frames", "-3"], "at least 1"), (["--layout", "x"], "unknown layout"),
+                                       (["--fps", "0"], "positive")])
+def test_bad_arguments(tmp_path, args, msg):
+    res = CliRunner().invoke(app, ["synth", str(tmp_path / "o"), *args])
+    assert res.exit_code == 2 and msg in res.output
+
+
+def test_unwritable_output(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    res = CliRunner().invoke(app, ["synth", str(f / "o"), "--frames", "1"])
+    assert res.exit_code == 2 and "not writable" in res.output
