@@ -134,7 +134,7 @@ def run_cmd(
     loop_filters: Optional[bool] = typer.Option(None, "--loop-filters/--no-loop-filters",
                                                 help="The paper's loop-closure translation filters (ScanNet preset: on)."),
     objects: Optional[str] = typer.Option(None, help="Object correspondences: none (available now)."),
-    mesh: Optional[bool] = typer.Option(None, "--mesh/--no-mesh", help="Fuse a mesh after the run (when available)."),
+    mesh: Optional[bool] = typer.Option(None, "--mesh/--no-mesh", help="Fuse mesh.ply (and mesh.png) after the run."),
     intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file, overriding the data's."),
 ):
     """Register a sequence at a low frame rate: trajectory, pose graph, edges, ATE report.
@@ -226,6 +226,50 @@ def synth_cmd(
         info = generate(conf, out, progress)
     console.print(f"wrote {frames} frames ({layout} layout, {info['objects']} objects"
                   + (f", {info['pairs']} pairs" if "pairs" in info else "") + f") to {out}")
+
+
+@app.command("fuse")
+@cli_errors
+def fuse_cmd(
+    source: Path = typer.Argument(..., help="A run folder (uses its data and trajectory), or a sequence with --trajectory."),
+    trajectory: Optional[Path] = typer.Option(None, help="TUM trajectory to fuse along (e.g. ground truth)."),
+    out: Optional[Path] = typer.Option(None, help="Mesh path (.ply); default <run>/mesh.ply or mesh.ply."),
+    voxel: float = typer.Option(0.01, help="Voxel size (m)."),
+    trunc: float = typer.Option(0.04, help="TSDF truncation (m)."),
+    depth_max: float = typer.Option(3.0, help="Ignore depth beyond this (m)."),
+    integrator: str = typer.Option("scalable", help="scalable (ScalableTSDFVolume) or vbg (VoxelBlockGrid)."),
+    every: int = typer.Option(1, help="Fuse every n-th frame."),
+    max_gap: float = typer.Option(1.5, help="Skip frames between trajectory poses further apart than this (s)."),
+    compare: Optional[Path] = typer.Option(None, help="Reference mesh (PLY) to score against, after alignment."),
+    compare_gt: bool = typer.Option(False, help="Score against a mesh fused along the ground-truth trajectory."),
+    intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
+):
+    """Fuse a coloured TSDF mesh from a sequence and a trajectory, with a picture and optional accuracy.
+
+    Examples: omslam fuse runs/demo    |    omslam fuse data/tum/fr1_desk9 --trajectory gt.txt --out gt.ply
+    """
+    from .fusion.tsdf import FuseConfig
+    from .pipeline.fuse import main as fuse_main, run_folder_inputs
+    from .pipeline.run import _progress
+
+    K = _intrinsics(intrinsics)
+    if trajectory is None:
+        data, K_run = run_folder_inputs(source)
+        K = K if K is not None else K_run
+        trajectory = source / "trajectory.txt"
+        out = out or source / "mesh.ply"
+    else:
+        data = source
+        out = out or Path("mesh.ply")
+    conf = FuseConfig(voxel, trunc, depth_max, integrator, max_gap=max_gap, every=every)
+    with _progress(err_console) as progress:
+        rep = fuse_main(data, trajectory, out, conf, K=K, compare=compare, compare_gt=compare_gt, progress=progress)
+    console.print(f"mesh {rep['mesh']}: {rep['vertices']} vertices from {rep['frames_fused']} frames "
+                  f"in {rep['seconds']:.1f} s")
+    if "accuracy" in rep:
+        a = rep["accuracy"]
+        console.print(f"accuracy {a['accuracy_mean_m'] * 100:.2f} cm, completeness {a['completeness_mean_m'] * 100:.2f} cm, "
+                      f"Chamfer {a['chamfer_m'] * 100:.2f} cm, F-score@5cm {a['fscore']:.3f}")
 
 
 def main() -> None:

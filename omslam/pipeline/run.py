@@ -99,6 +99,7 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
     seq = load_sequence(Path(data), conf, K)
     out = ensure_writable_dir(out)
     write_text(out / "config.yaml", dump_config(conf))
+    write_json(out / "run.json", {"data": str(Path(data).resolve()), "intrinsics": None if K is None else K.tolist()})
     n = len(seq)
     summary = RunSummary(out, n)
     cache = out / "cache"
@@ -218,6 +219,14 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
             plot_ate(out / "trajectory.png", ate_res, title=f"{seq.name}, stride {conf.stride}")
             write_text(out / "report.md", markdown_report(d) + "\n" + summary_markdown(summary))
     summary.timings["outputs"] = time.perf_counter() - t0
+    if conf.mesh:
+        from ..fusion.tsdf import FuseConfig
+        from .fuse import main as fuse_main
+
+        t0 = time.perf_counter()
+        fuse_conf = FuseConfig(depth_max=4.0 if seq.dataset == "scannet" else 3.0)
+        fuse_main(Path(data), out / "trajectory.txt", out / "mesh.ply", fuse_conf, K=K)
+        summary.timings["mesh"] = time.perf_counter() - t0
     summary.timings["total"] = time.perf_counter() - t_start
     report["summary"] = summary.as_dict()
     write_json(out / "report.json", report)

@@ -1,0 +1,124 @@
+"""``omslam fuse``: a TSDF mesh from a sequence and any TUM trajectory, its picture and accuracy."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from ..data import open_sequence
+from ..data.frame import Sequence
+from ..errors import OmslamError
+from ..evaluation.alignment import umeyama_poses
+from ..evaluation.association import associate_tum
+from ..fusion.accuracy import compare_points
+from ..fusion.interpolate import interpolate_poses
+from ..fusion.picture import mesh_picture
+from ..fusion.tsdf import FuseConfig, Integrator
+from ..io import atomic_path, write_json
+from ..trajectory import Trajectory, read_tum
+
+
+def fuse(seq: Sequence, traj: Trajectory, conf: FuseConfig, progress=None, where: str = "--trajectory"):
+    """Mesh of every frame of ``seq`` that the trajectory covers. Returns (mesh, poses used [M x 4 x 4])."""
+    poses, ok = interpolate_poses(traj, seq.timestamps, conf.max_gap)
+    idx = np.flatnonzero(ok)[:: max(conf.every, 1)]
+    if len(idx) == 0:
+        raise OmslamError(where, f"no frame of {seq.root} lies within the trajectory's stamps "
+                          f"({traj.stamps[0]:.3f}..{traj.stamps[-1]:.3f} s): a trajectory of another sequence?")
+    first = seq[int(idx[0])]
+    integ = Integrator(conf, seq.K, first.depth.shape[1], first.depth.shape[0])
+    task = progress.add_task("fusing frames", total=len(idx)) if progress is not None else None
+    for k in idx:
+        f = seq[int(k)]
+        integ.integrate(f.color, f.depth, poses[k])
+        if progress is not None:
+            progress.advance(task)
+    mesh = integ.mesh()
+    if len(mesh.triangles) == 0:
+        raise OmslamError(where, "the fused volume is empty (no valid depth within depth_max along this trajectory?)")
+    return mesh, poses[idx]
+
+
+def write_mesh(path: Path, mesh: o3d.geometry.TriangleMesh) -> None:
+    with atomic_path(path) as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
+            raise OmslamError(path, "cannot write mesh")
+
+
+def write_picture(path: Path, mesh, camera_poses: np.ndarray) -> None:
+    img = mesh_picture(mesh, camera_poses)
+    with atomic_path(path) as tmp:
+        ok, buf = cv2.imencode(".png", img)
+        tmp.write_bytes(buf.tobytes())
+
+
+def groundtruth(seq: Sequence) -> Trajectory | None:
+    from .run import groundtruth_of
+
+    return groundtruth_of(seq)
+
+
+def aligned(mesh, est: Trajectory, gt: Trajectory):
+    """The mesh moved into the ground-truth frame: stamps associated as omslam eval does, then an
+    se3 fit of the whole poses (centres and orientations), which stays determined on short paths."""
+    ia, ib = associate_tum(gt.stamps, est.stamps, 0.02)
+    if len(ia) < 1:
+        raise OmslamError("--compare", "no trajectory pose matches the ground truth in time; cannot align")
+    al = umeyama_poses(est.subset(ib).poses(), gt.subset(ia).poses())
+    out = o3d.geometry.TriangleMesh(mesh)
+    out.transform(al.matrix)
+    return out, al
+
+
+def main(data: Path, traj_path: Path, out_mesh: Path, conf: FuseConfig, K=None, compare: Path | None = None,
+         compare_gt: bool = False, picture: bool = True, progress=None) -> dict:
+    t0 = time.perf_counter()
+    seq = open_sequence(data, K)
+    traj = read_tum(traj_path)
+    if out_mesh.suffix.lower() != ".ply":
+        raise OmslamError(out_mesh, "the mesh is written as PLY: give a path ending in .ply")
+    from ..io import ensure_writable_dir
+
+    ensure_writable_dir(out_mesh.parent)
+    mesh, used = fuse(seq, traj, conf, progress, str(traj_path))
+    write_mesh(out_mesh, mesh)
+    report = {"mesh": str(out_mesh), "frames_fused": int(len(used)), "frames_in_sequence": len(seq),
+              "vertices": len(mesh.vertices), "triangles": len(mesh.triangles), "config": conf.__dict__}
+    if picture:
+        write_picture(out_mesh.with_suffix(".png"), mesh, used)
+        report["picture"] = str(out_mesh.with_suffix(".png"))
+    if compare is not None or compare_gt:
+        gt = groundtruth(seq)
+        if compare is not None:
+            if not Path(compare).is_file():
+                raise OmslamError(compare, "reference mesh is missing")
+            ref = o3d.io.read_triangle_mesh(str(compare))
+            if len(ref.vertices) == 0:
+                raise OmslamError(compare, "reference mesh has no vertices")
+            report["reference"] = str(compare)
+        else:
+            if gt is None:
+                raise OmslamError(data, "--compare-gt needs ground truth poses")
+            ref, _ = fuse(seq, gt, conf, progress, "ground truth")
+            write_mesh(out_mesh.with_name(out_mesh.stem + "_gt.ply"), ref)
+            report["reference"] = "mesh fused along the ground truth"
+        est_mesh = aligned(mesh, traj, gt)[0] if gt is not None else mesh
+        report["accuracy"] = compare_points(np.asarray(est_mesh.vertices), np.asarray(ref.vertices))
+        report["accuracy"]["aligned"] = gt is not None
+    report["seconds"] = time.perf_counter() - t0
+    write_json(out_mesh.with_name(out_mesh.stem + "_report.json"), report)
+    return report
+
+
+def run_folder_inputs(run_dir: Path) -> tuple[Path, np.ndarray | None]:
+    info = run_dir / "run.json"
+    if not info.is_file():
+        raise OmslamError(run_dir, "not an omslam run folder (no run.json); use omslam fuse DATA --trajectory FILE")
+    d = json.loads(info.read_text())
+    K = None if d.get("intrinsics") is None else np.array(d["intrinsics"])
+    return Path(d["data"]), K
