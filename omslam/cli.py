@@ -272,6 +272,45 @@ def fuse_cmd(
                       f"Chamfer {a['chamfer_m'] * 100:.2f} cm, F-score@5cm {a['fscore']:.3f}")
 
 
+@app.command("batch")
+@cli_errors
+def batch_cmd(
+    manifest: Path = typer.Argument(..., help="CSV (name,data,stride,options) or YAML (jobs: / grid:) manifest."),
+    out: Path = typer.Option(..., help="Folder of the job folders and summary.csv / summary.md."),
+    jobs: int = typer.Option(1, "--jobs", help="Local worker processes."),
+    shard: Optional[str] = typer.Option(None, help="Run shard I/N of the jobs (I from 0); default from the array-job "
+                                        "environment (JOB_COMPLETION_INDEX, SLURM_ARRAY_TASK_ID, AWS_BATCH_JOB_ARRAY_INDEX)."),
+    shards: Optional[int] = typer.Option(None, help="Number of shards, where the environment gives only the index."),
+    merge: bool = typer.Option(False, "--merge", help="Combine the shards' summaries into summary.csv."),
+):
+    """Run omslam over many sequences or settings; skip finished jobs; one summary; exit 1 if a job failed.
+
+    Example: omslam batch jobs.csv --out runs/batch --jobs 2
+    """
+    from .io import ensure_writable_dir
+    from .pipeline import batch
+
+    job_list = batch.read_manifest(manifest)
+    ensure_writable_dir(out)
+    if merge:
+        results = batch.merge(out, job_list)
+    else:
+        index, count = batch.shard_from_env(shard, shards)
+        mine = batch.shard_jobs(job_list, index, count)
+        console.print(f"{len(mine)} of {len(job_list)} jobs" + (f" (shard {index}/{count})" if count > 1 else ""))
+
+        def done(r):
+            console.print(f"{r.status:8s} {r.name}" + (f": {r.error}" if r.error else
+                          (f"  ATE {r.ate_rmse_m * 100:.2f} cm" if r.ate_rmse_m is not None else "")), highlight=False)
+
+        results = batch.run_batch(mine, out, jobs, done)
+        batch.write_summary(out, results, "summary" if count == 1 else f"summary-shard-{index}-of-{count}")
+    failed = [r for r in results if r.status == "failed"]
+    console.print(f"{len(results) - len(failed)} ok/skipped, {len(failed)} failed; summary in {out}")
+    if failed:
+        raise typer.Exit(1)
+
+
 def main() -> None:
     app()
 
