@@ -161,7 +161,9 @@ def demo_cmd(out: Path = typer.Option(Path("runs/demo"), help="Run folder.")):
     from .data import open_sequence
     from .pipeline.run import run, summary_table
 
-    data = Path(__file__).resolve().parents[1] / "data" / "tum" / "fr1_desk9"
+    import os
+
+    data = Path(os.environ.get("OMSLAM_DEMO_DATA", Path(__file__).resolve().parents[1] / "data" / "tum" / "fr1_desk9"))
     if not (data / "rgb.txt").is_file():
         raise OmslamError(data, "the demo data is missing (run omslam demo from a checkout of the repository)")
     conf = _build_config(data, "tum", None, 2, None, None, None, None, None, None, None, None, None)
