@@ -84,8 +84,7 @@ def _build_config(data: Path, preset_name: Optional[str], config: Optional[Path]
     conf = preset(preset_name)
     if config is not None:
         conf = load_config_file(config, conf)
-    overrides = {"stride": stride, "start": start, "end": end, "max_frames": max_frames, "objects": objects,
-                 "mesh": mesh}
+    overrides = {"stride": stride, "start": start, "end": end, "max_frames": max_frames, "mesh": mesh}
     apply_overrides(conf, {k: v for k, v in overrides.items() if v is not None})
     if matcher is not None:
         conf.features.extractor = matcher
@@ -100,8 +99,10 @@ def _build_config(data: Path, preset_name: Optional[str], config: Optional[Path]
 
     if conf.graph.robust not in ROBUST:
         raise OmslamError("--robust", f"unknown choice {conf.graph.robust!r}; choose from {', '.join(ROBUST)}")
-    if conf.objects != "none":
-        raise OmslamError("--objects", f"object source {conf.objects!r} is not available yet; use --objects none")
+    if objects is not None:
+        conf.objects.source = objects
+    if conf.objects.source not in ("none", "gt"):
+        raise OmslamError("--objects", f"object source {conf.objects.source!r} is not available; choose none or gt")
     return conf
 
 
@@ -133,7 +134,9 @@ def run_cmd(
     robust: Optional[str] = typer.Option(None, help="Loop-closure robustness: gnc (default), cauchy, huber, dcs, none."),
     loop_filters: Optional[bool] = typer.Option(None, "--loop-filters/--no-loop-filters",
                                                 help="The paper's loop-closure translation filters (ScanNet preset: on)."),
-    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (available now)."),
+    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (default) or gt (omslam synth "
+                                          "truth, or Scan2CAD with --scan2cad)."),
+    scan2cad: Optional[Path] = typer.Option(None, help="Scan2CAD full_annotations.json (with --objects gt on ScanNet)."),
     mesh: Optional[bool] = typer.Option(None, "--mesh/--no-mesh", help="Fuse mesh.ply (and mesh.png) after the run."),
     intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file, overriding the data's."),
 ):
@@ -147,6 +150,8 @@ def run_cmd(
 
     conf = _build_config(data, preset_name, config, stride, start, end, max_frames, matcher, max_keypoints, robust,
                          loop_filters, objects, mesh)
+    if scan2cad is not None:
+        conf.objects.scan2cad = str(scan2cad)
     K = _intrinsics(intrinsics)
     full = open_sequence(data, K)
     out = out or Path("runs") / f"{full.name}-{conf.stride}"
@@ -181,7 +186,11 @@ def pairs_cmd(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Per-pair records and recall tables as JSON."),
     cache: Optional[Path] = typer.Option(None, help="Cache folder for features and results (default: none)."),
     intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
-    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (available now)."),
+    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (default) or gt."),
+    scan2cad: Optional[Path] = typer.Option(None, help="Scan2CAD full_annotations.json (with --objects gt)."),
+    noc_noise: float = typer.Option(0.0, help="Perturb ground-truth NOCs by this Gaussian sigma (NOC units)."),
+    scale_error: float = typer.Option(0.0, help="Perturb object scales by this relative sigma."),
+    wrong_id_rate: float = typer.Option(0.0, help="Give this fraction of observations a wrong identity."),
 ):
     """Register frame pairs and report pose recall at 5/10, 10/20 and 15/30 (deg/cm), by overlap."""
     from .io import write_json
@@ -194,6 +203,8 @@ def pairs_cmd(
     layout_probe = data if specs[0].scene is None else data / specs[0].scene
     conf = _build_config(layout_probe, None, None, None, None, None, None, matcher, max_keypoints, None, None,
                          objects, None)
+    conf.objects.scan2cad = None if scan2cad is None else str(scan2cad)
+    conf.objects.noc_noise, conf.objects.scale_error, conf.objects.wrong_id_rate = noc_noise, scale_error, wrong_id_rate
     with _progress(err_console) as progress:
         res = run_pairs(conf, data, specs, cache, K=_intrinsics(intrinsics), progress=progress, pairs_path=str(pairs))
     console.print(recall_table(res, f"pose recall, {conf.features.extractor}, {len(specs)} pairs, {res.seconds:.1f} s"))

@@ -53,13 +53,25 @@ class RegistrationConfig:
     icp_max_shift_deg: float = 5.0  # ... and this, else it slid to a wrong minimum
     icp_keypoint_noise: float = 0.005  # m, floor of the keypoint noise in ICP's agreement test
     max_depth: float = 4.0  # m, depth beyond this is ignored for ICP and keypoints
+    # The object term (ObjectMatch section 3-4).
+    object_weight: float = 0.01  # residual weight (keypoints: 1)
+    object_threshold_pair: float = 0.05  # embedding distance for a match, isolated pairs
+    object_threshold_loop: float = 0.04  # ... loop closures in sequences
+    object_max_scale_ratio: float = 1.5
+    object_procrustes: float = 0.20  # m, intra-frame Procrustes filter
+    object_min_points: int = 15
+    object_use_symmetric: bool = False  # symmetric objects are ambiguous: excluded by default
+    object_top_k: int = 1
+    object_init: str = "procrustes"  # procrustes (from the per-frame fit) | zero (the release)
 
 
 @dataclass
 class GraphConfig:
     odometry_uncertain_above: float = 0.40  # m: longer consecutive edges are treated as loop closures
     loop_certain_below: float = 0.045  # m: shorter loop closures are treated as certain
-    loop_filters: bool = False  # the paper's translation filters (on for ScanNet)
+    loop_filters: bool = False  # the paper's translation and object filters (on for ScanNet)
+    object_max_depth: float = 2.15  # m: an object loop closure needs its object nearer in one frame
+    object_min_extent: float = 0.05  # m: optimized object scales below this reject the edge
     loop_near_frames: int = 20
     loop_near_max_translation: float = 0.6
     loop_far_max_translation: float = 1.5
@@ -78,6 +90,20 @@ class GraphConfig:
 
 
 @dataclass
+class ObjectSourceConfig:
+    source: str = "none"  # none | gt (omslam synth truth, or Scan2CAD with scan2cad set)
+    scan2cad: str | None = None  # full_annotations.json
+    noc_noise: float = 0.0  # perturbation knobs, to emulate an imperfect network
+    scale_error: float = 0.0
+    wrong_id_rate: float = 0.0
+    seed: int = 0
+
+    def perturbation(self) -> dict:
+        return {"noc_noise": self.noc_noise, "scale_error": self.scale_error, "wrong_id_rate": self.wrong_id_rate,
+                "seed": self.seed}
+
+
+@dataclass
 class RunConfig:
     preset: str = "tum"
     stride: int = 30
@@ -87,7 +113,7 @@ class RunConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
-    objects: str = "none"
+    objects: ObjectSourceConfig = field(default_factory=ObjectSourceConfig)
     mesh: bool = True
 
     def to_dict(self) -> dict:

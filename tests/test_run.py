@@ -136,7 +136,8 @@ def test_gnc_rejects_an_injected_false_loop_closure():
     (["--stride", "20"], "leaves 1 of 9 frames"),
     (["--stride", "0"], "at least 1"),
     (["--matcher", "orb"], "unknown matcher"),
-    (["--objects", "gt"], "not available yet"),
+    (["--objects", "network"], "not available"),
+    (["--objects", "gt", "--stride", "2"], "no object ground truth"),
 ])
 def test_run_bad_options(tmp_path, args, msg):
     res = runner.invoke(app, ["run", str(FR1), "--out", str(tmp_path / "r"), *args])

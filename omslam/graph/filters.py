@@ -30,6 +30,18 @@ def chain_disagreement(T_ij: np.ndarray, expected: np.ndarray) -> tuple[float, f
     return dt_cm / 100.0, dr
 
 
+def object_filter(r: PairResult, conf: GraphConfig) -> str | None:
+    """The paper's object filters: a matched object nearer than ``object_max_depth`` in at least one
+    frame and in front (z > 0) in at least one; no optimized extent under ``object_min_extent``."""
+    for o in r.objects:
+        if min(o["extent"]) < conf.object_min_extent:
+            return f"{o['class']} extent {min(o['extent']):.3f} m < {conf.object_min_extent} m"
+        zs = (o["z_i"], o["z_j"])
+        if not (any(z < conf.object_max_depth for z in zs) and any(z > 0 for z in zs)):
+            return f"{o['class']} depth {o['z_i']:.2f} / {o['z_j']:.2f} m"
+    return None
+
+
 def decide(i: int, j: int, r: PairResult, conf: GraphConfig, expected: np.ndarray | None = None,
            path_m: float = 0.0, turn_deg: float = 0.0) -> EdgeDecision:
     """``expected``: T_ij from the odometry chain; ``path_m``/``turn_deg``: the chain's travel between
@@ -54,7 +66,11 @@ def decide(i: int, j: int, r: PairResult, conf: GraphConfig, expected: np.ndarra
             return EdgeDecision(i, j, kind, False, False,
                                 f"odometry consistency: {dt:.2f} m / {dr:.0f} deg off the chain "
                                 f"(allowed {max_t:.2f} m / {max_r:.0f} deg)")
-    if conf.loop_filters:
+    if conf.loop_filters and r.used_objects:
+        why = object_filter(r, conf)
+        if why:
+            return EdgeDecision(i, j, kind, False, False, f"object filter: {why}")
+    elif conf.loop_filters:
         near = (j - i) <= conf.loop_near_frames
         limit = conf.loop_near_max_translation if near else conf.loop_far_max_translation
         if t > limit:

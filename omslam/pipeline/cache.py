@@ -79,8 +79,10 @@ class FrameProvider:
     """Frames of a sequence with their features and ICP clouds, decoded on demand and kept in a
     bounded LRU so memory stays flat over long sequences."""
 
-    def __init__(self, seq: Sequence, features: FeatureStore, reg: RegistrationConfig, capacity: int = 48):
+    def __init__(self, seq: Sequence, features: FeatureStore, reg: RegistrationConfig, capacity: int = 48,
+                 objects=None):
         self.seq, self.features, self.reg, self.capacity = seq, features, reg, capacity
+        self.objects = objects  # an object source (omslam.objects.sources) or None
         self._lru: OrderedDict[int, FrameData] = OrderedDict()
 
     def name(self, k: int) -> str:
@@ -99,7 +101,9 @@ class FrameProvider:
             self._lru.move_to_end(k)
             return self._lru[k]
         frame = self.seq[k]
-        fd = prepare_frame(frame, self.features.get(self.seq.records[k].name, lambda: frame.color), self.reg)
+        name = self.seq.records[k].name
+        obs = None if self.objects is None else self.objects(frame, name)
+        fd = prepare_frame(frame, self.features.get(name, lambda: frame.color), self.reg, obs)
         self._lru[k] = fd
         if len(self._lru) > self.capacity:
             self._lru.popitem(last=False)

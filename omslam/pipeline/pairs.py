@@ -107,11 +107,18 @@ def run_pairs(conf: RunConfig, data: Path, specs: list[PairSpec], cache: Path | 
 
     def scene(name):
         if name not in seqs:
+            import json
+            from dataclasses import asdict
+
+            from ..objects.sources import source_for
+
             seq = open_sequence(data if name is None else Path(data) / name, K)
             root = None if cache is None else Path(cache) / (name or "")
             feats = FeatureStore(root, conf.features)
-            seqs[name] = (seq, FrameProvider(seq, feats, conf.registration, capacity=16),
-                          PairStore(root, registration_key(conf.features, conf.registration)))
+            objects = source_for(conf.objects.source, seq, conf.objects.scan2cad, conf.objects.perturbation())
+            seqs[name] = (seq, FrameProvider(seq, feats, conf.registration, capacity=16, objects=objects),
+                          PairStore(root, registration_key(conf.features, conf.registration,
+                                                           json.dumps(asdict(conf.objects)))))
         return seqs[name]
 
     out = PairsRun()
@@ -125,7 +132,7 @@ def run_pairs(conf: RunConfig, data: Path, specs: list[PairSpec], cache: Path | 
         rec = {"scene": spec.scene, "i": spec.a, "j": spec.b, "overlap": spec.overlap,
                "overlap_bin": overlap_bin(spec.overlap), "success": bool(r.success), "reason": r.reason,
                "inliers": r.inliers, "matches": r.n_matches, "icp_fitness": r.icp_fitness,
-               "used_objects": r.used_objects, "timings": r.timings, "T_ij": r.T_ij.tolist()}
+               "used_objects": r.used_objects, "objects": r.objects, "timings": r.timings, "T_ij": r.T_ij.tolist()}
         if Pa is None or Pb is None:
             rec.update(trans_err_cm=None, rot_err_deg=None, success=False, reason=r.reason or "no ground truth")
         else:

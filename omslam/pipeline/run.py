@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -104,8 +105,11 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
     summary = RunSummary(out, n)
     cache = out / "cache"
     feats = FeatureStore(cache, conf.features)
-    pairs = PairStore(cache, registration_key(conf.features, conf.registration))
-    frames = FrameProvider(seq, feats, conf.registration)
+    from ..objects.sources import source_for
+
+    objects = source_for(conf.objects.source, seq, conf.objects.scan2cad, conf.objects.perturbation())
+    pairs = PairStore(cache, registration_key(conf.features, conf.registration, json.dumps(asdict(conf.objects))))
+    frames = FrameProvider(seq, feats, conf.registration, objects=objects)
     results: dict[tuple[int, int], PairResult] = {}
 
     def reg(i, j, context, progress=None, task=None):
@@ -247,8 +251,8 @@ def full_sequence_groundtruth(full: Sequence | None, seq: Sequence) -> Trajector
 
 
 EDGE_COLUMNS = ["i", "j", "frame_i", "frame_j", "kind", "context", "success", "reason", "matches", "inliers",
-                "icp_fitness", "icp_rmse", "icp_used", "translation_m", "accepted", "certain", "decided_by",
-                "gnc_weight"]
+                "object_points", "used_objects", "icp_fitness", "icp_rmse", "icp_used", "translation_m", "accepted",
+                "certain", "decided_by", "gnc_weight"]
 
 
 def edges_csv(seq: Sequence, results: dict, decisions: dict, weights: dict) -> str:
@@ -258,7 +262,8 @@ def edges_csv(seq: Sequence, results: dict, decisions: dict, weights: dict) -> s
     for (i, j), r in sorted(results.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         d = decisions.get((i, j))
         w.writerow([i, j, seq.records[i].name, seq.records[j].name, d.kind if d else "", r.context, int(r.success),
-                    r.reason, r.n_matches, r.inliers.get("keypoints", 0), f"{r.icp_fitness:.4f}",
+                    r.reason, r.n_matches, r.inliers.get("keypoints", 0), r.inliers.get("objects", 0),
+                    int(r.used_objects), f"{r.icp_fitness:.4f}",
                     "" if not np.isfinite(r.icp_rmse) else f"{r.icp_rmse:.5f}", int(r.icp_used),
                     f"{r.translation:.4f}", int(bool(d and d.accepted)), int(bool(d and d.certain)),
                     d.decided_by if d else "", "" if (i, j) not in weights else f"{weights[(i, j)]:.3f}"])

@@ -96,6 +96,79 @@ class PoseVariable:
         return T
 
 
+class ObjectVariable:
+    """A 9-DoF object pose in frame i: rotation (as PoseVariable), translation and three scales."""
+
+    dim = 9
+
+    def __init__(self, T: np.ndarray, scale: np.ndarray, rotation: str = "lie"):
+        self.pose = PoseVariable(T, rotation)
+        self.s = torch.tensor(np.asarray(scale, float), dtype=DTYPE)
+
+    def at(self, d: torch.Tensor):
+        R, t = self.pose.at(d[:6])
+        return R, t, self.s + d[6:]
+
+    def update(self, d) -> None:
+        d = torch.as_tensor(d, dtype=DTYPE)
+        self.pose.update(d[:6])
+        self.s = self.s + d[6:]
+
+    def state(self):
+        return (self.pose.state(), self.s.clone())
+
+    def restore(self, st) -> None:
+        self.pose.restore(st[0])
+        self.s = st[1].clone()
+
+    @property
+    def matrix(self) -> np.ndarray:
+        return self.pose.matrix
+
+    @property
+    def scale(self) -> np.ndarray:
+        return self.s.numpy().copy()
+
+
+class ObjectBlock:
+    """ObjectMatch's E_o for one object matched in frames i and j.
+
+    Residual per NOC point: c_w (R_o (|s_o| * x_noc) + t_o - p), with p the back-projected depth
+    point in frame i (identity) or R_c d_j + t_c for frame j, c_w = 1 / sqrt(points in that frame),
+    times the object residual weight (0.01 in the paper). noc_*, d_*: [K x 3].
+    """
+
+    def __init__(self, noc_i, d_i, noc_j, d_j, variable: str, weight: float = 0.01, camera: str = "camera"):
+        self.name = variable
+        self.x = torch.tensor(np.concatenate([noc_i, noc_j]), dtype=DTYPE)
+        self.d = torch.tensor(np.concatenate([d_i, d_j]), dtype=DTYPE)
+        self.in_j = torch.zeros(len(self.x), dtype=torch.bool)
+        self.in_j[len(noc_i):] = True
+        self.active = torch.ones(len(self.x), dtype=torch.bool)
+        self.weight, self.variable, self.camera = weight, variable, camera
+
+    def _diff(self, values: dict) -> torch.Tensor:
+        R_o, t_o, s_o = values[self.variable]
+        R_c, t_c = values[self.camera]
+        model = (self.x * torch.abs(s_o)) @ R_o.T + t_o
+        target = torch.where(self.in_j[:, None], self.d @ R_c.T + t_c, self.d)
+        return model - target
+
+    def residuals(self, values: dict) -> torch.Tensor:
+        diff = self._diff(values)
+        n_i = max(int((self.active & ~self.in_j).sum()), 1)
+        n_j = max(int((self.active & self.in_j).sum()), 1)
+        c = torch.where(self.in_j, 1.0 / np.sqrt(n_j), 1.0 / np.sqrt(n_i))[:, None]
+        return (self.weight * c * diff)[self.active].reshape(-1)
+
+    def errors(self, values: dict) -> torch.Tensor:
+        return torch.linalg.norm(self._diff(values), dim=1)
+
+    @property
+    def n_active(self) -> int:
+        return int(self.active.sum())
+
+
 class KeypointBlock:
     """Residual w (R p_j + t - p_i) per kept match, w = 1 / N (ObjectMatch's E_c).
 
@@ -226,10 +299,18 @@ class Problem:
         for distance in reject_schedule:
             for _ in range(rounds):
                 values = self.current_values()
+                keeps = [b.errors(values) <= distance for b in self.blocks]
+                # A block with too few consistent correspondences left (a wrong object match) is
+                # dropped whole, as long as another block still constrains the problem.
+                viable = [int(k.sum()) >= min_active for k in keeps]
                 changed = False
-                for b in self.blocks:
-                    keep = b.errors(values) <= distance
-                    if int(keep.sum()) >= min_active and not torch.equal(keep, b.active):
+                for b, keep, ok in zip(self.blocks, keeps, viable):
+                    if not ok:
+                        if any(v for v, other in zip(viable, self.blocks) if other is not b) and b.n_active:
+                            keep = torch.zeros_like(keep)
+                        else:
+                            continue
+                    if not torch.equal(keep, b.active):
                         b.active = keep
                         changed = True
                 if not changed:

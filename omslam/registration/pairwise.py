@@ -12,7 +12,7 @@ from ..data.frame import Frame
 from ..features import Features, match
 from ..geometry import pose_error, rotation_angle_deg
 from ..graph.information import point_information
-from .energy import KeypointBlock, PoseVariable, Problem
+from .energy import KeypointBlock, ObjectBlock, ObjectVariable, PoseVariable, Problem
 from .icp import frame_cloud, icp
 from .kabsch import kabsch_filter
 from .lifting import lift_matches
@@ -23,17 +23,23 @@ MIN_ICP_CORRESPONDENCES = 50  # fewer: the edge's information comes from the key
 
 @dataclass
 class FrameData:
-    """A frame with what registration needs from it, computed once: features and an ICP cloud."""
+    """A frame with what registration needs from it, computed once: features, an ICP cloud and,
+    with the object term, its sampled and filtered object observations."""
 
     frame: Frame
     features: Features
     cloud: object  # open3d.geometry.PointCloud (voxelized, with normals)
+    objects: list | None = None
 
 
-def prepare_frame(frame: Frame, features: Features, conf: RegistrationConfig) -> FrameData:
+def prepare_frame(frame: Frame, features: Features, conf: RegistrationConfig, objects: list | None = None) -> FrameData:
     cloud = frame_cloud(frame.depth, frame.K, conf.icp_voxel, conf.icp_normal_radius, conf.icp_normal_nn,
                         conf.max_depth)
-    return FrameData(frame, features, cloud)
+    if objects is not None:
+        from ..objects.observation import sample
+
+        objects = [o for o in objects if sample(o, frame.depth, frame.K, conf.object_procrustes, conf.object_min_points)]
+    return FrameData(frame, features, cloud, objects)
 
 
 @dataclass
@@ -54,6 +60,7 @@ class PairResult:
     icp_used: bool = False
     information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
     used_objects: bool = False
+    objects: list = field(default_factory=list)  # per matched object: class, extent, depth in each frame
     timings: dict = field(default_factory=dict)
 
     @property
@@ -84,43 +91,103 @@ def _fail(i, j, reason, context, timings, **kw) -> PairResult:
     return PairResult(i, j, np.eye(4), False, reason, context, timings=timings, **kw)
 
 
+def _keypoints(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: RegistrationConfig, context: str,
+               timings: dict):
+    """Matched, lifted and Kabsch-filtered keypoints: (p_i, p_j, KabschResult or None, n_matches, n_valid, reason)."""
+    if len(a.features) == 0 or len(b.features) == 0:
+        return None, None, None, 0, 0, "no keypoints in one of the images (no texture?)"
+    t0 = time.perf_counter()
+    matches, _ = match(a.features, b.features, feat_conf.extractor)
+    timings["match"] = time.perf_counter() - t0
+    n_matches = len(matches)
+    if n_matches < conf.min_inliers:
+        return None, None, None, n_matches, 0, f"{n_matches} keypoint matches, {conf.min_inliers} needed"
+    t0 = time.perf_counter()
+    da = np.where(a.frame.depth < conf.max_depth, a.frame.depth, 0)
+    db = np.where(b.frame.depth < conf.max_depth, b.frame.depth, 0)
+    p_i, p_j, _ = lift_matches(a.features.keypoints, b.features.keypoints, matches, da, db, a.frame.K)
+    kab = kabsch_filter(p_j, p_i, kabsch_threshold(conf, context), conf.min_inliers, conf.degenerate_ratio,
+                        conf.min_spread)
+    timings["filter"] = time.perf_counter() - t0
+    if not kab.success:
+        reason = "no valid depth at the matches" if len(p_i) == 0 else f"Kabsch filter: {kab.reason}"
+        return p_i, p_j, kab, n_matches, len(p_i), reason
+    return p_i, p_j, kab, n_matches, len(p_i), ""
+
+
+def _object_matches(a: FrameData, b: FrameData, conf: RegistrationConfig, context: str, keypoints_ok: bool):
+    """Top matches of the two frames' objects; thresholds widen only when keypoints gave nothing."""
+    if not a.objects or not b.objects:
+        return []
+    from ..objects.matching import WIDENING, match_objects
+
+    base = conf.object_threshold_loop if context == "loop" else conf.object_threshold_pair
+    steps = [base] if keypoints_ok else [base] + [w for w in WIDENING if w > base]
+    for thr in steps:
+        found = match_objects(a.objects, b.objects, thr, conf.object_max_scale_ratio, conf.object_use_symmetric,
+                              conf.object_top_k)
+        if found:
+            return found
+    return []
+
+
 def register_pair(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: RegistrationConfig,
                   context: str = "pair", i: int | None = None, j: int | None = None) -> PairResult:
     """Relative pose of frame b (j) in frame a (i). Never raises on bad images: failures carry a reason."""
     i = a.frame.index if i is None else i
     j = b.frame.index if j is None else j
     timings = {}
+    p_i, p_j, kab, n_matches, n_valid, kp_reason = _keypoints(a, b, feat_conf, conf, context, timings)
+    kp_ok = kab is not None and kab.success
     t0 = time.perf_counter()
-    if len(a.features) == 0 or len(b.features) == 0:
-        return _fail(i, j, "no keypoints in one of the images (no texture?)", context, timings)
-    matches, _ = match(a.features, b.features, feat_conf.extractor)
-    timings["match"] = time.perf_counter() - t0
-    n_matches = len(matches)
-    if n_matches < conf.min_inliers:
-        return _fail(i, j, f"{n_matches} keypoint matches, {conf.min_inliers} needed", context, timings,
-                     n_matches=n_matches)
-    t0 = time.perf_counter()
-    da = np.where(a.frame.depth < conf.max_depth, a.frame.depth, 0)
-    db = np.where(b.frame.depth < conf.max_depth, b.frame.depth, 0)
-    p_i, p_j, _ = lift_matches(a.features.keypoints, b.features.keypoints, matches, da, db, a.frame.K)
-    n_valid = len(p_i)
-    kab = kabsch_filter(p_j, p_i, kabsch_threshold(conf, context), conf.min_inliers, conf.degenerate_ratio,
-                        conf.min_spread)
-    timings["filter"] = time.perf_counter() - t0
-    if not kab.success:
-        reason = "no valid depth at the matches" if n_valid == 0 else f"Kabsch filter: {kab.reason}"
+    obj_matches = _object_matches(a, b, conf, context, kp_ok)
+    if obj_matches:
+        timings["objects"] = time.perf_counter() - t0
+    n_kp = 0 if kab is None else kab.n_inliers
+    if not kp_ok and not obj_matches:
+        reason = kp_reason + ("; no object match" if a.objects is not None else "")
         return _fail(i, j, reason, context, timings, n_matches=n_matches, n_valid_depth=n_valid,
-                     inliers={"keypoints": kab.n_inliers})
+                     inliers={"keypoints": n_kp})
     t0 = time.perf_counter()
+    if kp_ok:
+        T0 = kab.T
+    else:
+        m = obj_matches[0]
+        T0 = a.objects[m.a].pose @ np.linalg.inv(b.objects[m.b].pose)
     problem = Problem()
-    problem.add_variable("camera", PoseVariable(kab.T, conf.gn_rotation))
-    kp = KeypointBlock(p_i[kab.inliers], p_j[kab.inliers])
-    problem.add_block(kp)
+    problem.add_variable("camera", PoseVariable(T0, conf.gn_rotation))
+    kp = None
+    if kp_ok:
+        kp = KeypointBlock(p_i[kab.inliers], p_j[kab.inliers])
+        problem.add_block(kp)
+    obj_blocks = []
+    for k, m in enumerate(obj_matches):
+        oa, ob = a.objects[m.a], b.objects[m.b]
+        name = f"object{k}"
+        if conf.object_init == "zero":
+            problem.add_variable(name, ObjectVariable(np.eye(4), np.ones(3), conf.gn_rotation))
+        else:
+            problem.add_variable(name, ObjectVariable(oa.pose, np.abs(oa.scale), conf.gn_rotation))
+        blk = ObjectBlock(oa.points_noc, oa.points_cam, ob.points_noc, ob.points_cam, name, conf.object_weight)
+        problem.add_block(blk)
+        obj_blocks.append((blk, oa))
     problem.solve_robust(tuple(conf.gn_reject), min_active=conf.min_inliers, iterations=conf.gn_iterations)
     T = problem.variables["camera"].matrix
     timings["gn"] = time.perf_counter() - t0
-    result = PairResult(i, j, T, True, "", context, n_matches, n_valid, {"keypoints": kp.n_active}, timings=timings,
-                        information=point_information(kp.p_i[kp.active].numpy()))
+    inliers = {"keypoints": kp.n_active if kp else 0}
+    obj_blocks = [(blk, oa) for blk, oa in obj_blocks if blk.n_active > 0]  # dropped: contradicted by the rest
+    if obj_blocks:
+        inliers["objects"] = sum(blk.n_active for blk, _ in obj_blocks)
+    info_points = kp.p_i[kp.active].numpy() if kp else np.concatenate(
+        [blk.d[~blk.in_j & blk.active].numpy() for blk, _ in obj_blocks])
+    result = PairResult(i, j, T, True, "", context, n_matches, n_valid, inliers, timings=timings,
+                        information=point_information(info_points), used_objects=bool(obj_blocks))
+    for blk, oa in obj_blocks:
+        var = problem.variables[blk.variable]
+        t_o = var.matrix[:3, 3]
+        t_in_j = np.linalg.inv(T)[:3, :3] @ t_o + np.linalg.inv(T)[:3, 3]
+        result.objects.append({"class": oa.cls, "instance": oa.instance, "extent": np.abs(var.scale).tolist(),
+                               "z_i": float(t_o[2]), "z_j": float(t_in_j[2]), "points": blk.n_active})
     if conf.icp:
         t0 = time.perf_counter()
         r = icp(b.cloud, a.cloud, T, conf.icp_max_correspondence)
@@ -131,8 +198,8 @@ def register_pair(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: Re
         # ICP must not contradict the keypoints: trusted blindly it moved TUM fr1 pairs by 1 cm on
         # average away from ground truth (BENCHMARKS.md). Its pose is kept only inside the keypoint
         # pose's 95 % confidence region, so it refines pairs with few or noisy keypoints.
-        agrees = _within_confidence(kp.p_j[kp.active].numpy(), kp.p_i[kp.active].numpy(), T, r.T,
-                                    conf.icp_keypoint_noise)
+        agrees = kp is None or _within_confidence(kp.p_j[kp.active].numpy(), kp.p_i[kp.active].numpy(), T, r.T,
+                                                  conf.icp_keypoint_noise)
         if (r.fitness >= conf.icp_min_fitness and dt_cm <= conf.icp_max_shift_m * 100
                 and dr <= conf.icp_max_shift_deg and agrees):
             result.T_ij, result.icp_used = r.T, True

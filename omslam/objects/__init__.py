@@ -1,0 +1,1 @@
+"""Object observations (NOCs, scales, symmetries), their sources, sampling, filtering and matching."""
