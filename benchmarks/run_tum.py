@@ -1,5 +1,8 @@
 """ATE and wall time of omslam run and two baselines on the same frames, each in its own process.
 
+Methods: omslam[:matcher], omslam+objects[:matcher] (ground-truth objects of omslam synth data),
+o3d-odometry, o3d-multiway.
+
     python3 benchmarks/run_tum.py ../shared/data/tum/fr3_cabinet58 --stride 1
     python3 benchmarks/run_tum.py ../shared/data/tum/fr1_desk9 --stride 1
 
@@ -38,7 +41,8 @@ def one(method: str, data: Path, stride: int, out: Path, extra: list[str]) -> di
         from omslam.pipeline.run import run
 
         matcher = method.split(":")[1] if ":" in method else None
-        conf = _build_config(data, "tum", None, stride, None, None, None, matcher, None, None, None, None, None)
+        objects = "gt" if method.startswith("omslam+objects") else None
+        conf = _build_config(data, "tum", None, stride, None, None, None, matcher, None, None, None, objects, None)
         full = open_sequence(data)
         s = run(conf, data, out, console=Console(file=open(os.devnull, "w")), full_sequence=full)
         est = read_tum(out / "trajectory.txt")

@@ -34,6 +34,7 @@ class FeatureConfig:
 
 @dataclass
 class RegistrationConfig:
+    use_keypoints: bool = True  # False: objects only (ablation)
     kabsch_pair: float = 0.20  # m, Kabsch threshold for isolated pairs (omslam pairs)
     kabsch_odometry: float = 0.30  # m, consecutive frames of a sequence
     kabsch_loop: float = 0.15  # m, loop-closure candidates

@@ -94,6 +94,8 @@ def _fail(i, j, reason, context, timings, **kw) -> PairResult:
 def _keypoints(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: RegistrationConfig, context: str,
                timings: dict):
     """Matched, lifted and Kabsch-filtered keypoints: (p_i, p_j, KabschResult or None, n_matches, n_valid, reason)."""
+    if not conf.use_keypoints:
+        return None, None, None, 0, 0, "keypoints disabled"
     if len(a.features) == 0 or len(b.features) == 0:
         return None, None, None, 0, 0, "no keypoints in one of the images (no texture?)"
     t0 = time.perf_counter()

@@ -1,0 +1,75 @@
+"""The paper's central claim on synthetic pairs: pose recall by overlap bin for keypoints only,
+keypoints + objects and objects only, with ground-truth and with perturbed object observations.
+
+    python3 benchmarks/objects_pairs.py --scenes 4 --pairs-per-bin 10 --matcher aliked
+
+Scenes are rendered with ``omslam synth`` (walk, 2 fps, noise on) into --work; results go to
+benchmarks/results/objects_pairs-<matcher>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from datetime import date
+from pathlib import Path
+
+from omslam.config import preset
+from omslam.pipeline.pairs import PairSpec, recall, run_pairs
+from omslam.synth.generate import SynthConfig, generate
+
+PERTURBED = {"noc_noise": 0.03, "scale_error": 0.1, "wrong_id_rate": 0.1}
+VARIANTS = {
+    "keypoints": dict(objects="none", keypoints=True),
+    "keypoints+objects (gt)": dict(objects="gt", keypoints=True),
+    "objects only (gt)": dict(objects="gt", keypoints=False),
+    "keypoints+objects (perturbed)": dict(objects="gt", keypoints=True, perturb=PERTURBED),
+    "objects only (perturbed)": dict(objects="gt", keypoints=False, perturb=PERTURBED),
+}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", type=int, default=4)
+    ap.add_argument("--pairs-per-bin", type=int, default=10)
+    ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--matcher", default="aliked")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/omslam-objects-bench"))
+    args = ap.parse_args()
+    scenes = []
+    t0 = time.perf_counter()
+    for s in range(args.scenes):
+        root = args.work / f"scene{s}"
+        if not (root / "pairs.txt").is_file():
+            generate(SynthConfig(scene_seed=100 + s, frames=args.frames, fps=2.0, speed=0.4, pairs=args.pairs_per_bin), root)
+        specs = []
+        for line in (root / "pairs.txt").read_text().splitlines():
+            if line and not line.startswith("#"):
+                i, j, o = line.split()
+                specs.append(PairSpec(None, int(i), int(j), float(o)))
+        scenes.append((root, specs))
+    render_s = time.perf_counter() - t0
+    out = {"date": str(date.today()), "matcher": args.matcher, "scenes": args.scenes, "render_s": render_s,
+           "perturbation": PERTURBED, "variants": {}}
+    for name, v in VARIANTS.items():
+        conf = preset("tum")
+        conf.features.extractor = args.matcher
+        conf.objects.source = v["objects"]
+        conf.registration.use_keypoints = v["keypoints"]
+        for k, val in v.get("perturb", {}).items():
+            setattr(conf.objects, k, val)
+        records, t1 = [], time.perf_counter()
+        for root, specs in scenes:
+            res = run_pairs(conf, root, specs, args.work / "cache" / root.name)
+            records += res.records
+        out["variants"][name] = {"recall": recall(records), "seconds": time.perf_counter() - t1,
+                                 "used_objects": sum(r["used_objects"] for r in records), "pairs": len(records)}
+        print(name, json.dumps(out["variants"][name]["recall"]), flush=True)
+    dst = Path(__file__).parent / "results" / f"objects_pairs-{args.matcher}.json"
+    dst.write_text(json.dumps(out, indent=2))
+    print("wrote", dst)
+
+
+if __name__ == "__main__":
+    main()
