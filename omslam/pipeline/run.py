@@ -171,7 +171,8 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
                 prev = next((e.T_ij for e in edges if e.j == k - 1 and e.i == k - 2), np.eye(4))
                 edges.append(_weak_edge(k - 1, k, prev))
                 summary.constant_velocity += 1
-                decisions.setdefault((k - 1, k), EdgeDecision(k - 1, k, "odometry", False, False, "failed"))
+                d = decisions.setdefault((k - 1, k), EdgeDecision(k - 1, k, "odometry", False, False, "failed"))
+                d.decided_by += "; frame bridged by a weak constant-velocity edge"
         initial = chain_poses(n, edges)
 
         t0 = time.perf_counter()

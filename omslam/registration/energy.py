@@ -279,10 +279,12 @@ class Problem:
             else:
                 for k, v in self.variables.items():
                     v.restore(saved[k])
-                lam *= 10.0
-                if lam > 1e8:
+                # At the minimum a step only changes the cost by rounding: that is convergence,
+                # not a reason to keep raising lambda.
+                if cost_new - cost <= 1e-9 * max(cost, 1e-30) or lam > 1e8:
                     converged = True
                     break
+                lam *= 10.0
         return SolveReport(it, cost0, cost, converged=converged)
 
     def solve_robust(self, reject_schedule=(0.15,), rounds: int = 3, min_active: int = 5, **kw) -> SolveReport:
