@@ -54,6 +54,7 @@ class RegistrationConfig:
     icp_max_shift_deg: float = 5.0  # ... and this, else it slid to a wrong minimum
     icp_keypoint_noise: float = 0.005  # m, floor of the keypoint noise in ICP's agreement test
     max_depth: float = 4.0  # m, depth beyond this is ignored for ICP and keypoints
+    max_free_space_violation: float = 0.15  # a pose putting more of a frame in the other's free space fails
     # The object term (ObjectMatch section 3-4).
     object_weight: float = 0.01  # residual weight (keypoints: 1)
     object_threshold_pair: float = 0.05  # embedding distance for a match, isolated pairs

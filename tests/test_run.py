@@ -175,3 +175,11 @@ def test_pairs_command(tmp_path):
     bad.write_text("0 99\n")
     res = runner.invoke(app, ["pairs", str(FR1), "--pairs", str(bad), "--matcher", "sift"])
     assert res.exit_code == 2 and "outside 0..8" in res.output
+
+
+def test_demo_command(tmp_path):
+    """The README's first command: the whole pipeline on the shipped frames, printing the ATE."""
+    res = runner.invoke(app, ["demo", "--out", str(tmp_path / "demo")])
+    assert res.exit_code == 0, res.output
+    assert "ATE rmse" in res.output and "cm over 5 poses" in res.output
+    assert (tmp_path / "demo" / "mesh.ply").is_file() and (tmp_path / "demo" / "mesh.png").is_file()

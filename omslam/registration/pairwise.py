@@ -15,6 +15,7 @@ from ..graph.information import point_information
 from .energy import KeypointBlock, ObjectBlock, ObjectVariable, PoseVariable, Problem
 from .icp import frame_cloud, icp
 from .kabsch import kabsch_filter
+from .verify import free_space_violation
 from .lifting import lift_matches
 
 CONTEXTS = ("pair", "odometry", "loop")
@@ -60,6 +61,7 @@ class PairResult:
     icp_used: bool = False
     information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
     used_objects: bool = False
+    free_space: float = 0.0  # fraction of points violating the other frame's free space
     objects: list = field(default_factory=list)  # per matched object: class, extent, depth in each frame
     timings: dict = field(default_factory=dict)
 
@@ -206,6 +208,14 @@ def register_pair(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: Re
                 and dr <= conf.icp_max_shift_deg and agrees):
             result.T_ij, result.icp_used = r.T, True
         timings["icp"] = time.perf_counter() - t0
+    if conf.max_free_space_violation < 1.0:
+        t0 = time.perf_counter()
+        result.free_space = free_space_violation(result.T_ij, a.frame.depth, b.frame.depth, a.frame.K, conf.max_depth)
+        timings["verify"] = time.perf_counter() - t0
+        if result.free_space > conf.max_free_space_violation:
+            result.success = False
+            result.reason = (f"geometric check: {100 * result.free_space:.0f} % of the points lie in space the "
+                             f"other frame saw empty (> {100 * conf.max_free_space_violation:.0f} %)")
     return result
 
 
