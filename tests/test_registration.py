@@ -115,3 +115,13 @@ def test_textureless_and_depthless_frames_fail_with_reason(fr1):
     nodepth = Frame(2, 0.0, fr1[1].color, np.zeros_like(a.depth), a.K, None)
     r = register_pair(prepared(a, "sift"), prepared(nodepth, "sift"), FeatureConfig("sift"), RegistrationConfig())
     assert not r.success and "depth" in r.reason
+
+
+def test_free_space_check_separates_right_from_wrong_poses(fr1):
+    from omslam.registration.verify import free_space_violation
+
+    a, b = fr1[0], fr1[6]
+    T = relative(a.pose, b.pose)
+    assert free_space_violation(T, a.depth, b.depth, a.K, 4.0) < 0.05
+    wrong = T @ make_pose(Rotation.from_euler("y", 25, degrees=True).as_matrix(), [0.3, 0, -0.4])
+    assert free_space_violation(wrong, a.depth, b.depth, a.K, 4.0) > 0.15
