@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from omslam.config import FeatureConfig, RegistrationConfig
+from omslam.config import FeatureConfig
 from omslam.data import open_sequence
 from omslam.features import extract, match
 from omslam.geometry import make_pose

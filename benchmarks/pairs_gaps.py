@@ -18,7 +18,7 @@ import numpy as np
 
 from omslam.config import preset
 from omslam.data import open_sequence
-from omslam.pipeline.pairs import PairSpec, recall, run_pairs
+from omslam.pipeline.pairs import PairSpec, run_pairs
 
 
 def main():

@@ -51,7 +51,7 @@ def main():
     fr1 = open_sequence(REPO / "data" / "tum" / "fr1_desk9")
     fr3 = open_sequence(args.fr3)
     sets = {"fr1_desk9 (10 pairs, 2-8 frames apart)": (fr1, [(a, b) for a in range(0, 9, 2) for b in range(a + 2, 9, 2)]),
-            "fr3_cabinet58 (27 pairs, 1-3 keyframes apart)": (fr3, [(a, b) for a in range(12) for b in range(a + 1, min(a + 4, 12))])}
+            "fr3_cabinet58 (30 pairs, 1-3 keyframes apart)": (fr3, [(a, b) for a in range(12) for b in range(a + 1, min(a + 4, 12))])}
     variants = {
         "reject 15 cm (paper)": replace(base, gn_reject=(0.15,), icp=False),
         "reject 15/10/5 cm": replace(base, icp=False),

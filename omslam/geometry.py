@@ -23,11 +23,6 @@ def relative(P_i: np.ndarray, P_j: np.ndarray) -> np.ndarray:
     return invert(P_i) @ P_j
 
 
-def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 transform to ``points`` [N x 3]."""
-    return points @ T[:3, :3].T + T[:3, 3]
-
-
 def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
     """[N x 4] or [4] quaternions (x y z w) to [N x 3 x 3] or [3 x 3] rotations."""
     return Rotation.from_quat(q_xyzw).as_matrix()
@@ -50,25 +45,6 @@ def pose_error(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     dt = float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3])) * 100.0
     dr = rotation_angle_deg(T_est[:3, :3] @ T_gt[:3, :3].T)
     return dt, dr
-
-
-def euler_xyz_to_matrix(angles: np.ndarray) -> np.ndarray:
-    """R = Rx(a) Ry(b) Rz(c), the paper's parametrization."""
-    a, b, c = angles
-    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-    Rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
-    Ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
-    Rz = np.array([[cc, -sc, 0], [sc, cc, 0], [0, 0, 1]])
-    return Rx @ Ry @ Rz
-
-
-def so3_exp(w: np.ndarray) -> np.ndarray:
-    return Rotation.from_rotvec(w).as_matrix()
-
-
-def se3_exp(xi: np.ndarray) -> np.ndarray:
-    """Left-multiplied update parametrization: [rx ry rz tx ty tz] -> 4x4 (rotation first, as GTSAM)."""
-    return make_pose(so3_exp(xi[:3]), xi[3:])
 
 
 def backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -1,7 +1,6 @@
 import csv
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +9,6 @@ from typer.testing import CliRunner
 from omslam.cli import app
 from omslam.config import preset
 from omslam.data import open_sequence
-from omslam.errors import OmslamError
 from omslam.geometry import make_pose
 from omslam.graph.posegraph import Edge, optimize
 from omslam.pipeline import run as run_mod

@@ -7,8 +7,6 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from ..geometry import invert
-from .information import edge_information  # noqa: F401  (re-exported)
 
 PRIOR_SIGMA = 1e-4
 ROBUST = ("gnc", "cauchy", "huber", "dcs", "none")
@@ -109,11 +107,3 @@ def write_g2o(path, result: GraphResult) -> None:
 
     with atomic_path(path) as tmp:
         gtsam.writeG2o(result.graph, result.values, str(tmp))
-
-
-def edge_residual(poses: np.ndarray, e: Edge) -> tuple[float, float]:
-    """(translation m, rotation deg) between an edge's measurement and the optimized poses."""
-    from ..geometry import rotation_angle_deg
-
-    E = invert(e.T_ij) @ invert(poses[e.i]) @ poses[e.j]
-    return float(np.linalg.norm(E[:3, 3])), rotation_angle_deg(E[:3, :3])

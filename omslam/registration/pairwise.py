@@ -10,7 +10,7 @@ import numpy as np
 from ..config import FeatureConfig, RegistrationConfig
 from ..data.frame import Frame
 from ..features import Features, match
-from ..geometry import pose_error, rotation_angle_deg
+from ..geometry import pose_error
 from ..graph.information import point_information
 from .energy import KeypointBlock, ObjectBlock, ObjectVariable, PoseVariable, Problem
 from .icp import frame_cloud, icp
@@ -234,8 +234,3 @@ def _within_confidence(src: np.ndarray, dst: np.ndarray, T_best: np.ndarray, T_o
     dof = max(3 * len(src) - 6, 1)
     sigma2 = max(sse(T_best) / dof, min_sigma**2)
     return (sse(T_other) - sse(T_best)) / sigma2 <= CHI2_6DOF_95
-
-
-def relative_motion(T: np.ndarray) -> tuple[float, float]:
-    """(translation m, rotation deg) of a relative pose."""
-    return float(np.linalg.norm(T[:3, 3])), rotation_angle_deg(T[:3, :3])

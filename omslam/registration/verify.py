@@ -2,8 +2,9 @@
 
 With the right pose, frame j's surface points seen from frame i lie on or behind the surfaces
 frame i observed; with a wrong one many land in front of them, in space frame i saw to be empty.
-On TUM fr3/cabinet pairs (BENCHMARKS.md) the larger of the two directions' violating fractions
-was under 0.15 for 99 % of correct poses and over it for 81 % of wrong ones.
+On TUM fr3/cabinet pairs 4 and 8 keyframes apart (BENCHMARKS.md), a threshold of 0.15 on the
+larger of the two directions' violating fractions kept every correct pose and 29 % of the wrong
+ones (0.10: 97 % and 8 %).
 """
 
 from __future__ import annotations
