@@ -181,3 +181,22 @@ def test_demo_command(tmp_path):
     assert res.exit_code == 0, res.output
     assert "ATE rmse" in res.output and "cm over 5 poses" in res.output
     assert (tmp_path / "demo" / "mesh.ply").is_file() and (tmp_path / "demo" / "mesh.png").is_file()
+
+
+def test_loop_closure_must_agree_with_the_odometry_chain():
+    from omslam.config import GraphConfig
+    from omslam.graph.filters import decide
+    from omslam.pipeline.run import chain_travel
+    from omslam.registration.pairwise import PairResult
+
+    chain = np.stack([make_pose(np.eye(3), [0.1 * k, 0, 0]) for k in range(6)])
+    cum = chain_travel(chain)
+    np.testing.assert_allclose(cum[5] - cum[1], [0.4, 0.0], atol=1e-12)
+    conf = GraphConfig(min_loop_fitness=0)
+    expected = np.linalg.inv(chain[1]) @ chain[5]
+    agree = PairResult(1, 5, expected @ make_pose(np.eye(3), [0.05, 0, 0]), True)
+    far = PairResult(1, 5, make_pose(np.eye(3), [-0.6, 0.3, 0]), True)
+    path, turn = cum[5] - cum[1]
+    assert decide(1, 5, agree, conf, expected, path, turn).accepted
+    d = decide(1, 5, far, conf, expected, path, turn)
+    assert not d.accepted and d.decided_by.startswith("odometry consistency")

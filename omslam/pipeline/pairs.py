@@ -19,10 +19,10 @@ from ..data import open_sequence
 from ..data.frame import Sequence
 from ..errors import OmslamError
 from ..geometry import pose_error, relative
+from ..synth.overlap import BINS as OVERLAP_BINS, bin_of
 from .cache import FeatureStore, FrameProvider, PairStore, registered, registration_key
 
 THRESHOLDS = ((5.0, 10.0), (10.0, 20.0), (15.0, 30.0))  # (deg, cm)
-OVERLAP_BINS = (("<=10%", 0.0, 0.10), ("10-30%", 0.10, 0.30), (">=30%", 0.30, 1.01))
 
 
 @dataclass
@@ -57,12 +57,7 @@ def parse_pairs(text: str, path: str | Path) -> list[PairSpec]:
 
 
 def overlap_bin(overlap: float | None) -> str | None:
-    if overlap is None:
-        return None
-    for name, lo, hi in OVERLAP_BINS:
-        if lo <= overlap < hi or (name == "<=10%" and overlap <= hi):
-            return name
-    return None
+    return None if overlap is None else bin_of(overlap)
 
 
 def recall(records: list[dict]) -> dict:

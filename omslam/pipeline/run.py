@@ -149,7 +149,8 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
         def add(i, j, kind=None, chain=None):
             r = results[(i, j)]
             if chain is not None and j > i + 1:
-                d = decide(i, j, r, conf.graph, relative(chain[i], chain[j]), *travel(chain, i, j))
+                path_m, turn_deg = cum_travel[j] - cum_travel[i]
+                d = decide(i, j, r, conf.graph, relative(chain[i], chain[j]), float(path_m), float(turn_deg))
             else:
                 d = decide(i, j, r, conf.graph)
             if kind:
@@ -174,6 +175,7 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
                 d = decisions.setdefault((k - 1, k), EdgeDecision(k - 1, k, "odometry", False, False, "failed"))
                 d.decided_by += "; frame bridged by a weak constant-velocity edge"
         initial = chain_poses(n, edges)
+        cum_travel = chain_travel(initial)
 
         t0 = time.perf_counter()
         descriptors = [frames.features_of(k).descriptors for k in range(n)]
@@ -240,11 +242,12 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
     return summary
 
 
-def travel(chain: np.ndarray, i: int, j: int) -> tuple[float, float]:
-    """Path length (m) and accumulated turn (deg) of the chain from keyframe i to j."""
-    steps = [relative(chain[k], chain[k + 1]) for k in range(i, j)]
-    return (float(sum(np.linalg.norm(T[:3, 3]) for T in steps)),
-            float(sum(rotation_angle_deg(T[:3, :3]) for T in steps)))
+def chain_travel(chain: np.ndarray) -> np.ndarray:
+    """[N x 2] cumulative path length (m) and turn (deg) along the chain, so the travel between any
+    two keyframes is one subtraction (loop candidates ask for it thousands of times)."""
+    steps = [relative(chain[k], chain[k + 1]) for k in range(len(chain) - 1)]
+    per_step = np.array([[np.linalg.norm(T[:3, 3]), rotation_angle_deg(T[:3, :3])] for T in steps]).reshape(-1, 2)
+    return np.vstack([np.zeros((1, 2)), np.cumsum(per_step, axis=0)])
 
 
 def full_sequence_groundtruth(full: Sequence | None, seq: Sequence) -> Trajectory | None:
