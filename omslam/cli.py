@@ -101,9 +101,24 @@ def _build_config(data: Path, preset_name: Optional[str], config: Optional[Path]
         raise OmslamError("--robust", f"unknown choice {conf.graph.robust!r}; choose from {', '.join(ROBUST)}")
     if objects is not None:
         conf.objects.source = objects
-    if conf.objects.source not in ("none", "gt"):
-        raise OmslamError("--objects", f"object source {conf.objects.source!r} is not available; choose none or gt")
+    from .objects.sources import OBJECT_SOURCES
+
+    if conf.objects.source not in OBJECT_SOURCES:
+        raise OmslamError("--objects", f"object source {conf.objects.source!r} is not available; "
+                                       f"choose {', '.join(OBJECT_SOURCES)}")
     return conf
+
+
+def _network_options(objects, noc_weights, id_weights, device, trust_checkpoint, partial_load):
+    """Apply the network options to an ObjectSourceConfig."""
+    if noc_weights is not None:
+        objects.noc_weights = str(noc_weights)
+    if id_weights is not None:
+        objects.id_weights = str(id_weights)
+    if device is not None:
+        objects.device = device
+    objects.trust_checkpoint = objects.trust_checkpoint or trust_checkpoint
+    objects.partial_load = objects.partial_load or partial_load
 
 
 def _intrinsics(value: Optional[str]):
@@ -116,6 +131,15 @@ def _intrinsics(value: Optional[str]):
 
 StrideOpt = typer.Option(None, help="Use every N-th frame (preset: 30 for TUM, 20 for ScanNet).")
 MatcherOpt = typer.Option(None, "--matcher", help="Keypoints: aliked (default), disk (both + LightGlue) or sift.")
+NocWeightsOpt = typer.Option(None, "--noc-weights", help="NOC network: the release's model_sym.pth or an omslam "
+                             "checkpoint (omslam train noc).")
+IdWeightsOpt = typer.Option(None, "--id-weights", help="Identification network: the release's all_5/ folder or an "
+                            "omslam checkpoint (omslam train objectid).")
+DeviceOpt = typer.Option(None, "--device", help="auto (CUDA when present), cpu or cuda.")
+TrustOpt = typer.Option(False, "--trust-checkpoint", help="Allow checkpoints that need arbitrary code to unpickle "
+                        "(only for files from a source you trust).")
+PartialOpt = typer.Option(False, "--partial-load", help="Load checkpoints with missing, unexpected or mis-shaped "
+                          "tensors (they are listed).")
 
 
 @app.command("run")
@@ -134,9 +158,14 @@ def run_cmd(
     robust: Optional[str] = typer.Option(None, help="Loop-closure robustness: gnc (default), cauchy, huber, dcs, none."),
     loop_filters: Optional[bool] = typer.Option(None, "--loop-filters/--no-loop-filters",
                                                 help="The paper's loop-closure translation filters (ScanNet preset: on)."),
-    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (default) or gt (omslam synth "
-                                          "truth, or Scan2CAD with --scan2cad)."),
+    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (default), gt (omslam synth "
+                                          "truth, or Scan2CAD with --scan2cad) or network (--noc-weights, --id-weights)."),
     scan2cad: Optional[Path] = typer.Option(None, help="Scan2CAD full_annotations.json (with --objects gt on ScanNet)."),
+    noc_weights: Optional[Path] = NocWeightsOpt,
+    id_weights: Optional[Path] = IdWeightsOpt,
+    device: Optional[str] = DeviceOpt,
+    trust_checkpoint: bool = TrustOpt,
+    partial_load: bool = PartialOpt,
     mesh: Optional[bool] = typer.Option(None, "--mesh/--no-mesh", help="Fuse mesh.ply (and mesh.png) after the run."),
     intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file, overriding the data's."),
 ):
@@ -152,6 +181,7 @@ def run_cmd(
                          loop_filters, objects, mesh)
     if scan2cad is not None:
         conf.objects.scan2cad = str(scan2cad)
+    _network_options(conf.objects, noc_weights, id_weights, device, trust_checkpoint, partial_load)
     K = _intrinsics(intrinsics)
     full = open_sequence(data, K)
     out = out or Path("runs") / f"{full.name}-{conf.stride}"
@@ -186,8 +216,13 @@ def pairs_cmd(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Per-pair records and recall tables as JSON."),
     cache: Optional[Path] = typer.Option(None, help="Cache folder for features and results (default: none)."),
     intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
-    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (default) or gt."),
+    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (default), gt or network."),
     scan2cad: Optional[Path] = typer.Option(None, help="Scan2CAD full_annotations.json (with --objects gt)."),
+    noc_weights: Optional[Path] = NocWeightsOpt,
+    id_weights: Optional[Path] = IdWeightsOpt,
+    device: Optional[str] = DeviceOpt,
+    trust_checkpoint: bool = TrustOpt,
+    partial_load: bool = PartialOpt,
     noc_noise: float = typer.Option(0.0, help="Perturb ground-truth NOCs by this Gaussian sigma (NOC units)."),
     scale_error: float = typer.Option(0.0, help="Perturb object scales by this relative sigma."),
     wrong_id_rate: float = typer.Option(0.0, help="Give this fraction of observations a wrong identity."),
@@ -205,11 +240,158 @@ def pairs_cmd(
                          objects, None)
     conf.objects.scan2cad = None if scan2cad is None else str(scan2cad)
     conf.objects.noc_noise, conf.objects.scale_error, conf.objects.wrong_id_rate = noc_noise, scale_error, wrong_id_rate
+    _network_options(conf.objects, noc_weights, id_weights, device, trust_checkpoint, partial_load)
     with _progress(err_console) as progress:
         res = run_pairs(conf, data, specs, cache, K=_intrinsics(intrinsics), progress=progress, pairs_path=str(pairs))
     console.print(recall_table(res, f"pose recall, {conf.features.extractor}, {len(specs)} pairs, {res.seconds:.1f} s"))
     if json_path:
         write_json(json_path, json_ready(res))
+
+
+@app.command("objects")
+@cli_errors
+def objects_cmd(
+    data: Path = typer.Argument(..., help="TUM folder, ScanNet export folder or .sens file."),
+    out: Path = typer.Option(..., help="Run folder; observations are cached in <out>/objects/."),
+    noc_weights: Optional[Path] = NocWeightsOpt,
+    id_weights: Optional[Path] = IdWeightsOpt,
+    vis: bool = typer.Option(False, "--vis", help="Write <out>/objects/vis/<frame>.png: masks, classes, NOC colours."),
+    stride: int = typer.Option(1, help="Use every N-th frame."),
+    start: int = typer.Option(0, help="First frame index."),
+    end: Optional[int] = typer.Option(None, help="Stop before this frame index."),
+    max_frames: Optional[int] = typer.Option(None, help="At most this many frames."),
+    batch: int = typer.Option(4, help="Frames per network batch."),
+    device: Optional[str] = DeviceOpt,
+    trust_checkpoint: bool = TrustOpt,
+    partial_load: bool = PartialOpt,
+    intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
+):
+    """Detect objects with the NOC and identification networks and cache them for omslam run.
+
+    Example: omslam objects scans/scene0000_00 --out runs/s0 --noc-weights model_sym.pth --id-weights all_5 --vis
+    """
+    from .config import ObjectSourceConfig
+    from .data import open_sequence
+    from .pipeline.objects import main
+    from .pipeline.run import _progress
+
+    if stride < 1 or batch < 1:
+        raise OmslamError("--stride/--batch", "must be at least 1")
+    conf = ObjectSourceConfig(source="network")
+    _network_options(conf, noc_weights, id_weights, device, trust_checkpoint, partial_load)
+    seq = open_sequence(data, _intrinsics(intrinsics)).subsample(stride, start, end, max_frames)
+    if len(seq) == 0:
+        raise OmslamError(data, "no frames selected")
+    with _progress(err_console) as progress:
+        res = main(conf, seq, out, vis, batch, progress)
+    console.print(f"{res.frames} frames, {res.detections} detections "
+                  f"({', '.join(f'{c} {n}' for c, n in sorted(res.per_class.items())) or 'none'}); cache {res.cache}")
+
+
+checkpoints_app = typer.Typer(no_args_is_help=True, help="Inspect network checkpoints.")
+app.add_typer(checkpoints_app, name="checkpoints")
+
+
+@checkpoints_app.command("check")
+@cli_errors
+def checkpoints_check_cmd(
+    path: Path = typer.Argument(..., help="model_sym.pth, the all_5/ folder, or an omslam checkpoint."),
+    trust_checkpoint: bool = TrustOpt,
+    full: bool = typer.Option(False, "--full", help="List every missing / unexpected / mis-shaped tensor."),
+):
+    """Print what a checkpoint contains and whether it loads completely into omslam's networks (exit 1 if not)."""
+    from .objects.checkpoints import describe
+
+    info = describe(path, trust_checkpoint)
+    console.print(f"{info['path']}: {info['kind']}, {info['tensors']} tensors, {info['values']:,} values")
+    console.print(f"top-level modules: {', '.join(info['prefixes'])}")
+    if info.get("extra_entries"):
+        console.print(f"other entries: {', '.join(info['extra_entries'])}")
+    if info.get("config"):
+        console.print(f"config: {info['config']}")
+    lines = info["report"]
+    shown = lines if full else lines[:21]
+    for line in shown:
+        console.print(f"  {line}", highlight=False)
+    if len(shown) < len(lines):
+        console.print(f"  ... {len(lines) - len(shown)} more (--full)")
+    console.print("loads completely" if info["loads"] else "[bold red]does not load completely[/]")
+    if not info["loads"]:
+        raise typer.Exit(1)
+
+
+train_app = typer.Typer(no_args_is_help=True, help="Train the NOC or the identification network.")
+app.add_typer(train_app, name="train")
+
+
+def _train(network: str, data: list[Path], out: Path, val: Optional[list[Path]], preset_name: Optional[str],
+           recipe: Optional[str], iterations, batch, lr, optimizer, seed, threads, scan2cad, resume, min_gap):
+    from dataclasses import replace
+
+    from .objects.training import TRAIN_PRESETS, open_dataset, train
+    from .pipeline.run import _progress
+
+    recipe = recipe or f"{network}-cpu"
+    if recipe not in TRAIN_PRESETS or TRAIN_PRESETS[recipe].network != network:
+        names = [k for k, v in TRAIN_PRESETS.items() if v.network == network]
+        raise OmslamError("--recipe", f"unknown recipe {recipe!r}; choose {', '.join(names)}")
+    changes = {"preset": preset_name, "iterations": iterations, "batch": batch, "lr": lr, "optimizer": optimizer,
+               "seed": seed, "threads": threads, "min_gap": min_gap}
+    conf = replace(TRAIN_PRESETS[recipe], **{k: v for k, v in changes.items() if v is not None})
+    if conf.iterations < 1 or conf.batch < 1:
+        raise OmslamError("--iterations/--batch", "must be at least 1")
+    ds = open_dataset(data, scan2cad)
+    val_ds = open_dataset(val, scan2cad) if val else None
+    with _progress(err_console) as progress:
+        res = train(conf, ds, out, val_ds, resume, progress)
+    last = [h for h in res["history"] if "loss" in h][-1]
+    vals = [h["validation"] for h in res["history"] if "validation" in h]
+    console.print(f"step {res['step']}: loss {last['loss']:.4f}; checkpoint {out / 'model.pth'}; curves {out / 'loss.png'}")
+    if vals:
+        console.print(f"validation: {vals[-1]}")
+
+
+TrainData = typer.Argument(..., help="omslam synth folders (or ScanNet scenes with --scan2cad).")
+TrainOut = typer.Option(..., help="Output folder: model.pth, last.pth, train.json, loss.png.")
+ValOpt = typer.Option(None, "--val", help="Held-out folders for periodic validation (repeatable).")
+RecipeOpt = typer.Option(None, "--recipe", help="Training recipe: <network>-cpu (default) or <network>-paper.")
+PresetOpt = typer.Option(None, "--preset", help="Network size: cpu_small or release.")
+Scan2cadTrainOpt = typer.Option(None, "--scan2cad", help="Scan2CAD full_annotations.json for ScanNet scenes.")
+ResumeOpt = typer.Option(False, "--resume", help="Continue from <out>/last.pth.")
+
+
+@train_app.command("noc")
+@cli_errors
+def train_noc_cmd(data: list[Path] = TrainData, out: Path = TrainOut, val: Optional[list[Path]] = ValOpt,
+                  recipe: Optional[str] = RecipeOpt, preset_name: Optional[str] = PresetOpt,
+                  iterations: Optional[int] = typer.Option(None), batch: Optional[int] = typer.Option(None),
+                  lr: Optional[float] = typer.Option(None), optimizer: Optional[str] = typer.Option(None, help="adam or sgd."),
+                  seed: Optional[int] = typer.Option(None), threads: Optional[int] = typer.Option(None),
+                  scan2cad: Optional[Path] = Scan2cadTrainOpt, resume: bool = ResumeOpt):
+    """Train the NOC network (Mask R-CNN + NOC, scale, symmetry heads) on frames with object truth.
+
+    Example: omslam train noc runs/synth1 runs/synth2 --val runs/synth9 --out runs/noc --iterations 2000
+    """
+    _train("noc", data, out, val, preset_name, recipe, iterations, batch, lr, optimizer, seed, threads, scan2cad,
+           resume, None)
+
+
+@train_app.command("objectid")
+@cli_errors
+def train_objectid_cmd(data: list[Path] = TrainData, out: Path = TrainOut, val: Optional[list[Path]] = ValOpt,
+                       recipe: Optional[str] = RecipeOpt, preset_name: Optional[str] = PresetOpt,
+                       iterations: Optional[int] = typer.Option(None), batch: Optional[int] = typer.Option(None),
+                       lr: Optional[float] = typer.Option(None),
+                       optimizer: Optional[str] = typer.Option(None, help="adam or sgd."),
+                       seed: Optional[int] = typer.Option(None), threads: Optional[int] = typer.Option(None),
+                       scan2cad: Optional[Path] = Scan2cadTrainOpt, resume: bool = ResumeOpt,
+                       min_gap: Optional[int] = typer.Option(None, help="Positives at least this many frames apart.")):
+    """Train the identification network with a triplet loss on frames with object truth.
+
+    Example: omslam train objectid runs/synth1 runs/synth2 --val runs/synth9 --out runs/objectid
+    """
+    _train("objectid", data, out, val, preset_name, recipe, iterations, batch, lr, optimizer, seed, threads, scan2cad,
+           resume, min_gap)
 
 
 @app.command("synth")

@@ -93,12 +93,17 @@ class GraphConfig:
 
 @dataclass
 class ObjectSourceConfig:
-    source: str = "none"  # none | gt (omslam synth truth, or Scan2CAD with scan2cad set)
+    source: str = "none"  # none | gt (omslam synth truth, or Scan2CAD with scan2cad set) | network
     scan2cad: str | None = None  # full_annotations.json
     noc_noise: float = 0.0  # perturbation knobs, to emulate an imperfect network
     scale_error: float = 0.0
     wrong_id_rate: float = 0.0
     seed: int = 0
+    noc_weights: str | None = None  # --objects network: model_sym.pth or an omslam NOC checkpoint
+    id_weights: str | None = None  # the all_5/ folder or an omslam identification checkpoint
+    device: str = "auto"  # auto | cpu | cuda
+    trust_checkpoint: bool = False  # allow checkpoints that need arbitrary code to unpickle
+    partial_load: bool = False  # accept checkpoints with missing / unexpected / mis-shaped tensors
 
     def perturbation(self) -> dict:
         return {"noc_noise": self.noc_noise, "scale_error": self.scale_error, "wrong_id_rate": self.wrong_id_rate,

@@ -134,7 +134,8 @@ def test_gnc_rejects_an_injected_false_loop_closure():
     (["--stride", "20"], "leaves 1 of 9 frames"),
     (["--stride", "0"], "at least 1"),
     (["--matcher", "orb"], "unknown matcher"),
-    (["--objects", "network"], "not available"),
+    (["--objects", "magic"], "not available"),
+    (["--objects", "network", "--stride", "2"], "needs both networks"),
     (["--objects", "gt", "--stride", "2"], "no object ground truth"),
 ])
 def test_run_bad_options(tmp_path, args, msg):

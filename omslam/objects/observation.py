@@ -18,18 +18,22 @@ GRID = 32
 
 @dataclass
 class ObjectObservation:
-    """cls: class name; mask [H x W] bool; noc [H x W x 3] (valid inside the mask); scale (3);
-    symmetry: none | 2-fold | 4-fold | infinite; embedding [D] or None; instance: ground-truth id or None."""
+    """cls: class name; mask [H x W] bool; noc [H x W x 3] (valid inside the mask) or None when the
+    NOCs come as a grid; scale (3); symmetry: none | 2-fold | 4-fold | infinite; embedding [D] or
+    None; instance: ground-truth id or None. A network predicts NOCs on a 32 x 32 lattice over its
+    box: grid_uv [M x 2] pixel coordinates (u, v) and grid_noc [M x 3] (zero = not on the object)."""
 
     cls: str
     class_id: int
     mask: np.ndarray
-    noc: np.ndarray
+    noc: np.ndarray | None
     scale: np.ndarray
     symmetry: str = "none"
     embedding: np.ndarray | None = None
     score: float = 1.0
     instance: int | None = None
+    grid_uv: np.ndarray | None = None
+    grid_noc: np.ndarray | None = None
     # filled by ``sample``:
     points_noc: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # [K x 3]
     points_cam: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # [K x 3] back-projected depth
@@ -48,6 +52,8 @@ class ObjectObservation:
 def grid_sample(obs: ObjectObservation, depth: np.ndarray, K: np.ndarray, grid: int = GRID):
     """NOC and camera points on a ``grid`` x ``grid`` lattice over the box; pixels with zero NOC,
     outside the mask or with invalid depth are dropped. Returns (noc [K x 3], points [K x 3])."""
+    if obs.grid_uv is not None:
+        return _predicted_grid(obs, depth, K)
     if not obs.mask.any():
         return np.zeros((0, 3)), np.zeros((0, 3))
     u0, v0, u1, v1 = obs.box
@@ -60,6 +66,17 @@ def grid_sample(obs: ObjectObservation, depth: np.ndarray, K: np.ndarray, grid: 
     ok = obs.mask[vv, uu] & (z > 0) & np.any(noc != 0, axis=1)
     pts = backproject(uu[ok].astype(float), vv[ok].astype(float), z[ok], K)
     return noc[ok], pts
+
+
+def _predicted_grid(obs: ObjectObservation, depth: np.ndarray, K: np.ndarray):
+    """A network's lattice: depth at the nearest integer pixel of each cell centre."""
+    h, w = depth.shape
+    uu = np.clip(np.floor(obs.grid_uv[:, 0]).astype(int), 0, w - 1)
+    vv = np.clip(np.floor(obs.grid_uv[:, 1]).astype(int), 0, h - 1)
+    z = depth[vv, uu].astype(np.float64)
+    noc = obs.grid_noc.astype(np.float64)
+    ok = (z > 0) & np.any(noc != 0, axis=1)
+    return noc[ok], backproject(uu[ok].astype(float), vv[ok].astype(float), z[ok], K)
 
 
 def procrustes_filter(noc: np.ndarray, pts: np.ndarray, scale: np.ndarray, threshold: float = 0.20,

@@ -147,16 +147,27 @@ class Perturbed:
         return out
 
 
-def source_for(kind: str, seq: Sequence, scan2cad: Path | None = None, perturb: dict | None = None):
-    """The object source a run asks for: ``gt`` = synth truth, or Scan2CAD when ``scan2cad`` is given."""
-    if kind == "none":
+OBJECT_SOURCES = ("none", "gt", "network")
+
+
+def source_for(conf, seq: Sequence, cache: Path | None = None):
+    """The object source an ``ObjectSourceConfig`` asks for: ``gt`` = synth truth, or Scan2CAD when
+    ``scan2cad`` is given (optionally perturbed); ``network`` = the two networks, caching their
+    predictions under ``cache``."""
+    if conf.source == "none":
         return None
-    if kind != "gt":
-        raise OmslamError("--objects", f"object source {kind!r} is not available; choose none or gt")
-    if scan2cad is not None:
-        src = Scan2CADTruth(scan2cad, Path(seq.root).stem)
+    if conf.source == "network":
+        from .network import NetworkObjects
+
+        return NetworkObjects(conf.noc_weights, conf.id_weights, cache, conf.device, conf.trust_checkpoint,
+                              conf.partial_load)
+    if conf.source != "gt":
+        raise OmslamError("--objects", f"object source {conf.source!r} is not available; choose {', '.join(OBJECT_SOURCES)}")
+    if conf.scan2cad is not None:
+        src = Scan2CADTruth(conf.scan2cad, Path(seq.root).stem)
     else:
         src = SynthTruth(seq.root)
-    if perturb and any(perturb.values()):
+    perturb = conf.perturbation()
+    if any(v for k, v in perturb.items() if k != "seed"):
         src = Perturbed(src, **perturb)
     return src

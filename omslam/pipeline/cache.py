@@ -29,6 +29,30 @@ def registration_key(feat: FeatureConfig, reg: RegistrationConfig, extra: str = 
     return hashlib.sha1(blob).hexdigest()[:12]
 
 
+def object_source_key(conf, objects) -> str:
+    """What the object observations of a run depend on: the source settings and, for networks, the
+    weights' digest (paths alone could be overwritten with other weights)."""
+    d = asdict(conf.objects)
+    d.pop("device", None)
+    if getattr(objects, "key", None):
+        d["network_key"] = objects.key
+    return json.dumps(d, sort_keys=True)
+
+
+def predict_objects(objects, seq, progress=None, batch: int | None = None) -> None:
+    """Run a network object source over every frame of ``seq`` in batches, filling its cache."""
+    batch = batch or objects.batch
+    task = progress.add_task("objects", total=len(seq)) if progress is not None else None
+    todo = [k for k in range(len(seq)) if not objects.has(seq.records[k].name)]
+    if progress is not None:
+        progress.advance(task, len(seq) - len(todo))
+    for start in range(0, len(todo), batch):
+        ks = todo[start: start + batch]
+        objects.records([seq[k] for k in ks], [seq.records[k].name for k in ks])
+        if progress is not None:
+            progress.advance(task, len(ks))
+
+
 class FeatureStore:
     def __init__(self, root: Path | None, conf: FeatureConfig):
         self.conf = conf

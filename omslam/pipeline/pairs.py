@@ -102,18 +102,16 @@ def run_pairs(conf: RunConfig, data: Path, specs: list[PairSpec], cache: Path | 
 
     def scene(name):
         if name not in seqs:
-            import json
-            from dataclasses import asdict
-
             from ..objects.sources import source_for
+            from .cache import object_source_key
 
             seq = open_sequence(data if name is None else Path(data) / name, K)
             root = None if cache is None else Path(cache) / (name or "")
             feats = FeatureStore(root, conf.features)
-            objects = source_for(conf.objects.source, seq, conf.objects.scan2cad, conf.objects.perturbation())
+            objects = source_for(conf.objects, seq, None if root is None else root / "objects")
             seqs[name] = (seq, FrameProvider(seq, feats, conf.registration, capacity=16, objects=objects),
                           PairStore(root, registration_key(conf.features, conf.registration,
-                                                           json.dumps(asdict(conf.objects)))))
+                                                           object_source_key(conf, objects))))
         return seqs[name]
 
     out = PairsRun()

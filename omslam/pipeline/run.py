@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,8 @@ from ..graph.posegraph import Edge, chain_poses, optimize, write_g2o
 from ..io import ensure_writable_dir, write_json, write_text
 from ..registration.pairwise import PairResult
 from ..trajectory import Trajectory, read_tum, write_tum
-from .cache import FeatureStore, FrameProvider, PairStore, registered, registration_key
+from .cache import (FeatureStore, FrameProvider, PairStore, object_source_key, predict_objects, registered,
+                    registration_key)
 
 CONSTANT_VELOCITY_SIGMA = (np.radians(20.0), 0.5)  # (rad, m): a guess, weak enough to be overruled
 EDGE_SIGMA_T = 0.05  # m, translation tolerance of a registered edge (sets the information scale)
@@ -107,8 +107,8 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
     feats = FeatureStore(cache, conf.features)
     from ..objects.sources import source_for
 
-    objects = source_for(conf.objects.source, seq, conf.objects.scan2cad, conf.objects.perturbation())
-    pairs = PairStore(cache, registration_key(conf.features, conf.registration, json.dumps(asdict(conf.objects))))
+    objects = source_for(conf.objects, seq, out / "objects")
+    pairs = PairStore(cache, registration_key(conf.features, conf.registration, object_source_key(conf, objects)))
     frames = FrameProvider(seq, feats, conf.registration, objects=objects)
     results: dict[tuple[int, int], PairResult] = {}
 
@@ -128,6 +128,10 @@ def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None 
             frames.features_of(k)
             progress.advance(task)
         summary.timings["features"] = time.perf_counter() - t0
+        if hasattr(objects, "records"):  # a network: predict every keyframe once, in batches, into the cache
+            t0 = time.perf_counter()
+            predict_objects(objects, seq, progress)
+            summary.timings["objects"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         task = progress.add_task("odometry pairs", total=n - 1)
