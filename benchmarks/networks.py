@@ -1,12 +1,12 @@
 """Train CPU-sized NOC and identification networks on synthetic rooms, evaluate them on held-out
 rooms, and register held-out synthetic pairs with them versus keypoints only.
 
-    python3 benchmarks/networks.py --train-scenes 6 --noc-iterations 600 --id-iterations 300
+    python3 benchmarks/networks.py --train-scenes 8 --noc-iterations 900 --id-iterations 150 --id-lr 1e-4
 
 Training rooms: omslam synth seeds 200.. (walk, 2 fps, 640x480, noise on); held-out rooms: seeds
 100.. with pairs.txt (the rooms of benchmarks/objects_pairs.py). Everything is cached in --work
 (rendered rooms, checkpoints: a rerun resumes training). Results:
-benchmarks/results/networks.json.
+benchmarks/results/networks-id-lr<lr>.json.
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ def main():
     ap.add_argument("--test-frames", type=int, default=80)
     ap.add_argument("--pairs-per-bin", type=int, default=10)
     ap.add_argument("--noc-iterations", type=int, default=600)
-    ap.add_argument("--id-iterations", type=int, default=300)
+    ap.add_argument("--id-iterations", type=int, default=150)
+    ap.add_argument("--id-lr", type=float, default=1e-4)
     ap.add_argument("--matcher", default="aliked")
     ap.add_argument("--work", type=Path, default=Path("/tmp/omslam-networks-bench"))
     ap.add_argument("--skip-pairs", action="store_true")
@@ -73,9 +74,12 @@ def main():
     out["train_frames"], out["test_frames"] = len(train_ds), len(test_ds)
 
     runs = {}
+    folders = {"noc": args.work / "noc", "objectid": args.work / f"objectid-lr{args.id_lr:g}"}
     for network, iters in (("noc", args.noc_iterations), ("objectid", args.id_iterations)):
         conf = replace(TRAIN_PRESETS[f"{network}-cpu"], iterations=iters, val_every=10**9, save_every=50)
-        folder = args.work / network
+        if network == "objectid":
+            conf = replace(conf, lr=args.id_lr)
+        folder = folders[network]
         t1 = time.perf_counter()
         res = train(conf, train_ds, folder, resume=True)
         losses = [h["loss"] for h in res["history"] if "loss" in h]
@@ -86,15 +90,15 @@ def main():
         print(network, json.dumps({k: v for k, v in runs[network].items() if k != "config"}), flush=True)
     out["training"] = runs
 
-    noc_net, _ = checkpoints.load_noc(args.work / "noc" / "model.pth")
-    id_net, _ = checkpoints.load_id(args.work / "objectid" / "model.pth")
+    noc_net, _ = checkpoints.load_noc(folders["noc"] / "model.pth")
+    id_net, _ = checkpoints.load_id(folders["objectid"] / "model.pth")
     torch.manual_seed(0)
     t1 = time.perf_counter()
     out["noc_eval"] = evaluate_noc(noc_net, test_ds, frames=40)
     out["noc_eval_s"] = time.perf_counter() - t1
     out["noc_eval_train"] = evaluate_noc(noc_net, train_ds, frames=20)
-    out["id_eval"] = evaluate_id(id_net, test_ds, pairs=40, min_gap=5)
-    out["id_eval_train"] = evaluate_id(id_net, train_ds, pairs=20, min_gap=5)
+    out["id_eval"] = evaluate_id(id_net, test_ds, pairs=100, min_gap=3, min_pixels=100)
+    out["id_eval_train"] = evaluate_id(id_net, train_ds, pairs=50, min_gap=3, min_pixels=100)
     print("noc held-out", json.dumps(out["noc_eval"]), flush=True)
     print("id held-out", json.dumps(out["id_eval"]), flush=True)
 
@@ -107,8 +111,8 @@ def main():
             conf.features.extractor = args.matcher
             conf.objects.source = source
             conf.registration.use_keypoints = keypoints
-            conf.objects.noc_weights = str(args.work / "noc" / "model.pth")
-            conf.objects.id_weights = str(args.work / "objectid" / "model.pth")
+            conf.objects.noc_weights = str(folders["noc"] / "model.pth")
+            conf.objects.id_weights = str(folders["objectid"] / "model.pth")
             records, t1 = [], time.perf_counter()
             for root in test_roots:
                 res = run_pairs(conf, root, pair_specs(root), args.work / "cache" / root.name)
@@ -117,7 +121,7 @@ def main():
                                   "used_objects": sum(r["used_objects"] for r in records), "pairs": len(records)}
             print(name, json.dumps(out["pairs"][name]["recall"]), "used objects", out["pairs"][name]["used_objects"],
                   flush=True)
-    dst = Path(__file__).parent / "results" / "networks.json"
+    dst = Path(__file__).parent / "results" / f"networks-id-lr{args.id_lr:g}.json"
     dst.write_text(json.dumps(out, indent=2))
     print("wrote", dst)
 

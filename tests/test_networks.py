@@ -357,17 +357,17 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
     from omslam.objects.training import TrainConfig, open_dataset, train
 
     ds = open_dataset([tiny_synth])
-    conf = TrainConfig(iterations=24, batch=2, lr=1e-3, warmup=4, save_every=12, val_every=1000, seed=1)
+    conf = TrainConfig(iterations=16, batch=2, lr=1e-3, warmup=4, save_every=8, val_every=1000, seed=1)
     res = train(conf, ds, tmp_path / "noc")
     losses = [h["loss"] for h in res["history"] if "loss" in h]
     assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])
     for f in ("model.pth", "last.pth", "train.json", "loss.png", "train_config.yaml"):
         assert (tmp_path / "noc" / f).is_file()
-    # resume: a run stopped at 12 steps and continued gives the same history as one run of 24
-    half = train(dataclasses.replace(conf, iterations=12), ds, tmp_path / "noc2")
-    assert [h["loss"] for h in half["history"]] == losses[:12]
+    # resume: a run stopped at 8 steps and continued gives the same history as one run of 16
+    half = train(dataclasses.replace(conf, iterations=8), ds, tmp_path / "noc2")
+    assert [h["loss"] for h in half["history"]] == losses[:8]
     cont = train(conf, ds, tmp_path / "noc2", resume=True)
-    assert cont["step"] == 24
+    assert cont["step"] == 16
     assert np.allclose([h["loss"] for h in cont["history"] if "loss" in h], losses, rtol=1e-4)
 
 
@@ -375,8 +375,8 @@ def test_objectid_training_lowers_the_triplet_loss(tiny_synth, tmp_path):
     from omslam.objects.training import TrainConfig, open_dataset, train
 
     ds = open_dataset([tiny_synth])
-    conf = TrainConfig(network="objectid", iterations=12, batch=4, lr=1e-3, warmup=2, save_every=100,
-                       val_every=12, min_gap=2, seed=0)
+    conf = TrainConfig(network="objectid", iterations=10, batch=3, lr=1e-3, warmup=2, save_every=100,
+                       val_every=10, min_gap=2, seed=0)
     res = train(conf, ds, tmp_path / "id", val=ds)
     losses = [h["loss"] for h in res["history"] if "loss" in h]
     assert np.mean(losses[-3:]) < np.mean(losses[:3])
@@ -518,3 +518,13 @@ def test_training_on_scannet_layout_with_scan2cad_annotations(tmp_path):
     res = runner.invoke(app, ["train", "noc", str(root), "--scan2cad", str(ann), "--out", str(tmp_path / "t"),
                               "--iterations", "2"])
     assert res.exit_code == 0, res.output
+
+
+def test_symmetric_losses_have_gradients():
+    from omslam.objects.losses import symmetric_noc_l1
+
+    pred = (torch.rand(3, 3, 8, 8) - 0.5).requires_grad_()
+    loss = symmetric_noc_l1(pred, torch.rand(3, 3, 8, 8) - 0.5, torch.ones(3, 8, 8, dtype=torch.bool),
+                            torch.tensor([0, 1, 3]))
+    loss.backward()
+    assert torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0

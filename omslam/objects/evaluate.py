@@ -5,8 +5,8 @@
   NOC units over the lattice cells where both prediction and truth are on the object, minimized over
   the object's symmetry rotations) and the relative scale error.
 - Identification network: top-1 over frame pairs at least ``min_gap`` apart: for each object seen in
-  both frames, is the nearest embedding (mean squared difference) among the other frame's objects of
-  the same class the same instance? Chance level is reported beside it.
+  both frames, is the nearest embedding (mean squared difference) among the other frame's objects
+  (of the same class, or of any class) the same instance? Chance levels are reported beside it.
 """
 
 from __future__ import annotations
@@ -136,19 +136,23 @@ def embed_truth(model, frame, obs) -> np.ndarray:
 
 @torch.no_grad()
 def evaluate_id(model, ds, pairs: int = 16, min_gap: int = 10, min_pixels: int = 200) -> dict:
+    """Top-1 identification over frame pairs: ``top1_same_class`` searches the other frame's objects
+    of the same class (what matching does), ``top1_all`` all of its objects; each with its chance
+    level (mean 1 / candidates). Also the median mean-squared embedding distance of true and false
+    pairs, which is what the matching thresholds (0.03-0.05) are compared with."""
     from .training import frame_truth
 
     was_training = model.training
     model.eval()
     rng = np.random.default_rng(0)
-    correct, total, chance = 0, 0, []
     by_seq: dict[int, list[int]] = {}
     for s, k in ds.items:
         by_seq.setdefault(s, []).append(k)
     candidates = [(s, a, b) for s, ks in by_seq.items() for a in ks for b in ks if b - a >= min_gap]
-    if not candidates:
-        return {"pairs": 0, "queries": 0, "top1": float("nan"), "chance": float("nan")}
-    chosen = [candidates[i] for i in rng.choice(len(candidates), size=min(pairs, len(candidates)), replace=False)]
+    stats = {"same_class": [0, 0, []], "all": [0, 0, []]}
+    true_d, false_d = [], []
+    chosen = [candidates[i] for i in rng.choice(len(candidates), size=min(pairs, len(candidates)), replace=False)] \
+        if candidates else []
     for s, a, b in chosen:
         fa, oa = frame_truth(ds, (s, a))
         fb, ob = frame_truth(ds, (s, b))
@@ -156,15 +160,24 @@ def evaluate_id(model, ds, pairs: int = 16, min_gap: int = 10, min_pixels: int =
         ob = [o for o in ob if o.mask.sum() >= min_pixels]
         ea, eb = embed_truth(model, fa, oa), embed_truth(model, fb, ob)
         for i, o in enumerate(oa):
-            same_class = [j for j, p in enumerate(ob) if p.class_id == o.class_id]
-            if not any(ob[j].instance == o.instance for j in same_class):
-                continue
-            d = [float(np.mean((ea[i] - eb[j]) ** 2)) for j in same_class]
-            best = same_class[int(np.argmin(d))]
-            correct += int(ob[best].instance == o.instance)
-            total += 1
-            chance.append(1.0 / len(same_class))
+            for j, p in enumerate(ob):
+                (true_d if p.instance == o.instance else false_d).append(float(np.mean((ea[i] - eb[j]) ** 2)))
+            for name, pool in (("same_class", [j for j, p in enumerate(ob) if p.class_id == o.class_id]),
+                               ("all", list(range(len(ob))))):
+                if not any(ob[j].instance == o.instance for j in pool):
+                    continue
+                d = [float(np.mean((ea[i] - eb[j]) ** 2)) for j in pool]
+                st = stats[name]
+                st[0] += int(ob[pool[int(np.argmin(d))]].instance == o.instance)
+                st[1] += 1
+                st[2].append(1.0 / len(pool))
     if was_training:
         model.train()
-    return {"pairs": len(chosen), "queries": total, "top1": correct / total if total else float("nan"),
-            "chance": float(np.mean(chance)) if chance else float("nan")}
+    out = {"pairs": len(chosen)}
+    for name, (hit, n, chance) in stats.items():
+        out[f"queries_{name}"] = n
+        out[f"top1_{name}"] = hit / n if n else float("nan")
+        out[f"chance_{name}"] = float(np.mean(chance)) if chance else float("nan")
+    out["median_distance_true"] = float(np.median(true_d)) if true_d else float("nan")
+    out["median_distance_false"] = float(np.median(false_d)) if false_d else float("nan")
+    return out

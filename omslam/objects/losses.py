@@ -70,13 +70,16 @@ def symmetric_noc_l1(pred: Tensor, gt: Tensor, valid: Tensor, symmetry: Tensor) 
     """Sum over valid cells of |R pred - gt|, minimized per ROI over its symmetry rotations, divided by
     the number of valid cells. pred, gt [K x 3 x S x S]; valid [K x S x S]; symmetry [K]."""
     m = valid[:, None].float()
-    best = ((pred - gt).abs() * m).sum((1, 2, 3))
-    for k in range(best.shape[0]):
+    base = ((pred - gt).abs() * m).sum((1, 2, 3))
+    per_roi = []
+    for k in range(base.shape[0]):
+        best = base[k]
         for theta in symmetry_angles(int(symmetry[k]), 6):
             r = rotation_y(theta, pred.device, pred.dtype)
             rotated = torch.einsum("ij,jhw->ihw", r, pred[k])
-            best[k] = torch.minimum(best[k], ((rotated - gt[k]).abs() * m[k]).sum())
-    return best.sum() / valid.sum().clamp(min=1)
+            best = torch.minimum(best, ((rotated - gt[k]).abs() * m[k]).sum())
+        per_roi.append(best)
+    return torch.stack(per_roi).sum() / valid.sum().clamp(min=1)
 
 
 def weighted_kabsch(src: Tensor, dst: Tensor) -> tuple[Tensor, Tensor]:

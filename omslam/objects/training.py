@@ -56,7 +56,8 @@ TRAIN_PRESETS = {
     "noc-cpu": TrainConfig(),
     "noc-paper": TrainConfig(preset="release", iterations=120_000, batch=4, optimizer="sgd", lr=0.005, warmup=1000,
                              save_every=5000, val_every=5000),
-    "objectid-cpu": TrainConfig(network="objectid", lr=1e-3, batch=8),
+    # AdamW 1e-3 let the unnormalized embeddings blow up (BENCHMARKS.md); 1e-4 trains.
+    "objectid-cpu": TrainConfig(network="objectid", lr=1e-4, batch=8),
     "objectid-paper": TrainConfig(network="objectid", preset="release", iterations=50_000, batch=8,
                                   optimizer="sgd", lr=1e-4, warmup=0, min_gap=100, save_every=5000, val_every=5000),
 }
@@ -342,7 +343,7 @@ def plot_losses(history: list[dict], path: Path) -> None:
         ax.plot(np.arange(len(y)) + window, y, label=k, lw=1.5 if k == "loss" else 0.8)
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
-    ax.set_yscale("log")
+    ax.set_yscale("symlog", linthresh=1e-2)  # triplet losses reach 0
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
