@@ -55,6 +55,7 @@ def main():
     ap.add_argument("--noc-iterations", type=int, default=600)
     ap.add_argument("--id-iterations", type=int, default=150)
     ap.add_argument("--id-lr", type=float, default=1e-4)
+    ap.add_argument("--noc-name", default="noc", help="Folder name of the NOC run in --work (resumed if present).")
     ap.add_argument("--matcher", default="aliked")
     ap.add_argument("--work", type=Path, default=Path("/tmp/omslam-networks-bench"))
     ap.add_argument("--skip-pairs", action="store_true")
@@ -74,7 +75,7 @@ def main():
     out["train_frames"], out["test_frames"] = len(train_ds), len(test_ds)
 
     runs = {}
-    folders = {"noc": args.work / "noc", "objectid": args.work / f"objectid-lr{args.id_lr:g}"}
+    folders = {"noc": args.work / args.noc_name, "objectid": args.work / f"objectid-lr{args.id_lr:g}"}
     for network, iters in (("noc", args.noc_iterations), ("objectid", args.id_iterations)):
         conf = replace(TRAIN_PRESETS[f"{network}-cpu"], iterations=iters, val_every=10**9, save_every=50)
         if network == "objectid":
@@ -121,7 +122,8 @@ def main():
                                   "used_objects": sum(r["used_objects"] for r in records), "pairs": len(records)}
             print(name, json.dumps(out["pairs"][name]["recall"]), "used objects", out["pairs"][name]["used_objects"],
                   flush=True)
-    dst = Path(__file__).parent / "results" / f"networks-id-lr{args.id_lr:g}.json"
+    suffix = "" if args.noc_name == "noc" else f"-{args.noc_name}"
+    dst = Path(__file__).parent / "results" / f"networks-id-lr{args.id_lr:g}{suffix}.json"
     dst.write_text(json.dumps(out, indent=2))
     print("wrote", dst)
 

@@ -528,3 +528,17 @@ def test_symmetric_losses_have_gradients():
                             torch.tensor([0, 1, 3]))
     loss.backward()
     assert torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
+
+
+def test_training_folders_work_as_weights(tiny_weights, tmp_path):
+    """--noc-weights / --id-weights accept the folder `omslam train` wrote (its model.pth)."""
+    import shutil
+
+    noc, idw = tiny_weights
+    for name, src in (("noc", noc), ("id", idw)):
+        (tmp_path / name).mkdir()
+        shutil.copy(src, tmp_path / name / "model.pth")
+    assert ck.load_noc(tmp_path / "noc")[1].complete and ck.load_id(tmp_path / "id")[1].complete
+    assert runner.invoke(app, ["checkpoints", "check", str(tmp_path / "noc")]).exit_code == 0
+    res = runner.invoke(app, ["checkpoints", "check", str(tmp_path)])
+    assert res.exit_code == 2 and "no checkpoint in this folder" in res.output

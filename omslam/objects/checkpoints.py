@@ -66,6 +66,8 @@ class LoadReport:
 def read(path: str | Path, trust: bool = False) -> dict:
     """The checkpoint's top-level dict, loaded without running code unless ``trust``."""
     path = Path(path)
+    if path.is_dir():
+        raise OmslamError(path, "is a folder; expected a checkpoint file here")
     if not path.is_file():
         raise OmslamError(path, f"checkpoint not found; {GET_WEIGHTS}")
     try:
@@ -204,6 +206,9 @@ def load_noc(path: str | Path, trust: bool = False, partial: bool = False):
     """(NOCNet in eval mode, LoadReport) from a released Detectron2 file or an omslam checkpoint."""
     from .nocnet import NOCNet, NOCNetConfig
 
+    path = Path(path)
+    if path.is_dir():  # a training output folder or a release download folder
+        path = next((path / n for n in ("model_sym.pth", "model.pth") if (path / n).is_file()), path)
     ckpt = read(path, trust)
     kind = kind_of(ckpt)
     if kind == "noc-detectron2":
@@ -253,6 +258,8 @@ def load_id(path: str | Path, trust: bool = False, partial: bool = False):
     from .idnet import IDNet, IDNetConfig
 
     path = Path(path)
+    if path.is_dir() and not (path / "last_model.pth").exists() and (path / "model.pth").is_file():
+        path = path / "model.pth"  # an `omslam train objectid` output folder
     if path.is_dir():
         cfg_path, file = path / "config.yaml", path / "last_model.pth"
         if not cfg_path.is_file() or not file.is_file():
@@ -294,9 +301,17 @@ def save(path: str | Path, kind: str, config: dict, model: nn.Module, step: int 
 def describe(path: str | Path, trust: bool = False) -> dict:
     """What a checkpoint file or release folder holds and whether it loads completely."""
     path = Path(path)
-    file = path / "last_model.pth" if path.is_dir() else path
-    ckpt = read(file, trust)
-    kind = "objectid-release" if path.is_dir() else kind_of(ckpt)
+    if path.is_dir() and (path / "last_model.pth").is_file():  # the release's objectid folder
+        ckpt = read(path / "last_model.pth", trust)
+        kind = "objectid-release"
+    else:
+        if path.is_dir():
+            found = [path / n for n in ("model_sym.pth", "model.pth") if (path / n).is_file()]
+            if not found:
+                raise OmslamError(path, "no checkpoint in this folder (last_model.pth, model_sym.pth or model.pth)")
+            path = found[0]
+        ckpt = read(path, trust)
+        kind = kind_of(ckpt)
     tensors = ckpt["model"]
     info = {"path": str(path), "kind": kind, "tensors": len(tensors),
             "values": int(sum(t.numel() for t in tensors.values() if isinstance(t, Tensor))),
