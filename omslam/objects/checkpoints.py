@@ -196,10 +196,13 @@ def load_state(model: nn.Module, state: dict[str, Tensor], unknown: list[str] | 
 
 
 def noc_config_for(state: dict[str, Tensor]):
+    """The release configuration with the modalities whose backbones the file holds."""
+    from dataclasses import replace
+
     from .nocnet import NOC_PRESETS
 
     mods = ["color"] + [m for m in ("depth", "normal") if any(k.startswith(f"{m}_backbone.") for k in state)]
-    return NOC_PRESETS["release"].__class__(**{**NOC_PRESETS["release"].to_dict(), "modalities": tuple(mods)})
+    return replace(NOC_PRESETS["release"], modalities=tuple(mods))
 
 
 def load_noc(path: str | Path, trust: bool = False, partial: bool = False):

@@ -30,7 +30,7 @@ from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
 from torchvision.ops import FrozenBatchNorm2d, roi_align
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-from ..synth.scene import CLASSES, SYMMETRIES
+from ..synth.scene import CLASSES
 from .losses import noc_losses
 
 MODALITIES = ("color", "depth", "normal")
@@ -332,10 +332,6 @@ def _centre_crop(x: Tensor, shape) -> Tensor:
         x = F.pad(x, (0, max(0, w - x.shape[-1]), 0, max(0, h - x.shape[-2])))
     top, left = (x.shape[-2] - h) // 2, (x.shape[-1] - w) // 2
     return x[..., top: top + h, left: left + w]
-
-
-def symmetry_name(index: int) -> str:
-    return SYMMETRIES[int(index)]
 
 
 def count_parameters(model: nn.Module) -> int:

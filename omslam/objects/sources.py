@@ -1,9 +1,10 @@
-"""Where object observations come from, without a network.
+"""Where object observations come from.
 
 - ``SynthTruth``: ``omslam synth`` output (instance/, noc/, objects.json).
 - ``Scan2CADTruth``: ScanNet frames with Scan2CAD alignments (full_annotations.json).
 - ``Perturbed``: wraps a source and degrades it (NOC noise, scale error, wrong identities) to
   emulate an imperfect network.
+- ``network.NetworkObjects``: the two networks (``source_for`` builds it for ``--objects network``).
 All return, per frame, a list of ``ObjectObservation`` (not yet sampled).
 """
 

@@ -27,7 +27,8 @@ from ..io import write_json, write_text
 from . import checkpoints
 from .observation import ObjectObservation, sample
 from .preprocess import noc_inputs, resize_frame
-from .sources import SynthTruth, Scan2CADTruth
+from ..synth.scene import SYMMETRIES
+from .sources import Scan2CADTruth, SynthTruth
 
 
 @dataclass
@@ -109,8 +110,6 @@ def noc_example(frame, obs: list[ObjectObservation], scale: float) -> tuple[dict
     noc_img = np.zeros((h, w, 3), np.float32)
     inst = np.zeros((h, w), np.int64)
     boxes, labels, masks, scales, syms, poses = [], [], [], [], [], []
-    from ..synth.scene import SYMMETRIES
-
     for o in obs:
         m = cv2.resize(o.mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool)
         if m.sum() < MIN_MASK_PIXELS:
