@@ -325,7 +325,8 @@ app.add_typer(train_app, name="train")
 
 
 def _train(network: str, data: list[Path], out: Path, val: Optional[list[Path]], preset_name: Optional[str],
-           recipe: Optional[str], iterations, batch, lr, optimizer, seed, threads, scan2cad, resume, min_gap):
+           recipe: Optional[str], iterations, batch, lr, optimizer, seed, threads, scan2cad, resume, min_gap,
+           network_overrides: dict):
     from dataclasses import replace
 
     from .objects.training import TRAIN_PRESETS, open_dataset, train
@@ -337,7 +338,8 @@ def _train(network: str, data: list[Path], out: Path, val: Optional[list[Path]],
         raise OmslamError("--recipe", f"unknown recipe {recipe!r}; choose {', '.join(names)}")
     changes = {"preset": preset_name, "iterations": iterations, "batch": batch, "lr": lr, "optimizer": optimizer,
                "seed": seed, "threads": threads, "min_gap": min_gap}
-    conf = replace(TRAIN_PRESETS[recipe], **{k: v for k, v in changes.items() if v is not None})
+    conf = replace(TRAIN_PRESETS[recipe], **{k: v for k, v in changes.items() if v is not None},
+                   network_overrides={k: v for k, v in network_overrides.items() if v is not None})
     if conf.iterations < 1 or conf.batch < 1:
         raise OmslamError("--iterations/--batch", "must be at least 1")
     ds = open_dataset(data, scan2cad)
@@ -367,13 +369,17 @@ def train_noc_cmd(data: list[Path] = TrainData, out: Path = TrainOut, val: Optio
                   iterations: Optional[int] = typer.Option(None), batch: Optional[int] = typer.Option(None),
                   lr: Optional[float] = typer.Option(None), optimizer: Optional[str] = typer.Option(None, help="adam or sgd."),
                   seed: Optional[int] = typer.Option(None), threads: Optional[int] = typer.Option(None),
-                  scan2cad: Optional[Path] = Scan2cadTrainOpt, resume: bool = ResumeOpt):
+                  scan2cad: Optional[Path] = Scan2cadTrainOpt, resume: bool = ResumeOpt,
+                  backbone: Optional[str] = typer.Option(None, help="resnet18 or resnet50 (overrides the preset)."),
+                  input_scale: Optional[float] = typer.Option(None, help="Resize frames by this before the network."),
+                  modalities: Optional[str] = typer.Option(None, help="Comma list among color,depth,normal.")):
     """Train the NOC network (Mask R-CNN + NOC, scale, symmetry heads) on frames with object truth.
 
     Example: omslam train noc runs/synth1 runs/synth2 --val runs/synth9 --out runs/noc --iterations 2000
     """
     _train("noc", data, out, val, preset_name, recipe, iterations, batch, lr, optimizer, seed, threads, scan2cad,
-           resume, None)
+           resume, None, {"backbone": backbone, "input_scale": input_scale,
+                          "modalities": None if modalities is None else modalities.split(",")})
 
 
 @train_app.command("objectid")
@@ -385,13 +391,16 @@ def train_objectid_cmd(data: list[Path] = TrainData, out: Path = TrainOut, val: 
                        optimizer: Optional[str] = typer.Option(None, help="adam or sgd."),
                        seed: Optional[int] = typer.Option(None), threads: Optional[int] = typer.Option(None),
                        scan2cad: Optional[Path] = Scan2cadTrainOpt, resume: bool = ResumeOpt,
-                       min_gap: Optional[int] = typer.Option(None, help="Positives at least this many frames apart.")):
+                       min_gap: Optional[int] = typer.Option(None, help="Positives at least this many frames apart."),
+                       crop_size: Optional[int] = typer.Option(None, help="Crop size in pixels (release 224, >= 112)."),
+                       background: Optional[bool] = typer.Option(None, "--background/--no-background",
+                                                                 help="The background branches.")):
     """Train the identification network with a triplet loss on frames with object truth.
 
     Example: omslam train objectid runs/synth1 runs/synth2 --val runs/synth9 --out runs/objectid
     """
     _train("objectid", data, out, val, preset_name, recipe, iterations, batch, lr, optimizer, seed, threads, scan2cad,
-           resume, min_gap)
+           resume, min_gap, {"crop_size": crop_size, "background": background})
 
 
 @app.command("synth")

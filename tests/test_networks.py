@@ -469,9 +469,14 @@ def test_network_objects_without_weights_say_how_to_get_them(tiny_synth, tmp_pat
 
 def test_cli_train_noc_runs(tiny_synth, tmp_path):
     res = runner.invoke(app, ["train", "noc", str(tiny_synth), "--out", str(tmp_path / "t"), "--iterations", "2",
-                              "--val", str(tiny_synth)])
+                              "--val", str(tiny_synth), "--input-scale", "1.0", "--modalities", "color,depth"])
     assert res.exit_code == 0, res.output
     assert "ap50" in res.output and (tmp_path / "t" / "model.pth").is_file()
+    net, _ = ck.load_noc(tmp_path / "t")
+    assert net.conf.input_scale == 1.0 and net.conf.modalities == ("color", "depth")
+    for bad in (["--backbone", "vgg"], ["--modalities", "color,thermal"]):
+        res = runner.invoke(app, ["train", "noc", str(tiny_synth), "--out", str(tmp_path / "b"), "--iterations", "1", *bad])
+        assert res.exit_code == 2 and "Traceback" not in res.output, res.output
     res = runner.invoke(app, ["train", "noc", str(tiny_synth), "--out", str(tmp_path / "t"), "--recipe", "objectid-cpu"])
     assert res.exit_code == 2
 

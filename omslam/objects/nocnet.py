@@ -97,7 +97,10 @@ def _norm_layer(kind: str):
 def resnet_fpn(conf: NOCNetConfig) -> BackboneWithFPN:
     """ResNet + FPN (p2..p6). For bottleneck ResNets the stride moves into the 1x1 conv (Detectron2's
     STRIDE_IN_1X1), which changes what the released weights compute."""
-    build = {"resnet50": torchvision.models.resnet50, "resnet18": torchvision.models.resnet18}[conf.backbone]
+    builders = {"resnet50": torchvision.models.resnet50, "resnet18": torchvision.models.resnet18}
+    if conf.backbone not in builders:
+        raise ValueError(f"unknown backbone {conf.backbone!r}; choose resnet18 or resnet50")
+    build = builders[conf.backbone]
     net = build(weights=None, norm_layer=_norm_layer(conf.norm))
     if conf.backbone == "resnet50":
         for layer in (net.layer2, net.layer3, net.layer4):

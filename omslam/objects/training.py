@@ -48,6 +48,7 @@ class TrainConfig:
     min_gap: int = 10  # identification: positives at least this many frames apart (the paper: 100 on ScanNet)
     seed: int = 0
     threads: int = 0  # torch threads (0 = torch's default)
+    network_overrides: dict = field(default_factory=dict)  # fields of the preset's network config to change
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -163,19 +164,39 @@ def _lr_at(conf: TrainConfig, step: int) -> float:
     return conf.lr * warm
 
 
+def _override(net_conf, changes: dict):
+    from dataclasses import fields
+
+    names = {f.name for f in fields(net_conf)}
+    unknown = sorted(set(changes) - names)
+    if unknown:
+        raise OmslamError("network option", f"unknown field(s) {', '.join(unknown)}")
+    try:
+        return type(net_conf).from_dict({**net_conf.to_dict(), **changes})
+    except (TypeError, ValueError) as e:
+        raise OmslamError("network option", str(e)) from None
+
+
+def _construct(cls, net_conf):
+    try:
+        return cls(net_conf)
+    except ValueError as e:
+        raise OmslamError("network option", str(e)) from None
+
+
 def build_network(conf: TrainConfig):
     if conf.network == "noc":
         from .nocnet import NOC_PRESETS, NOCNet
 
         if conf.preset not in NOC_PRESETS:
             raise OmslamError("--preset", f"unknown NOC preset {conf.preset!r}; choose {', '.join(NOC_PRESETS)}")
-        return NOCNet(NOC_PRESETS[conf.preset])
+        return _construct(NOCNet, _override(NOC_PRESETS[conf.preset], conf.network_overrides))
     if conf.network == "objectid":
         from .idnet import ID_PRESETS, IDNet
 
         if conf.preset not in ID_PRESETS:
             raise OmslamError("--preset", f"unknown identification preset {conf.preset!r}; choose {', '.join(ID_PRESETS)}")
-        return IDNet(ID_PRESETS[conf.preset])
+        return _construct(IDNet, _override(ID_PRESETS[conf.preset], conf.network_overrides))
     raise OmslamError("network", f"unknown network {conf.network!r}; choose noc or objectid")
 
 
