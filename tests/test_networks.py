@@ -420,6 +420,25 @@ def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_pat
     assert obs and obs[0].embedding.shape == (1024,) and obs[0].grid_uv.shape == (1024, 2)
 
 
+def truth_record(frame, truth) -> dict:
+    """Ground-truth objects in the network's output format (cache arrays, 32 x 32 grids)."""
+    from omslam.objects.observation import mask_box
+    from omslam.synth.scene import SYMMETRIES
+
+    boxes = np.array([mask_box(o.mask) for o in truth], np.float32).reshape(-1, 4)
+    uv = pixel_grid(torch.from_numpy(boxes), 32).permute(0, 2, 3, 1).numpy()
+    h, w = frame.depth.shape
+    ui = np.clip(np.floor(uv[..., 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.floor(uv[..., 1]).astype(int), 0, h - 1)
+    noc = np.array([np.where(o.mask[vi[k], ui[k]][..., None], o.noc[vi[k], ui[k]], 0) for k, o in enumerate(truth)],
+                   np.float32).reshape(-1, 32, 32, 3)
+    return {"classes": np.array([o.class_id for o in truth], int), "scores": np.ones(len(truth)), "boxes": boxes,
+            "masks": np.array([o.mask for o in truth], bool).reshape(-1, h, w), "noc": noc, "uv": uv,
+            "scales": np.array([np.abs(o.scale) for o in truth], np.float32).reshape(-1, 3),
+            "symmetry": np.array([SYMMETRIES.index(o.symmetry) for o in truth], int),
+            "embeddings": np.zeros((len(truth), 4))}
+
+
 def test_network_observations_feed_the_object_term(tiny_synth):
     """Truth written in the network's cache format (32 x 32 grid) gives the same correspondences
     as the truth itself: the grid path of sampling is right."""
@@ -427,29 +446,70 @@ def test_network_observations_feed_the_object_term(tiny_synth):
     from omslam.objects.network import observations
     from omslam.objects.observation import sample
     from omslam.objects.sources import SynthTruth
-    from omslam.synth.scene import SYMMETRIES
 
     seq = open_sequence(tiny_synth)
     frame = seq[0]
     truth = SynthTruth(tiny_synth)(frame, seq.records[0].name)
     assert truth
-    boxes = np.array([[*(lambda v, u: (u.min(), v.min(), u.max() + 1, v.max() + 1))(*np.nonzero(o.mask))]
-                      for o in truth], np.float32)
-    uv = pixel_grid(torch.from_numpy(boxes), 32).permute(0, 2, 3, 1).numpy()
-    h, w = frame.depth.shape
-    ui = np.clip(np.floor(uv[..., 0]).astype(int), 0, w - 1)
-    vi = np.clip(np.floor(uv[..., 1]).astype(int), 0, h - 1)
-    noc = np.stack([np.where(o.mask[vi[k], ui[k]][..., None], o.noc[vi[k], ui[k]], 0) for k, o in enumerate(truth)])
-    rec = {"classes": np.array([o.class_id for o in truth]), "scores": np.ones(len(truth)), "boxes": boxes,
-           "masks": np.stack([o.mask for o in truth]), "noc": noc, "uv": uv,
-           "scales": np.stack([o.scale for o in truth]), "symmetry": np.array([SYMMETRIES.index(o.symmetry) for o in truth]),
-           "embeddings": np.zeros((len(truth), 4))}
-    for net_obs, gt in zip(observations(rec), truth):
+    for net_obs, gt in zip(observations(truth_record(frame, truth)), truth):
         ok_net, ok_gt = sample(net_obs, frame.depth, frame.K), sample(gt, frame.depth, frame.K)
         assert ok_net == ok_gt
         if ok_net:
             # same object pose from either sampling
             assert np.allclose(net_obs.pose[:3, 3], gt.pose[:3, 3], atol=0.02)
+
+
+class TruthPredictor:
+    """Stands in for the NOC network to test the metric: it returns the ground truth of the frames
+    evaluate_noc asks for (in its order), optionally degraded."""
+
+    def __init__(self, ds, frames, noc_shift=0.0, class_shift=0):
+        from omslam.objects.evaluate import _pick
+        from omslam.objects.training import frame_truth
+
+        self.conf = NOC_PRESETS["cpu_small"]
+        self.training = False
+        self.queue = []
+        for item in _pick(ds, frames):
+            frame, obs = frame_truth(ds, item)
+            rec = truth_record(frame, [o for o in obs if o.mask.sum() >= 16])
+            noc = np.where(np.any(rec["noc"] != 0, axis=-1, keepdims=True), rec["noc"] + noc_shift, 0)
+            self.queue.append({"boxes": torch.from_numpy(rec["boxes"]), "scores": torch.ones(len(rec["boxes"])),
+                               "classes": torch.from_numpy((rec["classes"] + class_shift) % 9),
+                               "noc": torch.from_numpy(noc).permute(0, 3, 1, 2).float(),
+                               "pixel_grid": torch.from_numpy(rec["uv"]).permute(0, 3, 1, 2),
+                               "scales": torch.from_numpy(rec["scales"]), "symmetry": torch.from_numpy(rec["symmetry"])})
+
+    def eval(self):
+        return self
+
+    def __call__(self, inputs, full_sizes=None):
+        return [self.queue.pop(0)]
+
+
+def test_noc_evaluation_scores_truth_perfectly_and_errors_as_errors(tiny_synth):
+    from omslam.objects.evaluate import evaluate_noc
+    from omslam.objects.training import open_dataset
+
+    ds = open_dataset([tiny_synth])
+    perfect = evaluate_noc(TruthPredictor(ds, 4), ds, 4)
+    assert perfect["objects"] > 0 and perfect["ap50"] == pytest.approx(1.0)
+    assert perfect["noc_error"] < 1e-6 and perfect["scale_error"] < 1e-6 and perfect["symmetry_accuracy"] == 1.0
+    shifted = evaluate_noc(TruthPredictor(ds, 4, noc_shift=0.1), ds, 4)
+    assert shifted["ap50"] == pytest.approx(1.0) and 0.05 < shifted["noc_error"] <= np.sqrt(3) * 0.1 + 1e-6
+    assert evaluate_noc(TruthPredictor(ds, 4, class_shift=1), ds, 4)["ap50"] == 0.0
+
+
+def test_pairs_with_network_objects(tiny_synth, tiny_weights, tmp_path):
+    noc, idw = tiny_weights
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("0 1\n1 3\n")
+    res = runner.invoke(app, ["pairs", str(tiny_synth), "--pairs", str(pairs), "--matcher", "sift", "--objects",
+                              "network", "--noc-weights", str(noc), "--id-weights", str(idw),
+                              "--cache", str(tmp_path / "c"), "--json", str(tmp_path / "p.json")])
+    assert res.exit_code == 0, res.output
+    records = json.loads((tmp_path / "p.json").read_text())["pairs"]
+    assert any((tmp_path / "c" / "objects").rglob("*.npz")) and len(records) == 2 and "used_objects" in records[0]
 
 
 def test_run_with_network_objects_end_to_end(tiny_synth, tiny_weights, tmp_path):

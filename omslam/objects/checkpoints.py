@@ -85,6 +85,19 @@ def read(path: str | Path, trust: bool = False) -> dict:
     return obj
 
 
+def resolve(path: str | Path) -> Path:
+    """What a path names: a file as is; the release's identification folder (it holds
+    last_model.pth, and its config.yaml matters) as is; any other folder by the checkpoint inside
+    (model_sym.pth, or the model.pth that ``omslam train`` writes)."""
+    path = Path(path)
+    if not path.is_dir() or (path / "last_model.pth").is_file():
+        return path
+    for name in ("model_sym.pth", "model.pth"):
+        if (path / name).is_file():
+            return path / name
+    raise OmslamError(path, "no checkpoint in this folder (last_model.pth, model_sym.pth or model.pth)")
+
+
 def kind_of(ckpt: dict) -> str:
     """noc-detectron2 | objectid-release | noc | objectid (omslam's own)."""
     if ckpt.get("format") == FORMAT:
@@ -205,14 +218,13 @@ def noc_config_for(state: dict[str, Tensor]):
     return replace(NOC_PRESETS["release"], modalities=tuple(mods))
 
 
-def load_noc(path: str | Path, trust: bool = False, partial: bool = False):
-    """(NOCNet in eval mode, LoadReport) from a released Detectron2 file or an omslam checkpoint."""
+def load_noc(path: str | Path, trust: bool = False, partial: bool = False, ckpt: dict | None = None):
+    """(NOCNet in eval mode, LoadReport) from a released Detectron2 file or an omslam checkpoint;
+    ``ckpt``: the file's contents when already read."""
     from .nocnet import NOCNet, NOCNetConfig
 
-    path = Path(path)
-    if path.is_dir():  # a training output folder or a release download folder
-        path = next((path / n for n in ("model_sym.pth", "model.pth") if (path / n).is_file()), path)
-    ckpt = read(path, trust)
+    path = resolve(path)
+    ckpt = ckpt if ckpt is not None else read(path, trust)
     kind = kind_of(ckpt)
     if kind == "noc-detectron2":
         state, unknown, filled = detectron2_to_omslam(ckpt["model"])
@@ -255,14 +267,13 @@ def id_config_for(state: dict[str, Tensor]):
                        depth=any(k.startswith("fg_net_depth.") for k in state))
 
 
-def load_id(path: str | Path, trust: bool = False, partial: bool = False):
+def load_id(path: str | Path, trust: bool = False, partial: bool = False, ckpt: dict | None = None):
     """(IDNet in eval mode, LoadReport) from the release folder (config.yaml + last_model.pth), a bare
-    release .pth (branches inferred from its keys) or an omslam checkpoint."""
+    release .pth (branches inferred from its keys) or an omslam checkpoint; ``ckpt``: the weight
+    file's contents when already read."""
     from .idnet import IDNet, IDNetConfig
 
-    path = Path(path)
-    if path.is_dir() and not (path / "last_model.pth").exists() and (path / "model.pth").is_file():
-        path = path / "model.pth"  # an `omslam train objectid` output folder
+    path = resolve(path)
     if path.is_dir():
         cfg_path, file = path / "config.yaml", path / "last_model.pth"
         if not cfg_path.is_file() or not file.is_file():
@@ -272,9 +283,9 @@ def load_id(path: str | Path, trust: bool = False, partial: bool = False):
         except yaml.YAMLError as e:
             raise OmslamError(cfg_path, f"not valid YAML ({str(e).splitlines()[0]})") from None
         conf = id_config_from_release(cfg, cfg_path)
-        ckpt = read(file, trust)
+        ckpt = ckpt if ckpt is not None else read(file, trust)
     else:
-        file, ckpt = path, read(path, trust)
+        file, ckpt = path, (ckpt if ckpt is not None else read(path, trust))
         kind = kind_of(ckpt)
         if kind == "objectid":
             conf = IDNetConfig.from_dict(ckpt["config"])
@@ -303,16 +314,10 @@ def save(path: str | Path, kind: str, config: dict, model: nn.Module, step: int 
 
 def describe(path: str | Path, trust: bool = False) -> dict:
     """What a checkpoint file or release folder holds and whether it loads completely."""
-    path = Path(path)
-    if path.is_dir() and (path / "last_model.pth").is_file():  # the release's objectid folder
-        ckpt = read(path / "last_model.pth", trust)
-        kind = "objectid-release"
+    path = resolve(path)
+    if path.is_dir():  # the release's identification folder
+        ckpt, kind = read(path / "last_model.pth", trust), "objectid-release"
     else:
-        if path.is_dir():
-            found = [path / n for n in ("model_sym.pth", "model.pth") if (path / n).is_file()]
-            if not found:
-                raise OmslamError(path, "no checkpoint in this folder (last_model.pth, model_sym.pth or model.pth)")
-            path = found[0]
         ckpt = read(path, trust)
         kind = kind_of(ckpt)
     tensors = ckpt["model"]
@@ -325,6 +330,6 @@ def describe(path: str | Path, trust: bool = False) -> dict:
     if loader is None:
         info["loads"], info["report"] = False, ["neither a NOC nor an identification network"]
         return info
-    _, rep = loader(path, trust, partial=True)
+    _, rep = loader(path, trust, partial=True, ckpt=ckpt)
     info["loads"], info["report"] = rep.complete, rep.lines()
     return info

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .losses import rotation_y, symmetry_angles
+from .observation import mask_box
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -82,8 +83,7 @@ def evaluate_noc(model, ds, frames: int = 16) -> dict:
         x = noc_inputs(*resize_frame(frame.color, frame.depth, model.conf.input_scale))
         d = model([x], full_sizes=[frame.depth.shape])[0]
         boxes = d["boxes"].numpy()
-        gt_boxes = np.array([[*(lambda v, u: (u.min(), v.min(), u.max() + 1, v.max() + 1))(*np.nonzero(o.mask))]
-                             for o in obs], float).reshape(-1, 4)
+        gt_boxes = np.array([mask_box(o.mask) for o in obs]).reshape(-1, 4)
         gt_cls = np.array([o.class_id for o in obs], int)
         for c in gt_cls:
             n_gt[int(c)] = n_gt.get(int(c), 0) + 1
@@ -128,8 +128,7 @@ def embed_truth(model, frame, obs) -> np.ndarray:
 
     if not obs:
         return np.zeros((0, model.conf.embedding_dim))
-    boxes = np.array([[*(lambda v, u: (u.min(), v.min(), u.max() + 1, v.max() + 1))(*np.nonzero(o.mask))]
-                      for o in obs], float)
+    boxes = np.array([mask_box(o.mask) for o in obs])
     rgb, dep, msk = crops(model.conf, frame.color, frame.depth, boxes, np.stack([o.mask for o in obs]))
     return model(rgb, dep, msk).numpy()
 

@@ -16,6 +16,12 @@ from ..registration.kabsch import kabsch, kabsch_filter
 GRID = 32
 
 
+def mask_box(mask: np.ndarray) -> np.ndarray:
+    """Box (x0, y0, x1, y1) of a non-empty [H x W] mask in pixel edges: x1, y1 exclusive."""
+    v, u = np.nonzero(mask)
+    return np.array([u.min(), v.min(), u.max() + 1, v.max() + 1], float)
+
+
 @dataclass
 class ObjectObservation:
     """cls: class name; mask [H x W] bool; noc [H x W x 3] (valid inside the mask) or None when the
@@ -41,8 +47,9 @@ class ObjectObservation:
 
     @property
     def box(self) -> tuple[int, int, int, int]:
-        v, u = np.nonzero(self.mask)
-        return int(u.min()), int(v.min()), int(u.max()), int(v.max())
+        """Inclusive pixel bounds (u0, v0, u1, v1) of the mask."""
+        x0, y0, x1, y1 = mask_box(self.mask)
+        return int(x0), int(y0), int(x1) - 1, int(y1) - 1
 
     @property
     def n_points(self) -> int:

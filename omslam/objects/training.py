@@ -25,7 +25,7 @@ from ..errors import OmslamError
 from ..geometry import backproject
 from ..io import write_json, write_text
 from . import checkpoints
-from .observation import ObjectObservation, sample
+from .observation import ObjectObservation, mask_box, sample
 from .preprocess import noc_inputs, resize_frame
 from ..synth.scene import SYMMETRIES
 from .sources import Scan2CADTruth, SynthTruth
@@ -118,11 +118,10 @@ def noc_example(frame, obs: list[ObjectObservation], scale: float) -> tuple[dict
         noc = cv2.resize(np.ascontiguousarray(o.noc, dtype=np.float32), size, interpolation=cv2.INTER_NEAREST)
         truth = ObjectObservation(o.cls, o.class_id, m, noc, o.scale, o.symmetry)
         pose = truth.pose if sample(truth, depth, K) else None
-        v, u = np.nonzero(m)
         n = len(boxes)
         noc_img[m] = noc[m]
         inst[m] = n + 1
-        boxes.append([u.min(), v.min(), u.max() + 1, v.max() + 1])
+        boxes.append(mask_box(m))
         labels.append(o.class_id + 1)
         masks.append(m)
         scales.append(np.abs(o.scale))
@@ -211,14 +210,13 @@ def noc_step_losses(model, ds: Dataset, batch: list[tuple[int, int]]) -> dict[st
 
 
 def id_step_losses(model, ds: Dataset, index: "InstanceIndex", rng: np.random.Generator, batch: int):
-    from .idnet import crops
     from .losses import triplet_loss
 
     triplets = [index.triplet(rng) for _ in range(batch)]
     rgb, dep, msk = [], [], []
     for role in range(3):
         for tri in triplets:
-            r, d, m = index.crop(ds, tri[role], model.conf, crops)
+            r, d, m = index.crop(ds, tri[role], model.conf)
             rgb.append(r)
             dep.append(d)
             msk.append(m)
@@ -260,13 +258,14 @@ class InstanceIndex:
         pool = next((q for q in pools if q), [a])
         return a, p, int(rng.choice(pool))
 
-    def crop(self, ds: Dataset, entry: int, conf, crops_fn):
+    def crop(self, ds: Dataset, entry: int, conf):
+        """The identification network's inputs for one entry (see ``idnet.crops``)."""
+        from .idnet import crops
+
         s, k, i, _, _ = self.entries[entry]
         frame, obs = frame_truth(ds, (s, k))
         o = obs[i]
-        v, u = np.nonzero(o.mask)
-        box = np.array([[u.min(), v.min(), u.max() + 1, v.max() + 1]], float)
-        return crops_fn(conf, frame.color, frame.depth, box, o.mask[None])
+        return crops(conf, frame.color, frame.depth, mask_box(o.mask)[None], o.mask[None])
 
 
 def train(conf: TrainConfig, data: Dataset, out: Path, val: Dataset | None = None, resume: bool = False,
