@@ -20,7 +20,7 @@ from omslam.data import open_sequence
 from omslam.features import extract, match
 from omslam.geometry import make_pose
 from omslam.registration.energy import KeypointBlock, PoseVariable, Problem
-from omslam.registration.kabsch import kabsch_filter
+from omslam.geometry.kabsch import kabsch_filter
 from omslam.registration.lifting import lift_matches
 
 REPO = Path(__file__).resolve().parents[1]
@@ -35,7 +35,7 @@ def correspondences():
         for a, b in pairs:
             for k in (a, b):
                 if k not in feats:
-                    feats[k] = (seq[k], extract(seq[k].color, fc.extractor_conf()))
+                    feats[k] = (seq[k], extract(seq[k].color, fc))
             (fa, ea), (fb, eb) = feats[a], feats[b]
             m, _ = match(ea, eb, "aliked")
             p_i, p_j, _ = lift_matches(ea.keypoints, eb.keypoints, m, fa.depth, fb.depth, fa.K)

@@ -38,7 +38,7 @@ def main():
         conf.features.extractor = m
         from omslam.features import extract
 
-        ec = conf.features.extractor_conf()
+        ec = conf.features
         extract(seq[0].color, ec)  # warm-up: model load
         t0 = time.perf_counter()
         counts = [len(extract(seq[k].color, ec)) for k in range(min(10, n))]

@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def frames(seq, ks, conf):
     fc = FeatureConfig("aliked")
-    return {k: prepare_frame(seq[k], extract(seq[k].color, fc.extractor_conf()), conf) for k in ks}
+    return {k: prepare_frame(seq[k], extract(seq[k].color, fc), conf) for k in ks}
 
 
 def errors(fds, pairs, conf):

@@ -16,7 +16,8 @@ from pathlib import Path
 
 from rich.console import Console
 
-from omslam.cli import _build_config
+from omslam.pipeline.configure import build_config
+from omslam.pipeline.outputs import write_run_folder
 from omslam.data import open_sequence
 from omslam.pipeline.run import run
 
@@ -31,11 +32,10 @@ def main():
     full = open_sequence(args.data)
     rows = []
     for robust in ("gnc", "cauchy", "huber", "dcs", "none"):
-        conf = _build_config(args.data, "tum", None, args.stride, None, None, None, args.matcher, None, robust, None,
-                             None, False)
+        conf = build_config(args.data, "tum", stride=args.stride, mesh=False,
+                            **{"features.extractor": args.matcher, "graph.robust": robust})
         t0 = time.perf_counter()
-        s = run(conf, args.data, args.work / args.data.name, console=Console(file=open(os.devnull, "w")),
-                full_sequence=full)
+        s = write_run_folder(run(conf, full, args.work / args.data.name), args.work / args.data.name)
         rows.append({"robust": robust, "ate_rmse_m": s.ate_rmse_m, "loops_kept": s.loops_kept,
                      "loops_rejected": s.loops_rejected, "graph_s": s.timings["graph"],
                      "wall_s": time.perf_counter() - t0, "pairs_cached": s.pairs_cached})

@@ -35,16 +35,14 @@ def one(method: str, data: Path, stride: int, out: Path, extra: list[str]) -> di
 
     t0 = time.perf_counter()
     if method.startswith("omslam"):
-        from rich.console import Console
-
-        from omslam.cli import _build_config
+        from omslam.pipeline.configure import build_config
+        from omslam.pipeline.outputs import write_run_folder
         from omslam.pipeline.run import run
 
         matcher = method.split(":")[1] if ":" in method else None
         objects = "gt" if method.startswith("omslam+objects") else None
-        conf = _build_config(data, "tum", None, stride, None, None, None, matcher, None, None, None, objects, None)
-        full = open_sequence(data)
-        s = run(conf, data, out, console=Console(file=open(os.devnull, "w")), full_sequence=full)
+        conf = build_config(data, "tum", stride=stride, **{"features.extractor": matcher, "objects.source": objects})
+        s = write_run_folder(run(conf, open_sequence(data), out), out)
         est = read_tum(out / "trajectory.txt")
         extra_info = {"pairs": s.pairs_tried, "loops_kept": s.loops_kept, "timings": s.timings}
     else:

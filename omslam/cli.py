@@ -8,8 +8,12 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+from rich.text import Text
 
-from .errors import OmslamError
+from .errors import ConfigError, OmslamError
+from .pipeline.configure import build_config
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="RGB-D SLAM with object correspondences (ObjectMatch) for low-frame-rate video.")
@@ -17,13 +21,38 @@ console = Console()
 err_console = Console(stderr=True)
 
 
-@app.callback()
-def _root(version: bool = typer.Option(False, "--version", help="Print the version and exit.")):
-    if version:
+def _print_version(value: bool) -> None:
+    if value:
         from . import __version__
 
         console.print(f"omslam {__version__}")
         raise typer.Exit(0)
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+                                       help="Print the version and exit.")):
+    """RGB-D SLAM with object correspondences (ObjectMatch) for low-frame-rate video."""
+
+
+# Where the CLI sets a configuration field, errors about that field name the flag.
+FLAGS = {"stride": "--stride", "start": "--start", "end": "--end", "max_frames": "--max-frames", "preset": "--preset",
+         "features.extractor": "--matcher", "features.max_keypoints": "--max-keypoints", "graph.robust": "--robust",
+         "objects.source": "--objects", "objects.device": "--device", "objects.noc_weights": "--noc-weights",
+         "objects.id_weights": "--id-weights", "objects.scan2cad": "--scan2cad", "align": "--align",
+         "association": "--association", "max_diff": "--max-diff", "delta": "--delta", "delta_unit": "--delta-unit",
+         "integrator": "--integrator", "voxel": "--voxel", "frames": "--frames", "fps": "--fps", "layout": "--layout",
+         "path": "--path", "size": "--width/--height", "pairs": "--pairs", "optimizer": "--optimizer",
+         "network_preset": "--preset", "shard": "--shard", "shards": "--shards", "compare": "--compare", "backbone": "--backbone", "crop_size": "--crop-size",
+         "modalities": "--modalities"}
+
+
+def error_line(exc: OmslamError) -> str:
+    """One line for the user: a configuration field shows as the flag that sets it."""
+    if isinstance(exc, ConfigError):
+        where = FLAGS.get(exc.field, f"setting {exc.field}")
+        return f"{where}: {exc.problem}"
+    return str(exc)
 
 
 def cli_errors(fn):
@@ -34,13 +63,23 @@ def cli_errors(fn):
         try:
             return fn(*args, **kwargs)
         except OmslamError as exc:
-            err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            err_console.print(Text.assemble(("error:", "bold red"), " ", error_line(exc)), soft_wrap=True)
             raise typer.Exit(2) from None
         except KeyboardInterrupt:
             err_console.print("interrupted; rerun the same command to resume")
             raise typer.Exit(130) from None
 
     return wrapper
+
+
+def _progress() -> Progress:
+    """Progress bars on stderr (nothing when stderr is not a terminal)."""
+    return Progress(TextColumn("{task.description:<22}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TimeRemainingColumn(), console=err_console, transient=False, disable=not err_console.is_terminal)
+
+
+def _warn(message: str) -> None:
+    err_console.print(Text.assemble(("warning:", "yellow"), " ", message), soft_wrap=True)
 
 
 @app.command("eval")
@@ -74,51 +113,20 @@ def eval_cmd(
     print_evaluation(console, d, ate)
 
 
-def _build_config(data: Path, preset_name: Optional[str], config: Optional[Path], stride, start, end, max_frames,
-                  matcher, max_keypoints, robust, loop_filters, objects, mesh):
-    from .config import apply_overrides, load_config_file, preset
-    from .data.open import detect_layout
-
-    if preset_name is None:
-        preset_name = "scannet" if detect_layout(Path(data)) in ("scannet", "sens") else "tum"
-    conf = preset(preset_name)
-    if config is not None:
-        conf = load_config_file(config, conf)
-    overrides = {"stride": stride, "start": start, "end": end, "max_frames": max_frames, "mesh": mesh}
-    apply_overrides(conf, {k: v for k, v in overrides.items() if v is not None})
-    if matcher is not None:
-        conf.features.extractor = matcher
-    if max_keypoints is not None:
-        conf.features.max_keypoints = max_keypoints
-    if robust is not None:
-        conf.graph.robust = robust
-    if loop_filters is not None:
-        conf.graph.loop_filters = loop_filters
-    conf.features.extractor_conf()  # validates the matcher name
-    from .graph.posegraph import ROBUST
-
-    if conf.graph.robust not in ROBUST:
-        raise OmslamError("--robust", f"unknown choice {conf.graph.robust!r}; choose from {', '.join(ROBUST)}")
-    if objects is not None:
-        conf.objects.source = objects
-    from .objects.sources import OBJECT_SOURCES
-
-    if conf.objects.source not in OBJECT_SOURCES:
-        raise OmslamError("--objects", f"object source {conf.objects.source!r} is not available; "
-                                       f"choose {', '.join(OBJECT_SOURCES)}")
-    return conf
+def _run_options(stride=None, start=None, end=None, max_frames=None, matcher=None, max_keypoints=None, robust=None,
+                 loop_filters=None, objects=None, mesh=None, scan2cad=None) -> dict:
+    return {"stride": stride, "start": start, "end": end, "max_frames": max_frames, "features.extractor": matcher,
+            "features.max_keypoints": max_keypoints, "graph.robust": robust, "graph.loop_filters": loop_filters,
+            "objects.source": objects, "mesh": mesh, "objects.scan2cad": None if scan2cad is None else str(scan2cad)}
 
 
-def _network_options(objects, noc_weights, id_weights, device, trust_checkpoint, partial_load):
-    """Apply the network options to an ObjectSourceConfig."""
-    if noc_weights is not None:
-        objects.noc_weights = str(noc_weights)
-    if id_weights is not None:
-        objects.id_weights = str(id_weights)
-    if device is not None:
-        objects.device = device
-    objects.trust_checkpoint = objects.trust_checkpoint or trust_checkpoint
-    objects.partial_load = objects.partial_load or partial_load
+def _network_settings(noc_weights=None, id_weights=None, device=None, trust_checkpoint=False,
+                      partial_load=False) -> dict:
+    """The network flags as configuration fields (None: not given)."""
+    return {"objects.noc_weights": None if noc_weights is None else str(noc_weights),
+            "objects.id_weights": None if id_weights is None else str(id_weights), "objects.device": device,
+            "objects.trust_checkpoint": True if trust_checkpoint else None,
+            "objects.partial_load": True if partial_load else None}
 
 
 def _intrinsics(value: Optional[str]):
@@ -175,35 +183,50 @@ def run_cmd(
     A rerun with the same --out reuses cached features and pair results (resume after a kill).
     """
     from .data import open_sequence
-    from .pipeline.run import run, summary_table
 
-    conf = _build_config(data, preset_name, config, stride, start, end, max_frames, matcher, max_keypoints, robust,
-                         loop_filters, objects, mesh)
-    if scan2cad is not None:
-        conf.objects.scan2cad = str(scan2cad)
-    _network_options(conf.objects, noc_weights, id_weights, device, trust_checkpoint, partial_load)
+    conf = build_config(data, preset_name, config, **_run_options(stride, start, end, max_frames, matcher,
+                                                                    max_keypoints, robust, loop_filters, objects, mesh,
+                                                                    scan2cad),
+                        **_network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load))
     K = _intrinsics(intrinsics)
     full = open_sequence(data, K)
-    out = out or Path("runs") / f"{full.name}-{conf.stride}"
-    summary = run(conf, data, out, K=K, console=err_console, full_sequence=full)
+    _run_and_write(conf, full, out or Path("runs") / f"{full.name}-{conf.stride}", K)
+
+
+def _run_and_write(conf, full, out: Path, K=None) -> None:
+    from .pipeline.outputs import write_run_folder
+    from .pipeline.run import run
+
+    with _progress() as progress:
+        result = run(conf, full, out, K, progress)
+        summary = write_run_folder(result, out, progress, _warn)
     console.print(summary_table(summary))
+
+
+def summary_table(s) -> Table:
+    from .pipeline.outputs import summary_rows
+
+    t = Table(title=f"omslam run -> {s.out}", title_justify="left", show_header=False)
+    t.add_column(style="bold")
+    t.add_column()
+    for k, v in summary_rows(s):
+        t.add_row(k, v)
+    return t
 
 
 @app.command("demo")
 @cli_errors
 def demo_cmd(out: Path = typer.Option(Path("runs/demo"), help="Run folder.")):
     """Run the whole pipeline on the TUM fr1/desk frames that ship with omslam and print the ATE."""
-    from .data import open_sequence
-    from .pipeline.run import run, summary_table
-
     import os
+
+    from .data import open_sequence
 
     data = Path(os.environ.get("OMSLAM_DEMO_DATA", Path(__file__).resolve().parents[1] / "data" / "tum" / "fr1_desk9"))
     if not (data / "rgb.txt").is_file():
         raise OmslamError(data, "the demo data is missing (run omslam demo from a checkout of the repository)")
-    conf = _build_config(data, "tum", None, 2, None, None, None, None, None, None, None, None, None)
-    summary = run(conf, data, out, console=err_console, full_sequence=open_sequence(data))
-    console.print(summary_table(summary))
+    conf = build_config(data, "tum", None, stride=2)
+    _run_and_write(conf, open_sequence(data), out)
 
 
 @app.command("pairs")
@@ -230,18 +253,17 @@ def pairs_cmd(
     """Register frame pairs and report pose recall at 5/10, 10/20 and 15/30 (deg/cm), by overlap."""
     from .io import write_json
     from .pipeline.pairs import json_ready, parse_pairs, recall_table, run_pairs
-    from .pipeline.run import _progress
 
     if not pairs.is_file():
         raise OmslamError(pairs, "pairs file is missing")
     specs = parse_pairs(pairs.read_text(), pairs)
     layout_probe = data if specs[0].scene is None else data / specs[0].scene
-    conf = _build_config(layout_probe, None, None, None, None, None, None, matcher, max_keypoints, None, None,
-                         objects, None)
-    conf.objects.scan2cad = None if scan2cad is None else str(scan2cad)
-    conf.objects.noc_noise, conf.objects.scale_error, conf.objects.wrong_id_rate = noc_noise, scale_error, wrong_id_rate
-    _network_options(conf.objects, noc_weights, id_weights, device, trust_checkpoint, partial_load)
-    with _progress(err_console) as progress:
+    conf = build_config(layout_probe, None, None, **_run_options(matcher=matcher, max_keypoints=max_keypoints,
+                                                                 objects=objects, scan2cad=scan2cad),
+                        **_network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load),
+                        **{"objects.noc_noise": noc_noise, "objects.scale_error": scale_error,
+                           "objects.wrong_id_rate": wrong_id_rate})
+    with _progress() as progress:
         res = run_pairs(conf, data, specs, cache, K=_intrinsics(intrinsics), progress=progress, pairs_path=str(pairs))
     console.print(recall_table(res, f"pose recall, {conf.features.extractor}, {len(specs)} pairs, {res.seconds:.1f} s"))
     if json_path:
@@ -270,19 +292,19 @@ def objects_cmd(
 
     Example: omslam objects scans/scene0000_00 --out runs/s0 --noc-weights model_sym.pth --id-weights all_5 --vis
     """
-    from .config import ObjectSourceConfig
+    from .config import RunConfig, apply_overrides
     from .data import open_sequence
     from .pipeline.objects import main
-    from .pipeline.run import _progress
 
     if stride < 1 or batch < 1:
         raise OmslamError("--stride/--batch", "must be at least 1")
-    conf = ObjectSourceConfig(source="network")
-    _network_options(conf, noc_weights, id_weights, device, trust_checkpoint, partial_load)
+    conf = apply_overrides(RunConfig(), {"objects.source": "network", **{
+        k: v for k, v in _network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load).items()
+        if v is not None}}).objects
     seq = open_sequence(data, _intrinsics(intrinsics)).subsample(stride, start, end, max_frames)
     if len(seq) == 0:
         raise OmslamError(data, "no frames selected")
-    with _progress(err_console) as progress:
+    with _progress() as progress:
         res = main(conf, seq, out, vis, batch, progress)
     console.print(f"{res.frames} frames, {res.detections} detections "
                   f"({', '.join(f'{c} {n}' for c, n in sorted(res.per_class.items())) or 'none'}); cache {res.cache}")
@@ -329,8 +351,8 @@ def _train(network: str, data: list[Path], out: Path, val: Optional[list[Path]],
            network_overrides: dict):
     from dataclasses import replace
 
-    from .objects.training import TRAIN_PRESETS, open_dataset, train
-    from .pipeline.run import _progress
+    from .objects.dataset import open_dataset
+    from .objects.training import TRAIN_PRESETS, train
 
     recipe = recipe or f"{network}-cpu"
     if recipe not in TRAIN_PRESETS or TRAIN_PRESETS[recipe].network != network:
@@ -344,7 +366,7 @@ def _train(network: str, data: list[Path], out: Path, val: Optional[list[Path]],
         raise OmslamError("--iterations/--batch", "must be at least 1")
     ds = open_dataset(data, scan2cad)
     val_ds = open_dataset(val, scan2cad) if val else None
-    with _progress(err_console) as progress:
+    with _progress() as progress:
         res = train(conf, ds, out, val_ds, resume, progress)
     last = [h for h in res["history"] if "loss" in h][-1]
     vals = [h["validation"] for h in res["history"] if "validation" in h]
@@ -422,11 +444,10 @@ def synth_cmd(
 
     Example: omslam synth runs/synth0 --scene-seed 0 --frames 300 --fps 30 --pairs 20
     """
-    from .pipeline.run import _progress
     from .synth.generate import SynthConfig, generate
 
     conf = SynthConfig(scene_seed, frames, fps, speed, path, layout, width, height, pairs=pairs, clean=clean)
-    with _progress(err_console) as progress:
+    with _progress() as progress:
         info = generate(conf, out, progress)
     console.print(f"wrote {frames} frames ({layout} layout, {info['objects']} objects"
                   + (f", {info['pairs']} pairs" if "pairs" in info else "") + f") to {out}")
@@ -454,7 +475,6 @@ def fuse_cmd(
     """
     from .fusion.tsdf import FuseConfig
     from .pipeline.fuse import main as fuse_main, run_folder_inputs
-    from .pipeline.run import _progress
 
     K = _intrinsics(intrinsics)
     if trajectory is None:
@@ -466,7 +486,7 @@ def fuse_cmd(
         data = source
         out = out or Path("mesh.ply")
     conf = FuseConfig(voxel, trunc, depth_max, integrator, max_gap=max_gap, every=every)
-    with _progress(err_console) as progress:
+    with _progress() as progress:
         rep = fuse_main(data, trajectory, out, conf, K=K, compare=compare, compare_gt=compare_gt, progress=progress)
     console.print(f"mesh {rep['mesh']}: {rep['vertices']} vertices from {rep['frames_fused']} frames "
                   f"in {rep['seconds']:.1f} s")

@@ -3,33 +3,36 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
+import math
+import types
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
-from .errors import OmslamError
+from .errors import ConfigError, InputError
+
+Extractor = Literal["aliked", "disk", "sift"]
+Robust = Literal["gnc", "cauchy", "huber", "dcs", "none"]
+Rotation = Literal["euler", "lie"]
+ObjectInit = Literal["procrustes", "zero"]
+ObjectSource = Literal["none", "gt", "network"]
+Device = Literal["auto", "cpu", "cuda"]
+PresetName = Literal["tum", "scannet"]
 
 
 @dataclass
 class FeatureConfig:
-    extractor: str = "aliked"  # aliked | disk | sift
-    max_keypoints: int = 1024
-
-    def extractor_conf(self) -> dict:
-        from .features.extract import EXTRACTORS
-
-        if self.extractor not in EXTRACTORS:
-            raise OmslamError("--matcher", f"unknown matcher {self.extractor!r}; choose aliked, disk or sift")
-        return dict(EXTRACTORS[self.extractor], max_keypoints=self.max_keypoints)
-
-    def key(self) -> str:
-        """Short hash of what determines a frame's features (the cache key)."""
-        blob = json.dumps(self.extractor_conf(), sort_keys=True).encode()
-        return f"{self.extractor}-{hashlib.sha1(blob).hexdigest()[:8]}"
+    extractor: Extractor = "aliked"  # ALIKED or DISK (+ LightGlue), or SIFT (+ ratio test)
+    max_keypoints: int = 1024  # per frame
+    # LightGlue (aliked, disk): match confidence, and the adaptive depth/width pruning that halves CPU time.
+    lightglue_filter_threshold: float = 0.1
+    lightglue_depth_confidence: float = 0.95
+    lightglue_width_confidence: float = 0.99
+    # SIFT: Lowe's ratio and a mutual nearest-neighbour check.
+    sift_ratio: float = 0.8
+    sift_mutual: bool = True
 
 
 @dataclass
@@ -42,7 +45,7 @@ class RegistrationConfig:
     degenerate_ratio: float = 100.0  # covariance eigenvalue ratio above which matches are collinear
     min_spread: float = 0.05  # m, matches must span at least this
     gn_iterations: int = 30
-    gn_rotation: str = "euler"  # euler (the paper's) | lie
+    gn_rotation: Rotation = "euler"  # euler (the paper's) | lie
     gn_reject: tuple = (0.15, 0.10, 0.05)  # m, residuals above each are removed in turn while optimizing
     icp: bool = True
     icp_voxel: float = 0.03
@@ -50,6 +53,7 @@ class RegistrationConfig:
     icp_normal_nn: int = 30
     icp_max_correspondence: float = 0.05
     icp_min_fitness: float = 0.3  # below this the ICP result is not trusted over Gauss-Newton
+    icp_min_correspondences: int = 50  # fewer: the edge's information comes from the keypoint inliers
     icp_max_shift_m: float = 0.10  # ICP may move the keypoint pose by at most this ...
     icp_max_shift_deg: float = 5.0  # ... and this, else it slid to a wrong minimum
     icp_keypoint_noise: float = 0.005  # m, floor of the keypoint noise in ICP's agreement test
@@ -64,7 +68,9 @@ class RegistrationConfig:
     object_min_points: int = 15
     object_use_symmetric: bool = False  # symmetric objects are ambiguous: excluded by default
     object_top_k: int = 1
-    object_init: str = "procrustes"  # procrustes (from the per-frame fit) | zero (the release)
+    object_init: ObjectInit = "procrustes"  # procrustes (from the per-frame fit) | zero (the release)
+    # Embedding thresholds tried in turn when keypoints give nothing (those above the context's own).
+    object_threshold_widening: tuple = (0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0)
 
 
 @dataclass
@@ -77,7 +83,14 @@ class GraphConfig:
     loop_near_frames: int = 20
     loop_near_max_translation: float = 0.6
     loop_far_max_translation: float = 1.5
-    robust: str = "gnc"  # gnc (TLS, odometry known inliers) | cauchy | huber | none
+    robust: Robust = "gnc"  # gnc (TLS, certain edges known inliers) | cauchy | huber | dcs | none
+    cauchy_k: float = 1.0  # robust kernel widths, in whitened residual units
+    huber_k: float = 1.345
+    dcs_phi: float = 1.0
+    gnc_min_weight: float = 0.5  # an uncertain edge GNC weighs below this is reported as rejected
+    edge_sigma_t: float = 0.05  # m, translation tolerance of a registered edge (sets its information scale)
+    constant_velocity_sigma_deg: float = 20.0  # a guessed edge, weak enough to be overruled ...
+    constant_velocity_sigma_m: float = 0.5  # ... for a frame nothing registers to
     max_all_pairs: int = 300  # register every pair while the count stays below this
     candidates_per_frame: int = 6  # beyond that budget: loop candidates per frame
     min_loop_fitness: float = 0.3  # ICP fitness a loop closure needs (0 disables)
@@ -93,7 +106,7 @@ class GraphConfig:
 
 @dataclass
 class ObjectSourceConfig:
-    source: str = "none"  # none | gt (omslam synth truth, or Scan2CAD with scan2cad set) | network
+    source: ObjectSource = "none"  # none | gt (omslam synth truth, or Scan2CAD with scan2cad set) | network
     scan2cad: str | None = None  # full_annotations.json
     noc_noise: float = 0.0  # perturbation knobs, to emulate an imperfect network
     scale_error: float = 0.0
@@ -101,7 +114,7 @@ class ObjectSourceConfig:
     seed: int = 0
     noc_weights: str | None = None  # --objects network: model_sym.pth or an omslam NOC checkpoint
     id_weights: str | None = None  # the all_5/ folder or an omslam identification checkpoint
-    device: str = "auto"  # auto | cpu | cuda
+    device: Device = "auto"  # auto | cpu | cuda
     trust_checkpoint: bool = False  # allow checkpoints that need arbitrary code to unpickle
     partial_load: bool = False  # accept checkpoints with missing / unexpected / mis-shaped tensors
 
@@ -112,7 +125,7 @@ class ObjectSourceConfig:
 
 @dataclass
 class RunConfig:
-    preset: str = "tum"
+    preset: PresetName = "tum"
     stride: int = 30
     start: int = 0
     end: int | None = None
@@ -122,6 +135,7 @@ class RunConfig:
     graph: GraphConfig = field(default_factory=GraphConfig)
     objects: ObjectSourceConfig = field(default_factory=ObjectSourceConfig)
     mesh: bool = True
+    mesh_depth_max: float = 3.0  # m, depth fused into mesh.ply (ScanNet preset: 4)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -132,44 +146,137 @@ def preset(name: str) -> RunConfig:
     if name == "tum":
         return RunConfig(preset="tum", stride=30)
     if name == "scannet":
-        return RunConfig(preset="scannet", stride=20,
+        return RunConfig(preset="scannet", stride=20, mesh_depth_max=4.0,
                          graph=GraphConfig(odometry_uncertain_above=0.50, loop_filters=True))
-    raise OmslamError("--preset", f"unknown preset {name!r}; choose tum or scannet")
+    raise ConfigError("preset", f"unknown preset {name!r}; choose tum or scannet")
 
 
-PRESETS = ("tum", "scannet")
+# --------------------------------------------------------------------------------------- validation
 
 
-def _merge(obj, updates: dict, where: str):
+def _describe(tp) -> str:
+    if get_origin(tp) is Literal:
+        return "one of " + ", ".join(str(a) for a in get_args(tp))
+    if _optional(tp) is not None:
+        return _describe(_optional(tp)) + " or null"
+    return {int: "a whole number", float: "a number", bool: "true or false", str: "text",
+            tuple: "a list"}.get(tp, str(tp))
+
+
+def _optional(tp):
+    """T for ``T | None``, else None."""
+    if get_origin(tp) in (Union, types.UnionType):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        if len(args) == 1 and type(None) in get_args(tp):
+            return args[0]
+    return None
+
+
+def coerce(value: Any, tp, field_name: str) -> Any:
+    """``value`` as type ``tp`` (a field's annotation), or a ConfigError naming the field."""
+    inner = _optional(tp)
+    if inner is not None:
+        return None if value is None else coerce(value, inner, field_name)
+    bad = ConfigError(field_name, f"expected {_describe(tp)}, got {value!r}")
+    if get_origin(tp) is Literal:
+        if value not in get_args(tp):
+            raise bad
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise bad
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise bad
+        return value
+    if tp is tuple:
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                            for v in value):
+            raise bad
+        return tuple(float(v) for v in value)
+    if tp is dict:
+        if not isinstance(value, dict):
+            raise bad
+        return value
+    return value
+
+
+# Settings with a lower bound (the rest are only type-checked).
+MINIMUMS = {"stride": 1, "start": 0, "max_frames": 2, "features.max_keypoints": 1, "registration.min_inliers": 3,
+            "registration.gn_iterations": 1, "registration.icp_voxel": 1e-4, "graph.bridge_gap": 1,
+            "graph.max_all_pairs": 0, "graph.candidates_per_frame": 1, "mesh_depth_max": 0.1}
+
+
+def validate(obj, prefix: str = ""):
+    """Check (and coerce: ints to floats, lists to tuples) every field of a config dataclass
+    against its annotation; a ConfigError names the dotted field and the expected type."""
+    hints = get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        name = prefix + f.name
+        if dataclasses.is_dataclass(value):
+            validate(value, name + ".")
+        else:
+            value = coerce(value, hints[f.name], name)
+            low = MINIMUMS.get(name)
+            if low is not None and value is not None and value < low:
+                raise ConfigError(name, f"must be at least {low}, got {value!r}")
+            setattr(obj, f.name, value)
+    return obj
+
+
+def _merge(obj, updates: dict, prefix: str):
     for key, value in updates.items():
-        if not hasattr(obj, key):
-            raise OmslamError(where, f"unknown setting {key!r}")
+        name = prefix + str(key)
+        if not isinstance(key, str) or key.startswith("_") or not hasattr(obj, key):
+            raise ConfigError(name, "unknown setting")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
-                raise OmslamError(where, f"setting {key!r} must be a mapping")
-            _merge(current, value, where)
+                raise ConfigError(name, "must be a mapping of settings")
+            _merge(current, value, name + ".")
         else:
             setattr(obj, key, value)
     return obj
 
 
-def apply_overrides(conf: RunConfig, updates: dict[str, Any], where: str = "config") -> RunConfig:
-    return _merge(conf, updates, where)
+def apply_overrides(conf: RunConfig, updates: dict[str, Any]) -> RunConfig:
+    """Set nested settings from a mapping (``{"graph": {"robust": "huber"}}``) or dotted keys
+    (``{"graph.robust": "huber"}``), then validate the whole configuration."""
+    nested: dict[str, Any] = {}
+    for key, value in updates.items():
+        parts = str(key).split(".")
+        d = nested
+        for part in parts[:-1]:
+            d = d.setdefault(part, {})
+        d[parts[-1]] = value
+    return validate(_merge(conf, nested, ""))
 
 
 def load_config_file(path: str | Path, base: RunConfig | None = None) -> RunConfig:
     path = Path(path)
     if not path.is_file():
-        raise OmslamError(path, "config file is missing")
+        raise InputError(path, "config file is missing")
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise OmslamError(path, f"not valid YAML ({exc.__class__.__name__})") from None
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"not valid YAML ({exc.__class__.__name__})") from None
     if not isinstance(data, dict):
-        raise OmslamError(path, "config must be a mapping")
-    conf = base or preset(data.get("preset", "tum"))
-    return apply_overrides(conf, data, str(path))
+        raise InputError(path, "config must be a mapping")
+    try:
+        conf = base or preset(data.get("preset", "tum"))
+        return apply_overrides(conf, data)
+    except ConfigError as exc:
+        raise InputError(path, f"{exc.field}: {exc.problem}") from None
 
 
 def dump_config(conf: RunConfig) -> str:

@@ -1,4 +1,9 @@
-"""omslam's one error type: what went wrong, and with which file."""
+"""omslam's errors: what went wrong, and with which file or setting.
+
+``InputError`` names a file or folder; ``ConfigError`` names a configuration field
+(``stride``, ``graph.robust``): the CLI shows the flag that sets it. Both print as one line,
+``WHERE: PROBLEM``, and the CLI exits with code 2 without a traceback.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +11,7 @@ from pathlib import Path
 
 
 class OmslamError(Exception):
-    """A problem with the user's input or output, reported as one line ``PATH: PROBLEM``.
-
-    The CLI prints it without a traceback and exits with code 2.
-    """
+    """A problem with the user's input, output or settings, reported as one line ``WHERE: PROBLEM``."""
 
     def __init__(self, path: str | Path | None, problem: str):
         self.path = None if path is None else str(path)
@@ -18,3 +20,16 @@ class OmslamError(Exception):
 
     def __str__(self) -> str:
         return self.problem if self.path is None else f"{self.path}: {self.problem}"
+
+
+class InputError(OmslamError):
+    """A file or folder that cannot be read or written, or does not hold what it should."""
+
+
+class ConfigError(OmslamError):
+    """A setting with a bad value; ``field`` is its dotted name in the run configuration (or the
+    name of the function argument for library calls outside a run)."""
+
+    def __init__(self, field: str, problem: str):
+        self.field = field
+        super().__init__(field, problem)

@@ -38,7 +38,10 @@ def test_batch_runs_skips_and_reports(manifest, tmp_path):
     assert s["desk"]["status"] == "ok" and float(s["desk"]["ate_rmse_m"]) < 0.02
     assert s["synth"]["status"] == "ok" and int(s["synth"]["frames"]) == 4
     assert s["broken"]["status"] == "failed" and "does not exist" in s["broken"]["error"]
-    assert (out / "summary.md").read_text().count("|") > 10
+    md = (out / "summary.md").read_text().splitlines()
+    desk_row = next(line for line in md if line.startswith("| desk |"))
+    assert f"| {float(s['desk']['ate_rmse_m']) * 100:.2f} |" in desk_row and "| ok |" in desk_row
+    assert next(line for line in md if line.startswith("| broken |")).count("does not exist") == 1
     res = runner.invoke(app, ["batch", str(manifest), "--out", str(out), "--jobs", "2"])
     s2 = rows(out / "summary.csv")
     assert s2["desk"]["status"] == "skipped" and s2["synth"]["status"] == "skipped"

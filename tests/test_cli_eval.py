@@ -67,7 +67,8 @@ def test_eval_unknown_alignment(est_file):
     assert res.exit_code == 2 and "unknown alignment" in res.output
 
 
-def test_help_reads_well():
-    assert runner.invoke(app, ["--help"]).exit_code == 0
-    h = runner.invoke(app, ["eval", "--help"])
-    assert h.exit_code == 0 and "--align" in h.output
+def test_version():
+    from omslam import __version__
+
+    res = runner.invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.output.strip() == f"omslam {__version__}"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from omslam.evaluation.association import associate_evo, associate_tum
+from omslam.trajectory import associate_evo, associate_tum
 from omslam.evaluation.metrics import ate, match, rpe
 from omslam.trajectory import Trajectory, read_tum
 

@@ -91,13 +91,12 @@ def test_unwritable_and_wrong_suffix(tmp_path):
     assert res.exit_code == 2 and ".ply" in res.output
 
 
-def test_fuse_run_folder_and_compare_gt(tmp_path):
-    res = runner.invoke(app, ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--no-mesh",
-                              "--out", str(tmp_path / "r")])
+def test_fuse_run_folder_and_compare_gt(demo_run, tmp_path):
+    run_dir, _ = demo_run
+    mesh = tmp_path / "again.ply"
+    res = runner.invoke(app, ["fuse", str(run_dir), "--compare-gt", "--voxel", "0.02", "--out", str(mesh)])
     assert res.exit_code == 0, res.output
-    res = runner.invoke(app, ["fuse", str(tmp_path / "r"), "--compare-gt", "--voxel", "0.02"])
-    assert res.exit_code == 0, res.output
-    rep = json.loads((tmp_path / "r" / "mesh_report.json").read_text())
+    rep = json.loads((tmp_path / "again_report.json").read_text())
     assert rep["frames_fused"] == 9  # every frame, not only the 5 keyframes
     a = rep["accuracy"]
     assert a["aligned"] and a["fscore"] > 0.9 and a["chamfer_m"] < 0.03

@@ -24,7 +24,8 @@ from omslam.cli import app
 from omslam.errors import OmslamError
 from omslam.objects import checkpoints as ck
 from omslam.objects.idnet import IDNet, IDNetConfig, crop_window, crops
-from omslam.objects.nocnet import NOC_PRESETS, LevelROIAlign, NOCNet, UnroundedAnchors, pixel_grid
+from omslam.objects.nocnet import NOC_PRESETS, LevelROIAlign, NOCNet, UnroundedAnchors
+from omslam.objects.preprocess import pixel_grid
 from omslam.objects.preprocess import colour_depth, colour_normals, noc_inputs, pad_batch
 
 FIXTURES = Path(__file__).parent / "fixtures" / "checkpoints"
@@ -354,7 +355,8 @@ def tiny_synth(tmp_path_factory):
 
 
 def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
-    from omslam.objects.training import TrainConfig, open_dataset, train
+    from omslam.objects.dataset import open_dataset
+    from omslam.objects.training import TrainConfig, train
 
     ds = open_dataset([tiny_synth])
     conf = TrainConfig(iterations=16, batch=2, lr=1e-3, warmup=4, save_every=8, val_every=1000, seed=1)
@@ -372,7 +374,8 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
 
 
 def test_objectid_training_lowers_the_triplet_loss(tiny_synth, tmp_path):
-    from omslam.objects.training import TrainConfig, open_dataset, train
+    from omslam.objects.dataset import open_dataset
+    from omslam.objects.training import TrainConfig, train
 
     ds = open_dataset([tiny_synth])
     conf = TrainConfig(network="objectid", iterations=10, batch=3, lr=1e-3, warmup=2, save_every=100,
@@ -423,7 +426,7 @@ def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_pat
 def truth_record(frame, truth) -> dict:
     """Ground-truth objects in the network's output format (cache arrays, 32 x 32 grids)."""
     from omslam.objects.observation import mask_box
-    from omslam.synth.scene import SYMMETRIES
+    from omslam.objects.classes import SYMMETRIES
 
     boxes = np.array([mask_box(o.mask) for o in truth], np.float32).reshape(-1, 4)
     uv = pixel_grid(torch.from_numpy(boxes), 32).permute(0, 2, 3, 1).numpy()
@@ -451,12 +454,15 @@ def test_network_observations_feed_the_object_term(tiny_synth):
     frame = seq[0]
     truth = SynthTruth(tiny_synth)(frame, seq.records[0].name)
     assert truth
+    compared = 0
     for net_obs, gt in zip(observations(truth_record(frame, truth)), truth):
         ok_net, ok_gt = sample(net_obs, frame.depth, frame.K), sample(gt, frame.depth, frame.K)
         assert ok_net == ok_gt
         if ok_net:
             # same object pose from either sampling
             assert np.allclose(net_obs.pose[:3, 3], gt.pose[:3, 3], atol=0.02)
+            compared += 1
+    assert compared > 0  # at least one object survived sampling, so the poses were compared
 
 
 class TruthPredictor:
@@ -465,7 +471,7 @@ class TruthPredictor:
 
     def __init__(self, ds, frames, noc_shift=0.0, class_shift=0):
         from omslam.objects.evaluate import _pick
-        from omslam.objects.training import frame_truth
+        from omslam.objects.dataset import frame_truth
 
         self.conf = NOC_PRESETS["cpu_small"]
         self.training = False
@@ -489,7 +495,7 @@ class TruthPredictor:
 
 def test_noc_evaluation_scores_truth_perfectly_and_errors_as_errors(tiny_synth):
     from omslam.objects.evaluate import evaluate_noc
-    from omslam.objects.training import open_dataset
+    from omslam.objects.dataset import open_dataset
 
     ds = open_dataset([tiny_synth])
     perfect = evaluate_noc(TruthPredictor(ds, 4), ds, 4)
@@ -550,10 +556,13 @@ def test_cuda_is_refused_clearly_without_a_gpu():
         pick_device("cuda")
 
 
-def test_module_entry_point_lists_the_new_commands():
-    out = subprocess.run([sys.executable, "-m", "omslam", "--help"], capture_output=True, text=True).stdout
-    for cmd in ("objects", "checkpoints", "train"):
-        assert cmd in out
+def test_module_entry_point_runs_the_commands():
+    """``python -m omslam`` reaches each network command (a command that exists parses its own
+    options: a missing required argument is a usage error naming it, not "No such command")."""
+    for cmd in ("objects", "checkpoints check", "train noc"):
+        cp = subprocess.run([sys.executable, "-m", "omslam", *cmd.split()], capture_output=True, text=True)
+        assert cp.returncode == 2 and "Missing argument" in cp.stderr, cp.stderr
+        assert "No such command" not in cp.stderr
 
 
 def test_training_on_scannet_layout_with_scan2cad_annotations(tmp_path):
@@ -562,7 +571,7 @@ def test_training_on_scannet_layout_with_scan2cad_annotations(tmp_path):
     from scipy.spatial.transform import Rotation
 
     from omslam.objects.sources import SHAPENET_CLASSES
-    from omslam.objects.training import frame_truth, open_dataset
+    from omslam.objects.dataset import frame_truth, open_dataset
     from omslam.synth.generate import SynthConfig, generate
 
     root = tmp_path / "scene0007_00"

@@ -9,7 +9,7 @@ from omslam.data import open_sequence
 from omslam.data.frame import Frame
 from omslam.features import extract
 from omslam.geometry import make_pose, pose_error, relative
-from omslam.graph.filters import decide
+from omslam.graph.filters import Rule, decide
 from omslam.config import GraphConfig
 from omslam.objects.matching import match_objects
 from omslam.objects.observation import ObjectObservation, sample
@@ -31,7 +31,7 @@ def orbit(tmp_path_factory):
 
 def prepared(seq, src, k, conf):
     f = seq[k]
-    return prepare_frame(f, extract(f.color, FeatureConfig("sift").extractor_conf()), conf,
+    return prepare_frame(f, extract(f.color, FeatureConfig("sift")), conf,
                          src(f, seq.records[k].name) if src else None)
 
 
@@ -86,7 +86,7 @@ def test_object_filters_reject_far_or_degenerate_objects():
     conf = GraphConfig(loop_filters=True, chain_check=False, min_loop_fitness=0)
     base = dict(i=0, j=5, T_ij=make_pose(np.eye(3), [0.3, 0, 0]), success=True, used_objects=True)
     far = PairResult(**base, objects=[{"class": "sofa", "extent": [1, 1, 1], "z_i": 3.0, "z_j": 2.6}])
-    assert not decide(0, 5, far, conf).accepted and "object filter" in decide(0, 5, far, conf).decided_by
+    assert not decide(0, 5, far, conf).accepted and decide(0, 5, far, conf).rule is Rule.OBJECT_FILTER
     flat = PairResult(**base, objects=[{"class": "sofa", "extent": [1, 0.01, 1], "z_i": 1.0, "z_j": 1.2}])
     assert not decide(0, 5, flat, conf).accepted
     good = PairResult(**base, objects=[{"class": "sofa", "extent": [1, 0.5, 1], "z_i": 1.9, "z_j": 3.0}])

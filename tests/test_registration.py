@@ -8,7 +8,7 @@ from omslam.data.frame import Frame
 from omslam.features import extract
 from omslam.geometry import make_pose, pose_error, relative
 from omslam.registration.energy import KeypointBlock, PoseVariable, Problem
-from omslam.registration.kabsch import kabsch, kabsch_filter
+from omslam.geometry.kabsch import kabsch, kabsch_filter
 from omslam.registration.pairwise import prepare_frame, register_pair
 
 from conftest import FR1, FR3
@@ -83,7 +83,7 @@ def fr1():
 
 def prepared(frame, extractor="aliked", conf=None):
     conf = conf or RegistrationConfig()
-    return prepare_frame(frame, extract(frame.color, FeatureConfig(extractor).extractor_conf()), conf)
+    return prepare_frame(frame, extract(frame.color, FeatureConfig(extractor)), conf)
 
 
 @pytest.mark.parametrize("extractor", ["aliked", "sift"])

@@ -7,17 +7,23 @@ import pytest
 from typer.testing import CliRunner
 
 from omslam.cli import app
-from omslam.config import preset
+from omslam.config import GraphConfig, preset
 from omslam.data import open_sequence
 from omslam.geometry import make_pose
 from omslam.graph.posegraph import Edge, optimize
 from omslam.pipeline import run as run_mod
+from omslam.pipeline.outputs import write_run_folder
 from omslam.pipeline.run import run
 from omslam.trajectory import read_tum
 
 from conftest import FR1
 
 runner = CliRunner()
+
+
+def run_folder(conf, seq, out):
+    """What omslam run does: the stages, then the run folder."""
+    return write_run_folder(run(conf, seq, out), out)
 
 
 def sift_conf(stride=2):
@@ -27,17 +33,15 @@ def sift_conf(stride=2):
     return conf
 
 
-def test_end_to_end_fr1_desk9_aliked(tmp_path):
+def test_end_to_end_fr1_desk9_aliked(demo_run):
     """Every output of the run folder, and an ATE well under the off-the-shelf baselines' scale.
 
     Bound: on these 9 frames Open3D odometry, a SIFT chain and Open3D multiway reach 0.23-0.30 cm
     (peers.md) and a motionless camera 3.6 cm; 1 cm separates working from broken with margin.
     """
-    res = runner.invoke(app, ["run", str(FR1), "--stride", "2", "--out", str(tmp_path / "r")])
-    assert res.exit_code == 0, res.output
-    out = tmp_path / "r"
+    out, output = demo_run
     for name in ("trajectory.txt", "config.yaml", "pose_graph.g2o", "edges.csv", "report.json", "report.md",
-                 "trajectory.png"):
+                 "trajectory.png", "mesh.ply", "mesh.png"):
         assert (out / name).is_file(), name
     traj = read_tum(out / "trajectory.txt")
     assert len(traj) == 5
@@ -49,7 +53,8 @@ def test_end_to_end_fr1_desk9_aliked(tmp_path):
     assert report["summary"]["pairs_tried"] == 10  # all pairs of 5 frames
     rows = list(csv.DictReader((out / "edges.csv").open()))
     assert len(rows) == 10 and all(r["decided_by"] for r in rows)
-    assert "ATE rmse" in res.output
+    # The README's first command prints the ATE it measured.
+    assert f"{ate * 100:.2f} cm over 5 poses" in output
     import gtsam
 
     graph, values = gtsam.readG2o(str(out / "pose_graph.g2o"), True)
@@ -70,16 +75,16 @@ def test_rerun_resumes_and_is_deterministic(tmp_path, monkeypatch):
 
     monkeypatch.setattr(run_mod, "registered", dying)
     with pytest.raises(KeyboardInterrupt):
-        run(conf, FR1, tmp_path / "r", full_sequence=full)
+        run_folder(conf, full, tmp_path / "r")
     assert not (tmp_path / "r" / "trajectory.txt").exists()
     monkeypatch.setattr(run_mod, "registered", real)
-    s = run(conf, FR1, tmp_path / "r", full_sequence=full)
+    s = run_folder(conf, full, tmp_path / "r")
     assert s.pairs_cached == 3 and s.pairs_tried == 10
     first = (tmp_path / "r" / "trajectory.txt").read_text()
-    s2 = run(conf, FR1, tmp_path / "r", full_sequence=full)
+    s2 = run_folder(conf, full, tmp_path / "r")
     assert s2.pairs_cached == s2.pairs_tried
     assert (tmp_path / "r" / "trajectory.txt").read_text() == first
-    fresh = run(conf, FR1, tmp_path / "fresh", full_sequence=full)
+    fresh = run_folder(conf, full, tmp_path / "fresh")
     assert (tmp_path / "fresh" / "trajectory.txt").read_text() == first
     assert fresh.pairs_cached == 0
 
@@ -91,7 +96,7 @@ def test_unregistrable_frame_still_gives_complete_trajectory(tmp_path):
     shutil.copytree(FR1, d)
     rgb = sorted((d / "rgb").glob("*.png"))
     cv2.imwrite(str(rgb[4]), np.full((480, 640, 3), 90, np.uint8))  # keyframe 2: no texture at all
-    s = run(sift_conf(), d, tmp_path / "r", full_sequence=open_sequence(d))
+    s = run_folder(sift_conf(), open_sequence(d), tmp_path / "r")
     traj = read_tum(tmp_path / "r" / "trajectory.txt")
     assert len(traj) == 5 and np.all(np.isfinite(traj.positions))
     assert s.odometry_failed == 2 and s.constant_velocity == 1
@@ -121,20 +126,20 @@ def test_gnc_rejects_an_injected_false_loop_closure():
               Edge(2, 9, np.linalg.inv(gt[2]) @ gt[9], info, False, "loop")]
     false = make_pose(Rotation.from_rotvec([0.4, 0, 0]).as_matrix(), [0.8, -0.5, 0.3])
     edges.append(Edge(3, 8, false, info, False, "loop"))
-    g = optimize(n, edges, "gnc")
+    g = optimize(n, edges, GraphConfig(robust="gnc"))
     assert g.weights[(3, 8)] < 0.5
     assert g.weights[(0, 11)] > 0.5 and g.weights[(2, 9)] > 0.5
     err = np.linalg.norm(g.poses[:, :3, 3] - gt[:, :3, 3], axis=1).max()
-    plain = optimize(n, edges, "none")
+    plain = optimize(n, edges, GraphConfig(robust="none"))
     err_plain = np.linalg.norm(plain.poses[:, :3, 3] - gt[:, :3, 3], axis=1).max()
     assert err < 0.05 < err_plain
 
 
 @pytest.mark.parametrize("args, msg", [
     (["--stride", "20"], "leaves 1 of 9 frames"),
-    (["--stride", "0"], "at least 1"),
-    (["--matcher", "orb"], "unknown matcher"),
-    (["--objects", "magic"], "not available"),
+    (["--stride", "0"], "--stride: must be at least 1"),
+    (["--matcher", "orb"], "--matcher: expected one of aliked, disk, sift, got 'orb'"),
+    (["--objects", "magic"], "--objects: expected one of none, gt, network"),
     (["--objects", "network", "--stride", "2"], "needs both networks"),
     (["--objects", "gt", "--stride", "2"], "no object ground truth"),
 ])
@@ -176,17 +181,9 @@ def test_pairs_command(tmp_path):
     assert res.exit_code == 2 and "outside 0..8" in res.output
 
 
-def test_demo_command(tmp_path):
-    """The README's first command: the whole pipeline on the shipped frames, printing the ATE."""
-    res = runner.invoke(app, ["demo", "--out", str(tmp_path / "demo")])
-    assert res.exit_code == 0, res.output
-    assert "ATE rmse" in res.output and "cm over 5 poses" in res.output
-    assert (tmp_path / "demo" / "mesh.ply").is_file() and (tmp_path / "demo" / "mesh.png").is_file()
-
-
 def test_loop_closure_must_agree_with_the_odometry_chain():
     from omslam.config import GraphConfig
-    from omslam.graph.filters import decide
+    from omslam.graph.filters import Rule, decide
     from omslam.pipeline.run import chain_travel
     from omslam.registration.pairwise import PairResult
 
@@ -200,4 +197,4 @@ def test_loop_closure_must_agree_with_the_odometry_chain():
     path, turn = cum[5] - cum[1]
     assert decide(1, 5, agree, conf, expected, path, turn).accepted
     d = decide(1, 5, far, conf, expected, path, turn)
-    assert not d.accepted and d.decided_by.startswith("odometry consistency")
+    assert not d.accepted and d.rule is Rule.CHAIN_CONSISTENCY and d.message.startswith("odometry consistency")

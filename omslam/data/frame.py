@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Callable, Sequence as Seq
 
 import numpy as np
+
+from ..trajectory import Trajectory, read_tum
 
 
 @dataclass(frozen=True)
@@ -78,3 +81,13 @@ class Sequence:
         if max_frames is not None:
             picked = picked[:max_frames]
         return replace(self, records=list(picked))
+
+
+def groundtruth(seq: Sequence) -> Trajectory | None:
+    """The full ground truth: TUM's groundtruth.txt, else the frames' own valid poses."""
+    if seq.dataset == "tum" and seq.groundtruth_path and Path(seq.groundtruth_path).is_file():
+        return read_tum(seq.groundtruth_path)
+    recs = [r for r in seq.records if r.pose is not None]
+    if len(recs) < 3:
+        return None
+    return Trajectory.from_poses([r.timestamp for r in recs], [r.pose for r in recs])

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import OmslamError
-from ..evaluation.association import associate_tum
+from ..trajectory import associate_tum
 from ..trajectory import read_tum
 from .frame import FrameRecord, Sequence
 from .images import check_same_size, read_color, read_depth

@@ -6,11 +6,11 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ..errors import OmslamError
+from ..errors import ConfigError, OmslamError
 from ..geometry import invert
 from ..trajectory import Trajectory
 from .alignment import Alignment, align
-from .association import ASSOCIATIONS
+from ..trajectory import ASSOCIATIONS
 
 MIN_MATCHED = 3
 DELTA_UNITS = ("frames", "seconds", "meters")
@@ -103,7 +103,7 @@ def _rpe_pairs(m: Matched, delta: float, unit: str, all_pairs: bool) -> list[tup
     if unit == "frames":
         d = int(delta)
         if d < 1 or d != delta:
-            raise OmslamError("--delta", "a delta in frames must be a whole number >= 1")
+            raise ConfigError("delta", "a delta in frames must be a whole number >= 1")
         return [(i, i + d) for i in range(n - d)] if all_pairs else _chain(list(range(0, n, d)))
     if unit == "seconds":
         along = m.gt.stamps - m.gt.stamps[0]
@@ -111,9 +111,9 @@ def _rpe_pairs(m: Matched, delta: float, unit: str, all_pairs: bool) -> list[tup
         # Path length along the estimate, as evo measures it by default (pairs_from_reference=False).
         along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(m.est.positions, axis=0), axis=1))]
     else:
-        raise OmslamError("--delta-unit", f"unknown unit {unit!r}; choose from {', '.join(DELTA_UNITS)}")
+        raise ConfigError("delta_unit", f"unknown unit {unit!r}; choose from {', '.join(DELTA_UNITS)}")
     if not delta > 0:
-        raise OmslamError("--delta", "must be positive")
+        raise ConfigError("delta", "must be positive")
     if all_pairs:
         j = np.searchsorted(along, along + delta, side="left")
         return [(i, int(k)) for i, k in enumerate(j) if k < n]
@@ -128,7 +128,7 @@ def rpe(m: Matched, delta: float = 1, unit: str = "frames", all_pairs: bool = Fa
     """E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j) over pose pairs ``delta`` apart (Q ground truth, P estimate)."""
     pairs = _rpe_pairs(m, delta, unit, all_pairs)
     if not pairs:
-        raise OmslamError("--delta", f"no pose pairs are {delta} {unit} apart in the matched trajectory")
+        raise ConfigError("delta", f"no pose pairs are {delta} {unit} apart in the matched trajectory")
     Q, P = m.gt.poses(), m.est.poses()
     te, re = [], []
     for i, j in pairs:

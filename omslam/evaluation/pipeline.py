@@ -6,22 +6,22 @@ from pathlib import Path
 
 from rich.console import Console
 
-from ..errors import OmslamError
+from ..errors import ConfigError, OmslamError
 from ..io import write_json
 from ..trajectory import Trajectory, read_tum
 from .alignment import ALIGNMENTS
-from .association import ASSOCIATIONS
+from ..trajectory import ASSOCIATIONS
 from .metrics import AteResult, ate, match, rpe
 from .report import plot_ate, result_dict, stats_table, write_evo_zip
 
 
 def check_options(align: str, association: str, max_diff: float) -> None:
     if align not in ALIGNMENTS:
-        raise OmslamError("--align", f"unknown alignment {align!r}; choose from {', '.join(ALIGNMENTS)}")
+        raise ConfigError("align", f"unknown alignment {align!r}; choose from {', '.join(ALIGNMENTS)}")
     if association not in ASSOCIATIONS:
-        raise OmslamError("--association", f"unknown rule {association!r}; choose tum or evo")
+        raise ConfigError("association", f"unknown rule {association!r}; choose tum or evo")
     if not max_diff > 0:
-        raise OmslamError("--max-diff", "must be positive")
+        raise ConfigError("max_diff", "must be positive")
 
 
 def evaluate(est: Trajectory, gt: Trajectory, *, align="se3", max_diff=0.02, offset=0.0, association="tum",

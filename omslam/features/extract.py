@@ -7,12 +7,16 @@ configuration is part of the cache key.
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import torch
 
+from ..config import FeatureConfig
+from ..errors import InputError
 from .weights import weight_file
 
 EXTRACTORS: dict[str, dict] = {
@@ -60,7 +64,7 @@ def _aliked(model: str, max_keypoints: int, detection_threshold: float, nms_radi
     # dkd.hw_grid is a coordinate buffer the detector builds itself.
     bad = [k for k in missing if k != "dkd.hw_grid"] + list(unexpected)
     if bad:
-        raise RuntimeError(f"ALIKED weights {model} do not fit: {bad[:5]}")
+        raise InputError(weight_file(f"{model}.pth"), f"ALIKED weights do not fit the network: {bad[:5]}")
     return net.eval().to(device())
 
 
@@ -119,6 +123,18 @@ def _extract_sift(color: np.ndarray, conf: dict) -> Features:
 _EXTRACT = {"aliked": _extract_aliked, "disk": _extract_disk, "sift": _extract_sift}
 
 
-def extract(color: np.ndarray, conf: dict) -> Features:
-    """Keypoints of one [H x W x 3] uint8 RGB image with the configuration ``conf`` (see EXTRACTORS)."""
-    return _EXTRACT[conf["name"]](color, conf)
+def extractor_settings(conf: FeatureConfig) -> dict:
+    """The extractor's full settings: its preset in EXTRACTORS with the configured keypoint count."""
+    return dict(EXTRACTORS[conf.extractor], max_keypoints=conf.max_keypoints)
+
+
+def feature_key(conf: FeatureConfig) -> str:
+    """Short hash of what determines a frame's features (the feature cache key)."""
+    blob = json.dumps(extractor_settings(conf), sort_keys=True).encode()
+    return f"{conf.extractor}-{hashlib.sha1(blob).hexdigest()[:8]}"
+
+
+def extract(color: np.ndarray, conf: FeatureConfig) -> Features:
+    """Keypoints of one [H x W x 3] uint8 RGB image."""
+    settings = extractor_settings(conf)
+    return _EXTRACT[settings["name"]](color, settings)

@@ -8,15 +8,19 @@ import cv2
 import numpy as np
 import torch
 
+from ..config import FeatureConfig
+from ..errors import InputError
 from .extract import Features, device
 from .weights import weight_file
 
-MATCHERS: dict[str, dict] = {
-    "lightglue": {"name": "lightglue", "filter_threshold": 0.1, "depth_confidence": 0.95, "width_confidence": 0.99},
-    "ratio": {"name": "ratio", "ratio": 0.8, "mutual": True},
-}
 
-DEFAULT_MATCHER = {"aliked": "lightglue", "disk": "lightglue", "sift": "ratio"}
+
+def matcher_settings(conf: FeatureConfig) -> dict:
+    """LightGlue for the learned features, the ratio test for SIFT, with the configured settings."""
+    if conf.extractor == "sift":
+        return {"name": "ratio", "ratio": conf.sift_ratio, "mutual": conf.sift_mutual}
+    return {"name": "lightglue", "filter_threshold": conf.lightglue_filter_threshold,
+            "depth_confidence": conf.lightglue_depth_confidence, "width_confidence": conf.lightglue_width_confidence}
 
 
 @functools.lru_cache(maxsize=2)
@@ -36,7 +40,7 @@ def _lightglue(features: str, filter_threshold: float, depth_confidence: float, 
     # confidence_thresholds is a buffer LightGlue computes itself; nothing else may be missing.
     bad = [k for k in missing if k != "confidence_thresholds"] + list(unexpected)
     if bad:
-        raise RuntimeError(f"LightGlue weights for {features} do not fit: {bad[:5]}")
+        raise InputError(weight_file(f"{features}_lightglue.pth"), f"LightGlue weights do not fit the network: {bad[:5]}")
     return net.eval().to(device())
 
 
@@ -77,14 +81,14 @@ def _match_ratio(f0: Features, f1: Features, conf: dict):
     return np.array(pairs, np.int64), np.array(scores, np.float32)
 
 
-def match(f0: Features, f1: Features, extractor: str, conf: dict | None = None):
+def match(f0: Features, f1: Features, conf: FeatureConfig):
     """Matches [M x 2] (indices into f0, f1) and their scores [M], best first."""
-    conf = conf or MATCHERS[DEFAULT_MATCHER[extractor]]
+    settings = matcher_settings(conf)
     if len(f0) == 0 or len(f1) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
-    if conf["name"] == "lightglue":
-        m, s = _match_lightglue(f0, f1, extractor, conf)
+    if settings["name"] == "lightglue":
+        m, s = _match_lightglue(f0, f1, conf.extractor, settings)
     else:
-        m, s = _match_ratio(f0, f1, conf)
+        m, s = _match_ratio(f0, f1, settings)
     order = np.argsort(-s, kind="stable")
     return m[order], s[order]

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from ..errors import OmslamError
+from ..errors import ConfigError, OmslamError
 
 INTEGRATORS = ("scalable", "vbg")
 
@@ -32,7 +32,7 @@ class FuseConfig:
 class Integrator:
     def __init__(self, conf: FuseConfig, K: np.ndarray, width: int, height: int):
         if conf.integrator not in INTEGRATORS:
-            raise OmslamError("--integrator", f"unknown integrator {conf.integrator!r}; choose scalable or vbg")
+            raise ConfigError("integrator", f"unknown integrator {conf.integrator!r}; choose scalable or vbg")
         self.conf, self.K = conf, K
         if conf.integrator == "scalable":
             self.vol = o3d.pipelines.integration.ScalableTSDFVolume(

@@ -8,8 +8,9 @@ import gtsam
 import numpy as np
 
 
+from ..config import GraphConfig
+
 PRIOR_SIGMA = 1e-4
-ROBUST = ("gnc", "cauchy", "huber", "dcs", "none")
 
 
 @dataclass
@@ -47,20 +48,23 @@ def chain_poses(n: int, edges: list[Edge]) -> np.ndarray:
     return np.stack(poses)
 
 
-def optimize(n: int, edges: list[Edge], robust: str = "gnc", initial: np.ndarray | None = None) -> GraphResult:
-    """Optimize keyframe poses; certain edges are Gaussian (GNC known inliers), uncertain ones robust."""
-    if robust not in ROBUST:
-        raise ValueError(f"robust must be one of {ROBUST}")
+def robust_kernel(conf: GraphConfig):
+    m = gtsam.noiseModel.mEstimator
+    return {"cauchy": lambda: m.Cauchy.Create(conf.cauchy_k), "huber": lambda: m.Huber.Create(conf.huber_k),
+            "dcs": lambda: m.DCS.Create(conf.dcs_phi)}[conf.robust]()
+
+
+def optimize(n: int, edges: list[Edge], conf: GraphConfig, initial: np.ndarray | None = None) -> GraphResult:
+    """Optimize keyframe poses; certain edges are Gaussian (GNC known inliers), uncertain ones robust
+    (``conf.robust``)."""
+    robust = conf.robust
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA)))
     known, uncertain_idx = [0], {}
     for e in edges:
         noise = gtsam.noiseModel.Gaussian.Information(e.information)
         if not e.certain and robust in ("cauchy", "huber", "dcs"):
-            k = {"cauchy": gtsam.noiseModel.mEstimator.Cauchy.Create(1.0),
-                 "huber": gtsam.noiseModel.mEstimator.Huber.Create(1.345),
-                 "dcs": gtsam.noiseModel.mEstimator.DCS.Create(1.0)}[robust]
-            noise = gtsam.noiseModel.Robust.Create(k, noise)
+            noise = gtsam.noiseModel.Robust.Create(robust_kernel(conf), noise)
         idx = graph.size()
         graph.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(e.T_ij), noise))
         (known.append(idx) if e.certain else uncertain_idx.__setitem__(idx, (e.i, e.j)))

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .losses import rotation_y, symmetry_angles
+from .dataset import frame_truth
 from .observation import mask_box
 
 
@@ -68,9 +69,8 @@ def _pick(ds, frames: int) -> list[tuple[int, int]]:
 
 @torch.no_grad()
 def evaluate_noc(model, ds, frames: int = 16) -> dict:
-    from ..synth.scene import SYMMETRIES
+    from .classes import SYMMETRIES
     from .preprocess import noc_inputs, resize_frame
-    from .training import frame_truth
 
     was_training = model.training
     model.eval()
@@ -139,7 +139,6 @@ def evaluate_id(model, ds, pairs: int = 16, min_gap: int = 10, min_pixels: int =
     of the same class (what matching does), ``top1_all`` all of its objects; each with its chance
     level (mean 1 / candidates). Also the median mean-squared embedding distance of true and false
     pairs, which is what the matching thresholds (0.03-0.05) are compared with."""
-    from .training import frame_truth
 
     was_training = model.training
     model.eval()

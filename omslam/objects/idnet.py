@@ -20,6 +20,7 @@ import torchvision
 from torch import Tensor, nn
 from torchvision.ops import FrozenBatchNorm2d
 
+from ..errors import ConfigError
 from .preprocess import DEPTH_COLOUR_RANGE_M, colour_depth
 
 
@@ -62,9 +63,9 @@ class IDNet(nn.Module):
         super().__init__()
         self.conf = conf = conf or IDNetConfig()
         if conf.trunk not in ("resnet18", "resnet34", "resnet50"):
-            raise ValueError(f"unknown trunk {conf.trunk!r}")
+            raise ConfigError("trunk", f"unknown trunk {conf.trunk!r}; choose resnet18, resnet34 or resnet50")
         if conf.crop_size < 112:  # the head needs at least 4 x 4 trunk cells (stride 32)
-            raise ValueError("crop_size must be at least 112")
+            raise ConfigError("crop_size", f"must be at least 112, got {conf.crop_size}")
         self.fg_net = _trunk(conf)
         width = 2048 if conf.trunk == "resnet50" else 512
         if conf.depth:

@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .preprocess import pixel_grid
+
 MIN_PROCRUSTES_POINTS = 10
 
 
@@ -40,7 +42,6 @@ def symmetry_angles(sym: int, bins_infinite: int) -> list[float]:
 
 def _gather_grid(boxes: Tensor, image: Tensor, size: int) -> Tensor:
     """Nearest-pixel values of ``image`` [C x H x W] at the lattice centres of each box -> [K x C x size x size]."""
-    from .nocnet import pixel_grid
 
     g = pixel_grid(boxes, size)
     u = g[:, 0].floor().long().clamp(0, image.shape[-1] - 1)

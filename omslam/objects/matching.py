@@ -9,9 +9,6 @@ from scipy.optimize import linear_sum_assignment
 
 from .observation import ObjectObservation
 
-WIDENING = (0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0)
-
-
 @dataclass
 class ObjectMatch:
     a: int  # index into frame i's observations

@@ -21,9 +21,9 @@ import numpy as np
 import torch
 
 from ..data.frame import Frame
-from ..errors import OmslamError
+from ..errors import ConfigError, OmslamError
 from ..io import atomic_path
-from ..synth.scene import CLASSES, SYMMETRIES
+from .classes import CLASSES, SYMMETRIES
 from .checkpoints import GET_WEIGHTS, load_id, load_noc
 from .idnet import crops
 from .observation import ObjectObservation
@@ -34,7 +34,7 @@ def pick_device(name: str = "auto") -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise OmslamError("--device", "CUDA was asked for but torch sees no GPU")
+        raise ConfigError("objects.device", "CUDA was asked for but torch sees no GPU")
     return torch.device(name)
 
 
@@ -49,11 +49,13 @@ def file_digest(path: Path) -> str:
 
 
 class NetworkObjects:
+    is_network = True  # the pipeline predicts every keyframe in batches before registration
+
     def __init__(self, noc_weights: str | Path | None, id_weights: str | Path | None, cache: str | Path | None = None,
                  device: str = "auto", trust: bool = False, partial: bool = False, batch: int = 4):
         if not noc_weights or not id_weights:
-            missing = "--noc-weights" if not noc_weights else "--id-weights"
-            raise OmslamError(missing, f"--objects network needs both networks' weights; {GET_WEIGHTS}")
+            missing = "objects.noc_weights" if not noc_weights else "objects.id_weights"
+            raise ConfigError(missing, f"the network object source needs both networks' weights; {GET_WEIGHTS}")
         self.noc_path, self.id_path = Path(noc_weights), Path(id_weights)
         for p in (self.noc_path, self.id_path):
             if not p.exists():

@@ -30,8 +30,10 @@ from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
 from torchvision.ops import FrozenBatchNorm2d, roi_align
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-from ..synth.scene import CLASSES
+from ..errors import ConfigError
+from .classes import CLASSES
 from .losses import noc_losses
+from .preprocess import pixel_grid
 
 MODALITIES = ("color", "depth", "normal")
 
@@ -91,7 +93,7 @@ def _norm_layer(kind: str):
         return lambda c: FrozenBatchNorm2d(c, eps=1e-5)
     if kind == "group":
         return lambda c: nn.GroupNorm(min(32, c // 4), c)
-    raise ValueError(f"unknown norm {kind!r}")
+    raise ConfigError("norm", f"unknown norm {kind!r}; choose frozen or group")
 
 
 def resnet_fpn(conf: NOCNetConfig) -> BackboneWithFPN:
@@ -99,7 +101,7 @@ def resnet_fpn(conf: NOCNetConfig) -> BackboneWithFPN:
     STRIDE_IN_1X1), which changes what the released weights compute."""
     builders = {"resnet50": torchvision.models.resnet50, "resnet18": torchvision.models.resnet18}
     if conf.backbone not in builders:
-        raise ValueError(f"unknown backbone {conf.backbone!r}; choose resnet18 or resnet50")
+        raise ConfigError("backbone", f"unknown backbone {conf.backbone!r}; choose resnet18 or resnet50")
     build = builders[conf.backbone]
     net = build(weights=None, norm_layer=_norm_layer(conf.norm))
     if conf.backbone == "resnet50":
@@ -246,16 +248,6 @@ class NOCRoIHeads(RoIHeads):
         return out, {}
 
 
-def pixel_grid(boxes: Tensor, size: int = 32) -> Tensor:
-    """Image coordinates (u, v) of the centres of a size x size lattice over each box:
-    [K x 4] -> [K x 2 x size x size]."""
-    t = (torch.arange(size, dtype=boxes.dtype, device=boxes.device) + 0.5) / size
-    x0, y0, x1, y1 = boxes.unbind(1)
-    u = x0[:, None] + t[None] * (x1 - x0)[:, None]
-    v = y0[:, None] + t[None] * (y1 - y0)[:, None]
-    return torch.stack([u[:, None, :].expand(-1, size, -1), v[:, :, None].expand(-1, -1, size)], dim=1)
-
-
 class NOCNet(nn.Module):
     """Inputs per image: a dict of modality -> [3 x H x W] (``preprocess.noc_inputs``); the normal
     input is at half resolution."""
@@ -265,7 +257,7 @@ class NOCNet(nn.Module):
         self.conf = conf = conf or NOCNetConfig()
         unknown = set(conf.modalities) - set(MODALITIES)
         if "color" not in conf.modalities or unknown:
-            raise ValueError(f"modalities must include color and be among {MODALITIES}")
+            raise ConfigError("modalities", f"must include color and be among {', '.join(MODALITIES)}")
         self.backbone = resnet_fpn(conf)
         if "depth" in conf.modalities:
             self.depth_backbone = resnet_fpn(conf)

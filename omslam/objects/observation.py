@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..geometry import backproject
-from ..registration.kabsch import kabsch, kabsch_filter
+from ..geometry.kabsch import kabsch, kabsch_filter
 
 GRID = 32
 

@@ -76,3 +76,13 @@ def resize_frame(color: np.ndarray, depth: np.ndarray, scale: float) -> tuple[np
     size = (int(round(w * scale)), int(round(h * scale)))
     return (cv2.resize(color, size, interpolation=cv2.INTER_AREA),
             cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST))
+
+
+def pixel_grid(boxes: torch.Tensor, size: int = 32) -> torch.Tensor:
+    """Image coordinates (u, v) of the centres of a size x size lattice over each box:
+    [K x 4] -> [K x 2 x size x size]."""
+    t = (torch.arange(size, dtype=boxes.dtype, device=boxes.device) + 0.5) / size
+    x0, y0, x1, y1 = boxes.unbind(1)
+    u = x0[:, None] + t[None] * (x1 - x0)[:, None]
+    v = y0[:, None] + t[None] * (y1 - y0)[:, None]
+    return torch.stack([u[:, None, :].expand(-1, size, -1), v[:, :, None].expand(-1, -1, size)], dim=1)

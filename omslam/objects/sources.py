@@ -17,9 +17,9 @@ import cv2
 import numpy as np
 
 from ..data.frame import Frame, Sequence
-from ..errors import OmslamError
+from ..errors import ConfigError, OmslamError
 from ..geometry import depth_to_points, invert
-from ..synth.scene import CLASSES
+from .classes import CLASSES
 from .observation import ObjectObservation
 
 SYMMETRY_FROM_SCAN2CAD = {"__SYM_NONE": "none", "__SYM_ROTATE_UP_2": "2-fold", "__SYM_ROTATE_UP_4": "4-fold",
@@ -163,7 +163,7 @@ def source_for(conf, seq: Sequence, cache: Path | None = None):
         return NetworkObjects(conf.noc_weights, conf.id_weights, cache, conf.device, conf.trust_checkpoint,
                               conf.partial_load)
     if conf.source != "gt":
-        raise OmslamError("--objects", f"object source {conf.source!r} is not available; choose {', '.join(OBJECT_SOURCES)}")
+        raise ConfigError("objects.source", f"object source {conf.source!r} is not available; choose {', '.join(OBJECT_SOURCES)}")
     if conf.scan2cad is not None:
         src = Scan2CADTruth(conf.scan2cad, Path(seq.root).stem)
     else:

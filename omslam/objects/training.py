@@ -21,14 +21,14 @@ import torch
 import yaml
 
 from ..data.frame import Sequence
-from ..errors import OmslamError
+from ..errors import ConfigError, OmslamError
 from ..geometry import backproject
 from ..io import write_json, write_text
 from . import checkpoints
 from .observation import ObjectObservation, mask_box, sample
 from .preprocess import noc_inputs, resize_frame
-from ..synth.scene import SYMMETRIES
-from .sources import Scan2CADTruth, SynthTruth
+from .classes import SYMMETRIES
+from .dataset import Dataset, frame_truth
 
 
 @dataclass
@@ -63,37 +63,6 @@ TRAIN_PRESETS = {
     "objectid-paper": TrainConfig(network="objectid", preset="release", iterations=50_000, batch=8,
                                   optimizer="sgd", lr=1e-4, warmup=0, min_gap=100, save_every=5000, val_every=5000),
 }
-
-
-@dataclass
-class Dataset:
-    """Frames with object truth: (sequence, truth source) pairs and the frame indices to use."""
-
-    sequences: list[tuple[Sequence, object]]
-    items: list[tuple[int, int]] = field(default_factory=list)  # (sequence index, frame index)
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-
-def open_dataset(roots: list[Path], scan2cad: Path | None = None) -> Dataset:
-    from ..data.open import open_sequence
-
-    seqs = []
-    for root in roots:
-        seq = open_sequence(root)
-        src = Scan2CADTruth(scan2cad, Path(seq.root).stem) if scan2cad else SynthTruth(seq.root)
-        seqs.append((seq, src))
-    items = [(s, k) for s, (seq, _) in enumerate(seqs) for k in range(len(seq))]
-    if not items:
-        raise OmslamError(roots[0], "no frames to train on")
-    return Dataset(seqs, items)
-
-
-def frame_truth(ds: Dataset, item: tuple[int, int]):
-    seq, src = ds.sequences[item[0]]
-    frame = seq[item[1]]
-    return frame, src(frame, seq.records[item[1]].name)
 
 
 # ----------------------------------------------------------------------------------------- NOC targets
@@ -155,7 +124,7 @@ def _optimizer(conf: TrainConfig, params):
         return torch.optim.SGD(params, lr=conf.lr, momentum=conf.momentum, weight_decay=conf.weight_decay)
     if conf.optimizer == "adam":
         return torch.optim.AdamW(params, lr=conf.lr, weight_decay=conf.weight_decay)
-    raise OmslamError("--optimizer", f"unknown optimizer {conf.optimizer!r}; choose adam or sgd")
+    raise ConfigError("optimizer", f"unknown optimizer {conf.optimizer!r}; choose adam or sgd")
 
 
 def _lr_at(conf: TrainConfig, step: int) -> float:
@@ -188,13 +157,13 @@ def build_network(conf: TrainConfig):
         from .nocnet import NOC_PRESETS, NOCNet
 
         if conf.preset not in NOC_PRESETS:
-            raise OmslamError("--preset", f"unknown NOC preset {conf.preset!r}; choose {', '.join(NOC_PRESETS)}")
+            raise ConfigError("network_preset", f"unknown NOC preset {conf.preset!r}; choose {', '.join(NOC_PRESETS)}")
         return _construct(NOCNet, _override(NOC_PRESETS[conf.preset], conf.network_overrides))
     if conf.network == "objectid":
         from .idnet import ID_PRESETS, IDNet
 
         if conf.preset not in ID_PRESETS:
-            raise OmslamError("--preset", f"unknown identification preset {conf.preset!r}; choose {', '.join(ID_PRESETS)}")
+            raise ConfigError("network_preset", f"unknown identification preset {conf.preset!r}; choose {', '.join(ID_PRESETS)}")
         return _construct(IDNet, _override(ID_PRESETS[conf.preset], conf.network_overrides))
     raise OmslamError("network", f"unknown network {conf.network!r}; choose noc or objectid")
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import yaml
 
-from ..errors import OmslamError
+from ..errors import ConfigError, OmslamError
 from ..io import write_text
 
 SUMMARY_COLUMNS = ["name", "status", "ate_rmse_m", "frames", "loop_closures", "seconds", "error", "data", "stride",
@@ -121,7 +121,7 @@ def shard_from_env(shard: str | None, shards: int | None) -> tuple[int, int]:
         try:
             i, n = (int(v) for v in shard.split("/"))
         except ValueError:
-            raise OmslamError("--shard", "expected I/N, e.g. 0/4") from None
+            raise ConfigError("shard", "expected I/N, e.g. 0/4") from None
     elif "SLURM_ARRAY_TASK_ID" in os.environ:
         i = int(os.environ["SLURM_ARRAY_TASK_ID"]) - int(os.environ.get("SLURM_ARRAY_TASK_MIN", 0))
         n = int(os.environ.get("SLURM_ARRAY_TASK_COUNT", shards or 0))
@@ -131,9 +131,9 @@ def shard_from_env(shard: str | None, shards: int | None) -> tuple[int, int]:
     else:
         return 0, 1
     if n < 1:
-        raise OmslamError("--shards", "the array job's index is set but not the number of shards: pass --shards N")
+        raise ConfigError("shards", "the array job's index is set but not the number of shards: pass --shards N")
     if not 0 <= i < n:
-        raise OmslamError("--shard", f"index {i} is outside 0..{n - 1}")
+        raise ConfigError("shard", f"index {i} is outside 0..{n - 1}")
     return i, n
 
 

@@ -19,13 +19,16 @@ import numpy as np
 
 from ..config import FeatureConfig, RegistrationConfig
 from ..data.frame import Sequence
-from ..features import Features, extract
+from ..features import Features, extract, feature_key, matcher_settings
 from ..io import atomic_path, write_json
 from ..registration.pairwise import FrameData, PairResult, prepare_frame, register_pair
 
 
 def registration_key(feat: FeatureConfig, reg: RegistrationConfig, extra: str = "") -> str:
-    blob = json.dumps({"f": feat.key(), "r": asdict(reg), "x": extra}, sort_keys=True, default=str).encode()
+    """What a pair result depends on: the features, the matcher's settings, every registration
+    setting and the object source (``extra``)."""
+    blob = json.dumps({"f": feature_key(feat), "m": matcher_settings(feat), "r": asdict(reg), "x": extra},
+                      sort_keys=True, default=str).encode()
     return hashlib.sha1(blob).hexdigest()[:12]
 
 
@@ -56,8 +59,7 @@ def predict_objects(objects, seq, progress=None, batch: int | None = None) -> No
 class FeatureStore:
     def __init__(self, root: Path | None, conf: FeatureConfig):
         self.conf = conf
-        self.extractor_conf = conf.extractor_conf()
-        self.dir = None if root is None else Path(root) / "features" / conf.key()
+        self.dir = None if root is None else Path(root) / "features" / feature_key(conf)
 
     def path(self, name: str) -> Path | None:
         return None if self.dir is None else self.dir / f"{name}.npz"
@@ -72,7 +74,7 @@ class FeatureStore:
         if p is not None and p.is_file():
             with np.load(p) as d:
                 return Features.from_npz(d)
-        f = extract(color(), self.extractor_conf)
+        f = extract(color(), self.conf)
         if p is not None:
             with atomic_path(p) as tmp:
                 with open(tmp, "wb") as fh:

@@ -11,15 +11,15 @@ import numpy as np
 import open3d as o3d
 
 from ..data import open_sequence
-from ..data.frame import Sequence
-from ..errors import OmslamError
+from ..data.frame import Sequence, groundtruth
+from ..errors import ConfigError, OmslamError
 from ..evaluation.alignment import umeyama_poses
-from ..evaluation.association import associate_tum
+from ..trajectory import associate_tum
 from ..fusion.accuracy import compare_points
 from ..fusion.interpolate import interpolate_poses
 from ..fusion.picture import mesh_picture
 from ..fusion.tsdf import FuseConfig, Integrator
-from ..io import atomic_path, write_json
+from ..io import atomic_path, ensure_writable_dir, write_json
 from ..trajectory import Trajectory, read_tum
 
 
@@ -57,35 +57,27 @@ def write_picture(path: Path, mesh, camera_poses: np.ndarray) -> None:
         tmp.write_bytes(buf.tobytes())
 
 
-def groundtruth(seq: Sequence) -> Trajectory | None:
-    from .run import groundtruth_of
-
-    return groundtruth_of(seq)
-
-
 def aligned(mesh, est: Trajectory, gt: Trajectory):
     """The mesh moved into the ground-truth frame: stamps associated as omslam eval does, then an
     se3 fit of the whole poses (centres and orientations), which stays determined on short paths."""
     ia, ib = associate_tum(gt.stamps, est.stamps, 0.02)
     if len(ia) < 1:
-        raise OmslamError("--compare", "no trajectory pose matches the ground truth in time; cannot align")
+        raise ConfigError("compare", "no trajectory pose matches the ground truth in time; cannot align")
     al = umeyama_poses(est.subset(ib).poses(), gt.subset(ia).poses())
     out = o3d.geometry.TriangleMesh(mesh)
     out.transform(al.matrix)
     return out, al
 
 
-def main(data: Path, traj_path: Path, out_mesh: Path, conf: FuseConfig, K=None, compare: Path | None = None,
-         compare_gt: bool = False, picture: bool = True, progress=None) -> dict:
+def fuse_to_files(seq: Sequence, traj: Trajectory, out_mesh: Path, conf: FuseConfig, compare: Path | None = None,
+                  compare_gt: bool = False, picture: bool = True, progress=None, where: str = "--trajectory") -> dict:
+    """Fuse ``seq`` along ``traj`` into ``out_mesh`` (PLY), its picture and ``*_report.json``;
+    optionally compare with a reference mesh or with the mesh fused along the ground truth."""
     t0 = time.perf_counter()
-    seq = open_sequence(data, K)
-    traj = read_tum(traj_path)
     if out_mesh.suffix.lower() != ".ply":
         raise OmslamError(out_mesh, "the mesh is written as PLY: give a path ending in .ply")
-    from ..io import ensure_writable_dir
-
     ensure_writable_dir(out_mesh.parent)
-    mesh, used = fuse(seq, traj, conf, progress, str(traj_path))
+    mesh, used = fuse(seq, traj, conf, progress, where)
     write_mesh(out_mesh, mesh)
     report = {"mesh": str(out_mesh), "frames_fused": int(len(used)), "frames_in_sequence": len(seq),
               "vertices": len(mesh.vertices), "triangles": len(mesh.triangles), "config": conf.__dict__}
@@ -103,7 +95,7 @@ def main(data: Path, traj_path: Path, out_mesh: Path, conf: FuseConfig, K=None, 
             report["reference"] = str(compare)
         else:
             if gt is None:
-                raise OmslamError(data, "--compare-gt needs ground truth poses")
+                raise OmslamError(seq.root, "comparing with the ground-truth mesh needs ground truth poses")
             ref, _ = fuse(seq, gt, conf, progress, "ground truth")
             write_mesh(out_mesh.with_name(out_mesh.stem + "_gt.ply"), ref)
             report["reference"] = "mesh fused along the ground truth"
@@ -113,6 +105,13 @@ def main(data: Path, traj_path: Path, out_mesh: Path, conf: FuseConfig, K=None, 
     report["seconds"] = time.perf_counter() - t0
     write_json(out_mesh.with_name(out_mesh.stem + "_report.json"), report)
     return report
+
+
+def main(data: Path, traj_path: Path, out_mesh: Path, conf: FuseConfig, K=None, compare: Path | None = None,
+         compare_gt: bool = False, picture: bool = True, progress=None) -> dict:
+    """``omslam fuse``: the same, from a sequence path and a TUM trajectory file."""
+    return fuse_to_files(open_sequence(data, K), read_tum(traj_path), out_mesh, conf, compare, compare_gt, picture,
+                         progress, str(traj_path))
 
 
 def run_folder_inputs(run_dir: Path) -> tuple[Path, np.ndarray | None]:

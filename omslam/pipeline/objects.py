@@ -10,7 +10,7 @@ import cv2
 from ..config import ObjectSourceConfig
 from ..data.frame import Sequence
 from ..io import atomic_path, ensure_writable_dir, write_json
-from ..synth.scene import CLASSES
+from ..objects.classes import CLASSES
 from .cache import predict_objects
 
 

@@ -1,43 +1,43 @@
 """``omslam run``: register a sequence at a low frame rate and optimize a pose graph.
 
-Stages: features (cached) -> odometry pairs -> bridges for failed odometry -> loop-closure
-candidates -> edge decisions (filters, restructuring) -> GTSAM (GNC) -> trajectory and reports.
+Each stage is a function from its config and inputs to a result, in the order ``run()`` wires them:
+``extract_features`` -> ``register_odometry`` -> ``register_bridges`` -> ``decide_chain`` ->
+``connect`` -> ``select_loop_candidates`` -> ``register_loops`` -> ``optimize_graph``.
+``run()`` returns a ``RunResult``; writing the run folder, evaluation and fusion take that result
+(``pipeline.outputs``).
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import time
-from dataclasses import dataclass, field
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-from rich.table import Table
 
-from ..config import RunConfig, dump_config
-from ..data import open_sequence
+from ..config import FeatureConfig, GraphConfig, RegistrationConfig, RunConfig, dump_config
 from ..data.frame import Sequence
-from ..errors import OmslamError
+from ..errors import ConfigError, InputError
 from ..geometry import relative, rotation_angle_deg
-from ..graph.filters import EdgeDecision, decide
+from ..graph.filters import EdgeDecision, Rule, decide, rejected_by_gnc
 from ..graph.information import edge_information
 from ..graph.pairs import loop_candidates, odometry_pairs
-from ..graph.posegraph import Edge, chain_poses, optimize, write_g2o
+from ..graph.posegraph import Edge, GraphResult, chain_poses, optimize
 from ..io import ensure_writable_dir, write_json, write_text
 from ..registration.pairwise import PairResult
-from ..trajectory import Trajectory, read_tum, write_tum
+from ..trajectory import Trajectory
 from .cache import (FeatureStore, FrameProvider, PairStore, object_source_key, predict_objects, registered,
                     registration_key)
+from .progress import NO_PROGRESS, ProgressLike
 
-CONSTANT_VELOCITY_SIGMA = (np.radians(20.0), 0.5)  # (rad, m): a guess, weak enough to be overruled
-EDGE_SIGMA_T = 0.05  # m, translation tolerance of a registered edge (sets the information scale)
+Pair = tuple[int, int]
 
 
 @dataclass
 class RunSummary:
+    """The run's counts and timings, as report.json and report.md show them."""
+
     out: Path
     frames: int
     pairs_tried: int = 0
@@ -58,192 +58,144 @@ class RunSummary:
         return d
 
 
-def _progress(console: Console) -> Progress:
-    return Progress(TextColumn("{task.description:<22}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TimeRemainingColumn(), console=console, transient=False, disable=not console.is_terminal)
+@dataclass
+class RunResult:
+    """Everything a run produced: the keyframes, their trajectory, every pair tried and what the
+    back end decided about it, and the optimized graph."""
+
+    conf: RunConfig
+    sequence: Sequence  # the keyframes (the subsampled sequence)
+    full_sequence: Sequence
+    trajectory: Trajectory
+    results: dict[Pair, PairResult]
+    decisions: dict[Pair, EdgeDecision]
+    graph: GraphResult
+    summary: RunSummary
+    started: float  # time.perf_counter() when the run began (for the total time)
 
 
-def load_sequence(data: Path, conf: RunConfig, K=None) -> Sequence:
+def select_keyframes(seq: Sequence, conf: RunConfig) -> Sequence:
     if conf.stride < 1:
-        raise OmslamError("--stride", "must be at least 1")
-    if conf.start < 0 or (conf.max_frames is not None and conf.max_frames < 2):
-        raise OmslamError("--start/--max-frames", "start must be >= 0 and max-frames >= 2")
-    seq = open_sequence(data, K)
+        raise ConfigError("stride", "must be at least 1")
+    if conf.start < 0:
+        raise ConfigError("start", "must be >= 0")
+    if conf.max_frames is not None and conf.max_frames < 2:
+        raise ConfigError("max_frames", "must be >= 2")
     if len(seq) == 0:
-        raise OmslamError(data, "sequence has no frames")
+        raise InputError(seq.root, "sequence has no frames")
     sub = seq.subsample(conf.stride, conf.start, conf.end, conf.max_frames)
     if len(sub) < 2:
-        raise OmslamError(data, f"stride {conf.stride} (start {conf.start}) leaves {len(sub)} of {len(seq)} frames; "
-                          "at least 2 are needed")
+        raise InputError(seq.root, f"stride {conf.stride} (start {conf.start}) leaves {len(sub)} of {len(seq)} "
+                         "frames; at least 2 are needed")
     return sub
 
 
-def groundtruth_of(seq: Sequence) -> Trajectory | None:
-    """The full ground truth: TUM's groundtruth.txt, else the frames' own valid poses."""
-    if seq.dataset == "tum" and seq.groundtruth_path and Path(seq.groundtruth_path).is_file():
-        return read_tum(seq.groundtruth_path)
-    recs = [r for r in seq.records if r.pose is not None]
-    if len(recs) < 3:
-        return None
-    return Trajectory.from_poses([r.timestamp for r in recs], [r.pose for r in recs])
+@dataclass
+class PairRegistrar:
+    """Registers keyframe pairs through the pair cache and keeps every result of the run."""
 
+    frames: FrameProvider
+    store: PairStore
+    features: FeatureConfig
+    registration: RegistrationConfig
+    results: dict[Pair, PairResult] = field(default_factory=dict)
+    cached: int = 0
 
-def _weak_edge(i: int, j: int, T: np.ndarray) -> Edge:
-    sr, st = CONSTANT_VELOCITY_SIGMA
-    return Edge(i, j, T, np.diag([1 / sr**2] * 3 + [1 / st**2] * 3), True, "constant-velocity")
-
-
-def run(conf: RunConfig, data: Path, out: Path, K=None, console: Console | None = None,
-        full_sequence: Sequence | None = None) -> RunSummary:
-    console = console or Console(stderr=True)
-    t_start = time.perf_counter()
-    seq = load_sequence(Path(data), conf, K)
-    out = ensure_writable_dir(out)
-    write_text(out / "config.yaml", dump_config(conf))
-    write_json(out / "run.json", {"data": str(Path(data).resolve()), "intrinsics": None if K is None else K.tolist()})
-    n = len(seq)
-    summary = RunSummary(out, n)
-    cache = out / "cache"
-    feats = FeatureStore(cache, conf.features)
-    from ..objects.sources import source_for
-
-    objects = source_for(conf.objects, seq, out / "objects")
-    pairs = PairStore(cache, registration_key(conf.features, conf.registration, object_source_key(conf, objects)))
-    frames = FrameProvider(seq, feats, conf.registration, objects=objects)
-    results: dict[tuple[int, int], PairResult] = {}
-
-    def reg(i, j, context, progress=None, task=None):
-        r, was_cached = registered(frames, pairs, i, j, context, conf.features, conf.registration)
-        summary.pairs_tried += 1
-        summary.pairs_cached += was_cached
-        results[(i, j)] = r
-        if progress is not None:
-            progress.advance(task)
+    def __call__(self, i: int, j: int, context: str) -> PairResult:
+        r, was_cached = registered(self.frames, self.store, i, j, context, self.features, self.registration)
+        self.cached += was_cached
+        self.results[(i, j)] = r
         return r
 
-    with _progress(console) as progress:
-        t0 = time.perf_counter()
-        task = progress.add_task("features", total=n)
-        for k in range(n):
-            frames.features_of(k)
+    def all(self, pairs: list[Pair], context: str, progress: ProgressLike, label: str) -> list[PairResult]:
+        task = progress.add_task(label, total=len(pairs))
+        out = []
+        for i, j in pairs:
+            out.append(self(i, j, context))
             progress.advance(task)
-        summary.timings["features"] = time.perf_counter() - t0
-        if hasattr(objects, "records"):  # a network: predict every keyframe once, in batches, into the cache
-            t0 = time.perf_counter()
-            predict_objects(objects, seq, progress)
-            summary.timings["objects"] = time.perf_counter() - t0
+        return out
 
-        t0 = time.perf_counter()
-        task = progress.add_task("odometry pairs", total=n - 1)
-        for i, j in odometry_pairs(n):
-            reg(i, j, "odometry", progress, task)
-        failed = [i for i in range(n - 1) if not results[(i, i + 1)].success]
-        summary.odometry_failed = len(failed)
-        bridges = sorted({(a, b) for i in failed for a in range(max(0, i - conf.graph.bridge_gap + 1), i + 1)
-                          for b in range(i + 1, min(n, i + conf.graph.bridge_gap + 1)) if b - a >= 2})
-        if bridges:
-            task = progress.add_task("bridging failed pairs", total=len(bridges))
-            for i, j in bridges:
-                reg(i, j, "odometry", progress, task)
-        summary.timings["odometry"] = time.perf_counter() - t0
 
-        decisions: dict[tuple[int, int], EdgeDecision] = {}
-        edges: list[Edge] = []
+# ----------------------------------------------------------------------------------------------- stages
 
-        def add(i, j, kind=None, chain=None):
-            r = results[(i, j)]
-            if chain is not None and j > i + 1:
-                path_m, turn_deg = cum_travel[j] - cum_travel[i]
-                d = decide(i, j, r, conf.graph, relative(chain[i], chain[j]), float(path_m), float(turn_deg))
-            else:
-                d = decide(i, j, r, conf.graph)
-            if kind:
-                d.kind = kind
-            decisions[(i, j)] = d
-            if d.accepted:
-                info = edge_information(r.information, r.T_ij, EDGE_SIGMA_T) * conf.graph.information_scale
-                edges.append(Edge(i, j, r.T_ij, info, d.certain, d.kind))
 
-        for i, j in odometry_pairs(n):
-            add(i, j)
-        for i, j in bridges:
-            add(i, j, "bridge")
-        summary.bridged = sum(1 for (i, j), d in decisions.items() if d.kind == "bridge" and d.accepted)
-        # A frame no edge reaches gets a weak constant-velocity edge, so the graph stays connected.
-        reached = {e.j for e in edges if e.i < e.j}
-        for k in range(1, n):
-            if k not in reached:
-                prev = next((e.T_ij for e in edges if e.j == k - 1 and e.i == k - 2), np.eye(4))
-                edges.append(_weak_edge(k - 1, k, prev))
-                summary.constant_velocity += 1
-                d = decisions.setdefault((k - 1, k), EdgeDecision(k - 1, k, "odometry", False, False, "failed"))
-                d.decided_by += "; frame bridged by a weak constant-velocity edge"
-        initial = chain_poses(n, edges)
-        cum_travel = chain_travel(initial)
+def extract_features(frames: FrameProvider, progress: ProgressLike) -> list[np.ndarray]:
+    """Features of every keyframe (cached); returns their descriptors for loop-candidate ranking."""
+    n = len(frames.seq)
+    task = progress.add_task("features", total=n)
+    descriptors = []
+    for k in range(n):
+        descriptors.append(frames.features_of(k).descriptors)
+        progress.advance(task)
+    return descriptors
 
-        t0 = time.perf_counter()
-        descriptors = [frames.features_of(k).descriptors for k in range(n)]
-        cands = [p for p in loop_candidates(n, descriptors, initial[:, :3, 3], conf.graph.max_all_pairs,
-                                            conf.graph.candidates_per_frame) if p not in results]
-        summary.loop_candidates = len(cands)
-        if cands:
-            task = progress.add_task("loop-closure pairs", total=len(cands))
-            for i, j in cands:
-                reg(i, j, "loop", progress, task)
-                add(i, j, chain=initial)
-        summary.timings["loops"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    graph = optimize(n, edges, conf.graph.robust, initial)
-    summary.timings["graph"] = time.perf_counter() - t0
-    for (i, j), w in graph.weights.items():
-        d = decisions.get((i, j))
-        if d is not None and w < 0.5:
-            d.accepted, d.decided_by = False, f"GNC rejected (weight {w:.2f})"
-    for d in decisions.values():
-        if d.kind == "loop":
-            if d.accepted:
-                summary.loops_kept += 1
-            else:
-                rule = d.decided_by.split(":")[0].split(" (")[0].split(" <")[0]
-                summary.loops_rejected[rule] = summary.loops_rejected.get(rule, 0) + 1
+def register_odometry(reg: PairRegistrar, n: int, progress: ProgressLike) -> list[int]:
+    """Registers every consecutive pair; returns the i of each failed pair (i, i + 1)."""
+    results = reg.all(odometry_pairs(n), "odometry", progress, "odometry pairs")
+    return [r.i for r in results if not r.success]
 
-    t0 = time.perf_counter()
-    stamps = seq.timestamps
-    est = Trajectory.from_poses(stamps, graph.poses)
-    write_tum(out / "trajectory.txt", est)
-    write_g2o(out / "pose_graph.g2o", graph)
-    write_text(out / "edges.csv", edges_csv(seq, results, decisions, graph.weights))
-    report = {"sequence": str(data), "frames": n, "summary": None}
-    gt = full_sequence_groundtruth(full_sequence, seq)
-    if gt is not None:
-        from ..evaluation.pipeline import evaluate
-        from ..evaluation.report import markdown_report, plot_ate
 
-        try:
-            d, ate_res, _ = evaluate(est, gt, est_name="trajectory.txt", gt_name="ground truth")
-        except OmslamError as exc:
-            console.print(f"[yellow]no ATE:[/] {exc}")
-        else:
-            summary.ate_rmse_m, summary.ate_count = d["ate_m"]["rmse"], d["ate_m"]["count"]
-            report["evaluation"] = d
-            plot_ate(out / "trajectory.png", ate_res, title=f"{seq.name}, stride {conf.stride}")
-            write_text(out / "report.md", markdown_report(d) + "\n" + summary_markdown(summary))
-    summary.timings["outputs"] = time.perf_counter() - t0
-    if conf.mesh:
-        from ..fusion.tsdf import FuseConfig
-        from .fuse import main as fuse_main
+def bridge_pairs(failed: list[int], n: int, gap: int) -> list[Pair]:
+    """Pairs that jump over each failed odometry pair (i, i + 1), up to ``gap`` frames either side."""
+    return sorted({(a, b) for i in failed for a in range(max(0, i - gap + 1), i + 1)
+                   for b in range(i + 1, min(n, i + gap + 1)) if b - a >= 2})
 
-        t0 = time.perf_counter()
-        fuse_conf = FuseConfig(depth_max=4.0 if seq.dataset == "scannet" else 3.0)
-        fuse_main(Path(data), out / "trajectory.txt", out / "mesh.ply", fuse_conf, K=K)
-        summary.timings["mesh"] = time.perf_counter() - t0
-    summary.timings["total"] = time.perf_counter() - t_start
-    report["summary"] = summary.as_dict()
-    write_json(out / "report.json", report)
-    if gt is None:
-        write_text(out / "report.md", summary_markdown(summary))
-    return summary
+
+def register_bridges(reg: PairRegistrar, failed: list[int], n: int, conf: GraphConfig,
+                     progress: ProgressLike) -> list[Pair]:
+    bridges = bridge_pairs(failed, n, conf.bridge_gap)
+    if bridges:
+        reg.all(bridges, "odometry", progress, "bridging failed pairs")
+    return bridges
+
+
+def edge_of(d: EdgeDecision, r: PairResult, conf: GraphConfig) -> Edge:
+    """The pose-graph edge of an accepted decision."""
+    info = edge_information(r.information, r.T_ij, conf.edge_sigma_t) * conf.information_scale
+    return Edge(d.i, d.j, r.T_ij, info, d.certain, d.kind)
+
+
+def decide_chain(results: dict[Pair, PairResult], n: int, bridges: list[Pair],
+                 conf: GraphConfig) -> tuple[dict[Pair, EdgeDecision], list[Edge]]:
+    """Decisions and edges of the odometry pairs and of the bridges."""
+    decisions: dict[Pair, EdgeDecision] = {}
+    edges: list[Edge] = []
+    for (i, j), kind in [(p, None) for p in odometry_pairs(n)] + [(p, "bridge") for p in bridges]:
+        d = decide(i, j, results[(i, j)], conf)
+        if kind:
+            d = replace(d, kind=kind)
+        decisions[(i, j)] = d
+        if d.accepted:
+            edges.append(edge_of(d, results[(i, j)], conf))
+    return decisions, edges
+
+
+@dataclass
+class Connectivity:
+    edges: list[Edge]  # the weak edges added
+    decisions: dict[Pair, EdgeDecision]  # the odometry decisions those edges annotate
+    initial: np.ndarray  # [N x 4 x 4] chained initial poses
+    travel: np.ndarray  # [N x 2] cumulative path (m) and turn (deg) along the chain
+
+
+def connect(n: int, edges: list[Edge], decisions: dict[Pair, EdgeDecision], conf: GraphConfig) -> Connectivity:
+    """A frame no edge reaches gets a weak constant-velocity edge, so the graph stays connected;
+    then the chained initial poses and the travel along them."""
+    reached = {e.j for e in edges if e.i < e.j}
+    weak: list[Edge] = []
+    notes: dict[Pair, EdgeDecision] = {}
+    sr, st = np.radians(conf.constant_velocity_sigma_deg), conf.constant_velocity_sigma_m
+    info = np.diag([1 / sr**2] * 3 + [1 / st**2] * 3)
+    for k in range(1, n):
+        if k in reached:
+            continue
+        prev = next((e.T_ij for e in edges + weak if e.j == k - 1 and e.i == k - 2), np.eye(4))
+        weak.append(Edge(k - 1, k, prev, info, True, "constant-velocity"))
+        d = decisions[(k - 1, k)]
+        notes[(k - 1, k)] = replace(d, message=d.message + "; frame bridged by a weak constant-velocity edge")
+    initial = chain_poses(n, edges + weak)
+    return Connectivity(weak, notes, initial, chain_travel(initial))
 
 
 def chain_travel(chain: np.ndarray) -> np.ndarray:
@@ -254,53 +206,109 @@ def chain_travel(chain: np.ndarray) -> np.ndarray:
     return np.vstack([np.zeros((1, 2)), np.cumsum(per_step, axis=0)])
 
 
-def full_sequence_groundtruth(full: Sequence | None, seq: Sequence) -> Trajectory | None:
-    return groundtruth_of(full if full is not None else seq)
+def select_loop_candidates(descriptors: list[np.ndarray], initial: np.ndarray, tried: dict[Pair, PairResult],
+                           conf: GraphConfig) -> list[Pair]:
+    n = len(descriptors)
+    return [p for p in loop_candidates(n, descriptors, initial[:, :3, 3], conf.max_all_pairs,
+                                       conf.candidates_per_frame) if p not in tried]
 
 
-EDGE_COLUMNS = ["i", "j", "frame_i", "frame_j", "kind", "context", "success", "reason", "matches", "inliers",
-                "object_points", "used_objects", "icp_fitness", "icp_rmse", "icp_used", "translation_m", "accepted",
-                "certain", "decided_by", "gnc_weight"]
+def register_loops(reg: PairRegistrar, candidates: list[Pair], chain: Connectivity, conf: GraphConfig,
+                   progress: ProgressLike) -> tuple[dict[Pair, EdgeDecision], list[Edge]]:
+    """Registers each candidate and decides it against the odometry chain's travel between the two."""
+    decisions: dict[Pair, EdgeDecision] = {}
+    edges: list[Edge] = []
+    task = progress.add_task("loop-closure pairs", total=len(candidates))
+    for i, j in candidates:
+        r = reg(i, j, "loop")
+        path_m, turn_deg = chain.travel[j] - chain.travel[i]
+        d = decide(i, j, r, conf, relative(chain.initial[i], chain.initial[j]), float(path_m), float(turn_deg))
+        decisions[(i, j)] = d
+        if d.accepted:
+            edges.append(edge_of(d, r, conf))
+        progress.advance(task)
+    return decisions, edges
 
 
-def edges_csv(seq: Sequence, results: dict, decisions: dict, weights: dict) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(EDGE_COLUMNS)
-    for (i, j), r in sorted(results.items(), key=lambda kv: (kv[0][1], kv[0][0])):
-        d = decisions.get((i, j))
-        w.writerow([i, j, seq.records[i].name, seq.records[j].name, d.kind if d else "", r.context, int(r.success),
-                    r.reason, r.n_matches, r.inliers.get("keypoints", 0), r.inliers.get("objects", 0),
-                    int(r.used_objects), f"{r.icp_fitness:.4f}",
-                    "" if not np.isfinite(r.icp_rmse) else f"{r.icp_rmse:.5f}", int(r.icp_used),
-                    f"{r.translation:.4f}", int(bool(d and d.accepted)), int(bool(d and d.certain)),
-                    d.decided_by if d else "", "" if (i, j) not in weights else f"{weights[(i, j)]:.3f}"])
-    return buf.getvalue()
+def optimize_graph(n: int, edges: list[Edge], initial: np.ndarray, decisions: dict[Pair, EdgeDecision],
+                   conf: GraphConfig) -> tuple[GraphResult, dict[Pair, EdgeDecision]]:
+    """GTSAM on all edges; returns the graph and the decisions that GNC overturned."""
+    graph = optimize(n, edges, conf, initial)
+    overturned = {p: rejected_by_gnc(decisions[p], w) for p, w in graph.weights.items()
+                  if p in decisions and w < conf.gnc_min_weight}
+    return graph, overturned
 
 
-def summary_markdown(s: RunSummary) -> str:
-    rows = summary_rows(s)
-    return "## Run summary\n\n| | |\n| --- | --- |\n" + "\n".join(f"| {k} | {v} |" for k, v in rows) + "\n"
+# ----------------------------------------------------------------------------------------------- wiring
 
 
-def summary_rows(s: RunSummary) -> list[tuple[str, str]]:
-    rej = ", ".join(f"{k}: {v}" for k, v in sorted(s.loops_rejected.items())) or "none"
-    rows = [("frames", str(s.frames)),
-            ("pairs registered", f"{s.pairs_tried} ({s.pairs_cached} from cache)"),
-            ("odometry failed", f"{s.odometry_failed} (bridged {s.bridged}, constant-velocity {s.constant_velocity})"),
-            ("loop candidates", str(s.loop_candidates)),
-            ("loop closures kept", str(s.loops_kept)),
-            ("loop closures rejected", rej),
-            ("ATE rmse", "n/a (no ground truth)" if s.ate_rmse_m is None else
-             f"{s.ate_rmse_m * 100:.2f} cm over {s.ate_count} poses (se3 alignment)")]
-    rows += [(f"time {k}", f"{v:.1f} s") for k, v in s.timings.items()]
-    return rows
+@contextmanager
+def _timed(timings: dict, name: str):
+    t0 = time.perf_counter()
+    yield
+    timings[name] = time.perf_counter() - t0
 
 
-def summary_table(s: RunSummary) -> Table:
-    t = Table(title=f"omslam run -> {s.out}", title_justify="left", show_header=False)
-    t.add_column(style="bold")
-    t.add_column()
-    for k, v in summary_rows(s):
-        t.add_row(k, v)
-    return t
+def prepare_run_folder(conf: RunConfig, seq: Sequence, out: Path, K: np.ndarray | None) -> Path:
+    out = ensure_writable_dir(out)
+    write_text(out / "config.yaml", dump_config(conf))
+    write_json(out / "run.json", {"data": str(Path(seq.root).resolve()),
+                                  "intrinsics": None if K is None else np.asarray(K).tolist()})
+    return out
+
+
+def run(conf: RunConfig, sequence: Sequence, out: Path, K: np.ndarray | None = None,
+        progress: ProgressLike = NO_PROGRESS) -> RunResult:
+    """Registers the keyframes of ``sequence`` (the full sequence; ``conf`` picks the keyframes)
+    and optimizes their pose graph. ``out`` holds the caches, config.yaml and run.json."""
+    t_start = time.perf_counter()
+    seq = select_keyframes(sequence, conf)
+    out = prepare_run_folder(conf, sequence, out, K)
+    n = len(seq)
+    summary = RunSummary(out, n)
+    timings = summary.timings
+    cache = out / "cache"
+    from ..objects.sources import source_for
+
+    objects = source_for(conf.objects, seq, out / "objects")
+    frames = FrameProvider(seq, FeatureStore(cache, conf.features), conf.registration, objects=objects)
+    store = PairStore(cache, registration_key(conf.features, conf.registration, object_source_key(conf, objects)))
+    reg = PairRegistrar(frames, store, conf.features, conf.registration)
+
+    with _timed(timings, "features"):
+        descriptors = extract_features(frames, progress)
+    if getattr(objects, "is_network", False):  # predict every keyframe once, in batches, into the cache
+        with _timed(timings, "objects"):
+            predict_objects(objects, seq, progress)
+    with _timed(timings, "odometry"):
+        failed = register_odometry(reg, n, progress)
+        bridges = register_bridges(reg, failed, n, conf.graph, progress)
+    decisions, edges = decide_chain(reg.results, n, bridges, conf.graph)
+    chain = connect(n, edges, decisions, conf.graph)
+    decisions.update(chain.decisions)
+    edges += chain.edges
+    with _timed(timings, "loops"):
+        candidates = select_loop_candidates(descriptors, chain.initial, reg.results, conf.graph)
+        loop_decisions, loop_edges = register_loops(reg, candidates, chain, conf.graph, progress)
+    decisions.update(loop_decisions)
+    edges += loop_edges
+    with _timed(timings, "graph"):
+        graph, overturned = optimize_graph(n, edges, chain.initial, decisions, conf.graph)
+    decisions.update(overturned)
+
+    summary.pairs_tried, summary.pairs_cached = len(reg.results), reg.cached
+    summary.odometry_failed = len(failed)
+    summary.bridged = sum(1 for d in decisions.values() if d.kind == "bridge" and d.accepted)
+    summary.constant_velocity = len(chain.edges)
+    summary.loop_candidates = len(candidates)
+    for d in decisions.values():
+        if d.kind == "loop":
+            if d.accepted:
+                summary.loops_kept += 1
+            else:
+                summary.loops_rejected[d.rule.value] = summary.loops_rejected.get(d.rule.value, 0) + 1
+    trajectory = Trajectory.from_poses(seq.timestamps, graph.poses)
+    return RunResult(conf, seq, sequence, trajectory, reg.results, decisions, graph, summary, t_start)
+
+
+__all__ = ["RunResult", "RunSummary", "run", "select_keyframes", "Rule"]

@@ -11,15 +11,14 @@ from ..config import FeatureConfig, RegistrationConfig
 from ..data.frame import Frame
 from ..features import Features, match
 from ..geometry import pose_error
-from ..graph.information import point_information
+from .information import point_information
 from .energy import KeypointBlock, ObjectBlock, ObjectVariable, PoseVariable, Problem
 from .icp import frame_cloud, icp
-from .kabsch import kabsch_filter
+from ..geometry.kabsch import kabsch_filter
 from .verify import free_space_violation
 from .lifting import lift_matches
 
 CONTEXTS = ("pair", "odometry", "loop")
-MIN_ICP_CORRESPONDENCES = 50  # fewer: the edge's information comes from the keypoint inliers
 
 
 @dataclass
@@ -101,7 +100,7 @@ def _keypoints(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: Regis
     if len(a.features) == 0 or len(b.features) == 0:
         return None, None, None, 0, 0, "no keypoints in one of the images (no texture?)"
     t0 = time.perf_counter()
-    matches, _ = match(a.features, b.features, feat_conf.extractor)
+    matches, _ = match(a.features, b.features, feat_conf)
     timings["match"] = time.perf_counter() - t0
     n_matches = len(matches)
     if n_matches < conf.min_inliers:
@@ -123,10 +122,10 @@ def _object_matches(a: FrameData, b: FrameData, conf: RegistrationConfig, contex
     """Top matches of the two frames' objects; thresholds widen only when keypoints gave nothing."""
     if not a.objects or not b.objects:
         return []
-    from ..objects.matching import WIDENING, match_objects
+    from ..objects.matching import match_objects
 
     base = conf.object_threshold_loop if context == "loop" else conf.object_threshold_pair
-    steps = [base] if keypoints_ok else [base] + [w for w in WIDENING if w > base]
+    steps = [base] if keypoints_ok else [base] + [w for w in conf.object_threshold_widening if w > base]
     for thr in steps:
         found = match_objects(a.objects, b.objects, thr, conf.object_max_scale_ratio, conf.object_use_symmetric,
                               conf.object_top_k)
@@ -197,7 +196,7 @@ def register_pair(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: Re
         r = icp(b.cloud, a.cloud, T, conf.icp_max_correspondence)
         dt_cm, dr = pose_error(r.T, T)
         result.icp_fitness, result.icp_rmse = r.fitness, r.inlier_rmse
-        if r.n_correspondences >= MIN_ICP_CORRESPONDENCES:
+        if r.n_correspondences >= conf.icp_min_correspondences:
             result.information = r.information
         # ICP must not contradict the keypoints: trusted blindly it moved TUM fr1 pairs by 1 cm on
         # average away from ground truth (BENCHMARKS.md). Its pose is kept only inside the keypoint

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import OmslamError
+from ..errors import ConfigError, OmslamError
 from ..io import atomic_path, ensure_writable_dir, write_json, write_text
 from ..trajectory import Trajectory, format_tum
 from .camera import PATHS, trajectory
@@ -37,17 +37,17 @@ class SynthConfig:
 
     def check(self) -> None:
         if self.frames < 1:
-            raise OmslamError("--frames", "must be at least 1")
+            raise ConfigError("frames", "must be at least 1")
         if not self.fps > 0:
-            raise OmslamError("--fps", "must be positive")
+            raise ConfigError("fps", "must be positive")
         if self.layout not in LAYOUTS:
-            raise OmslamError("--layout", f"unknown layout {self.layout!r}; choose tum or scannet")
+            raise ConfigError("layout", f"unknown layout {self.layout!r}; choose tum or scannet")
         if self.path not in PATHS:
-            raise OmslamError("--path", f"unknown path {self.path!r}; choose {', '.join(PATHS)}")
+            raise ConfigError("path", f"unknown path {self.path!r}; choose {', '.join(PATHS)}")
         if self.width < 16 or self.height < 16:
-            raise OmslamError("--width/--height", "images must be at least 16x16")
+            raise ConfigError("size", "images must be at least 16x16")
         if self.pairs < 0:
-            raise OmslamError("--pairs", "must be >= 0")
+            raise ConfigError("pairs", "must be >= 0")
 
     @property
     def K(self) -> np.ndarray:

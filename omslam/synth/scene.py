@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
-CLASSES = ("bathtub", "bed", "bin", "bookcase", "cabinet", "chair", "display", "sofa", "table")
-SYMMETRIES = ("none", "2-fold", "4-fold", "infinite")
+from ..objects.classes import CLASSES
+
 
 # object (y up) -> world (z up)
 Y_UP_TO_Z_UP = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])

@@ -1,0 +1,24 @@
+"""Progress reporting that the caller passes in (the CLI passes a rich Progress)."""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+
+class ProgressLike(Protocol):
+    def add_task(self, description: str, total: float | None = ..., **fields: Any) -> Any: ...
+
+    def advance(self, task_id: Any, advance: float = 1) -> None: ...
+
+
+class NoProgress:
+    """Reports nothing (library use, tests, benchmarks)."""
+
+    def add_task(self, description: str, total: float | None = None, **fields: Any) -> int:
+        return 0
+
+    def advance(self, task_id: Any, advance: float = 1) -> None:
+        return None
+
+
+NO_PROGRESS = NoProgress()
