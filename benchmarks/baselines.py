@@ -18,8 +18,9 @@ from omslam.data.frame import Sequence
 def _rgbd(frame, depth_max=4.0):
     color = o3d.geometry.Image(np.ascontiguousarray(frame.color))
     depth = o3d.geometry.Image(np.ascontiguousarray(frame.depth.astype(np.float32)))
-    return o3d.geometry.RGBDImage.create_from_color_and_depth(color, depth, depth_scale=1.0, depth_trunc=depth_max,
-                                                             convert_rgb_to_intensity=True)
+    return o3d.geometry.RGBDImage.create_from_color_and_depth(
+        color, depth, depth_scale=1.0, depth_trunc=depth_max, convert_rgb_to_intensity=True
+    )
 
 
 def _intrinsic(seq: Sequence, frame):
@@ -37,7 +38,8 @@ def o3d_odometry(seq: Sequence) -> np.ndarray:
     for f in frames[1:]:
         cur = _rgbd(f)
         ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
-            cur, prev, intr, np.eye(4), o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm(), opt)
+            cur, prev, intr, np.eye(4), o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm(), opt
+        )
         poses.append(poses[-1] @ (T if ok else np.eye(4)))
         prev = cur
     return np.stack(poses)
@@ -61,10 +63,20 @@ def o3d_multiway(seq: Sequence, voxel: float = 0.05) -> np.ndarray:
     for s in range(n):
         for t in range(s + 1, n):
             res = reg.registration_ransac_based_on_feature_matching(
-                clouds[t], clouds[s], feats[t], feats[s], True, 1.4 * voxel,
-                reg.TransformationEstimationPointToPoint(False), 3,
-                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.4 * voxel)],
-                reg.RANSACConvergenceCriteria(100000, 0.999))
+                clouds[t],
+                clouds[s],
+                feats[t],
+                feats[s],
+                True,
+                1.4 * voxel,
+                reg.TransformationEstimationPointToPoint(False),
+                3,
+                [
+                    reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                    reg.CorrespondenceCheckerBasedOnDistance(1.4 * voxel),
+                ],
+                reg.RANSACConvergenceCriteria(100000, 0.999),
+            )
             T = res.transformation
             if t != s + 1 and (np.allclose(T, np.eye(4))):
                 continue
@@ -77,8 +89,13 @@ def o3d_multiway(seq: Sequence, voxel: float = 0.05) -> np.ndarray:
                 graph.edges.append(reg.PoseGraphEdge(s, t, T, info, uncertain=False))
             elif info[5, 5] / min(len(clouds[s].points), len(clouds[t].points)) >= 0.3:
                 graph.edges.append(reg.PoseGraphEdge(s, t, T, info, uncertain=True))
-    option = reg.GlobalOptimizationOption(max_correspondence_distance=1.4 * voxel, edge_prune_threshold=0.25,
-                                          preference_loop_closure=0.1, reference_node=0)
-    reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
-                            reg.GlobalOptimizationConvergenceCriteria(), option)
+    option = reg.GlobalOptimizationOption(
+        max_correspondence_distance=1.4 * voxel,
+        edge_prune_threshold=0.25,
+        preference_loop_closure=0.1,
+        reference_node=0,
+    )
+    reg.global_optimization(
+        graph, reg.GlobalOptimizationLevenbergMarquardt(), reg.GlobalOptimizationConvergenceCriteria(), option
+    )
     return np.stack([np.asarray(node.pose) for node in graph.nodes])

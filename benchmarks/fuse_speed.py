@@ -1,7 +1,8 @@
 """omslam fuse: frames per second and peak memory of both integrators, and the accuracy of the
 mesh fused along omslam's trajectory against the mesh fused along the ground truth.
 
-    python3 benchmarks/fuse_speed.py ../shared/data/tum/fr3_cabinet58 /tmp/omslam-scaling/walk --run /tmp/omslam-robust/fr3_cabinet58
+    python3 benchmarks/fuse_speed.py ../shared/data/tum/fr3_cabinet58 /tmp/omslam-scaling/walk \
+        --run /tmp/omslam-robust/fr3_cabinet58
 
 Each fusion runs in its own process (`omslam fuse`), peak RSS from ru_maxrss of that child.
 """
@@ -39,11 +40,26 @@ def main():
         for seq in args.sequences:
             for integ in ("scalable", "vbg"):
                 out = Path(tmp) / f"{seq.name}-{integ}.ply"
-                r = fuse([str(seq), "--trajectory", str(seq / "groundtruth.txt"), "--out", str(out),
-                          "--integrator", integ, "--voxel", "0.01", "--depth-max", "3.0"])
+                r = fuse(
+                    [
+                        str(seq),
+                        "--trajectory",
+                        str(seq / "groundtruth.txt"),
+                        "--out",
+                        str(out),
+                        "--integrator",
+                        integ,
+                        "--voxel",
+                        "0.01",
+                        "--depth-max",
+                        "3.0",
+                    ]
+                )
                 if "error" not in r:
                     rep = json.loads(out.with_name(out.stem + "_report.json").read_text())
-                    r.update(frames=rep["frames_fused"], vertices=rep["vertices"], fps=rep["frames_fused"] / r["wall_s"])
+                    r.update(
+                        frames=rep["frames_fused"], vertices=rep["vertices"], fps=rep["frames_fused"] / r["wall_s"]
+                    )
                 rows.append({"sequence": seq.name, "integrator": integ, **r})
                 print(json.dumps(rows[-1]), flush=True)
         acc = None
@@ -54,7 +70,8 @@ def main():
                 acc = json.loads(out.with_name(out.stem + "_report.json").read_text())["accuracy"]
             print(json.dumps(acc), flush=True)
     (Path(__file__).parent / "results" / "fuse_speed.json").write_text(
-        json.dumps({"date": str(date.today()), "rows": rows, "run_vs_gt": acc}, indent=2))
+        json.dumps({"date": str(date.today()), "rows": rows, "run_vs_gt": acc}, indent=2)
+    )
 
 
 if __name__ == "__main__":

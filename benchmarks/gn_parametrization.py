@@ -19,8 +19,8 @@ from omslam.config import FeatureConfig
 from omslam.data import open_sequence
 from omslam.features import extract, match
 from omslam.geometry import make_pose
-from omslam.registration.energy import KeypointBlock, PoseVariable, Problem
 from omslam.geometry.kabsch import kabsch_filter
+from omslam.registration.energy import KeypointBlock, PoseVariable, Problem
 from omslam.registration.lifting import lift_matches
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,7 +29,10 @@ REPO = Path(__file__).resolve().parents[1]
 def correspondences():
     out = []
     fc = FeatureConfig("aliked")
-    for name, pairs in (("fr1_desk9", [(0, 2), (0, 4), (2, 6), (4, 8)]), ("fr3_cabinet6", [(0, 1), (1, 2), (2, 3), (3, 4)])):
+    for name, pairs in (
+        ("fr1_desk9", [(0, 2), (0, 4), (2, 6), (4, 8)]),
+        ("fr3_cabinet6", [(0, 1), (1, 2), (2, 3), (3, 4)]),
+    ):
         seq = open_sequence(REPO / "data" / "tum" / name)
         feats = {}
         for a, b in pairs:
@@ -49,8 +52,10 @@ def main():
     rng = np.random.default_rng(0)
     rows = {"euler": [], "lie": []}
     for name, p_i, p_j, T in correspondences():
-        for trial in range(5):
-            d = make_pose(Rotation.from_rotvec(rng.normal(scale=0.15, size=3)).as_matrix(), rng.normal(scale=0.1, size=3))
+        for _trial in range(5):
+            d = make_pose(
+                Rotation.from_rotvec(rng.normal(scale=0.15, size=3)).as_matrix(), rng.normal(scale=0.1, size=3)
+            )
             start = T @ d
             for rot in rows:
                 prob = Problem()
@@ -60,16 +65,29 @@ def main():
                 rep = prob.solve(iterations=100)
                 dt = time.perf_counter() - t0
                 err = np.abs(prob.variables["camera"].matrix - T).max()
-                rows[rot].append({"pair": name, "iterations": rep.iterations, "final_cost": rep.final_cost,
-                                  "seconds": dt, "max_abs_diff_to_kabsch": float(err)})
-    summary = {rot: {"median_iterations": float(np.median([r["iterations"] for r in v])),
-                     "max_iterations": int(max(r["iterations"] for r in v)),
-                     "median_seconds": float(np.median([r["seconds"] for r in v])),
-                     "converged_to_kabsch": float(np.mean([r["max_abs_diff_to_kabsch"] < 1e-6 for r in v])),
-                     "runs": len(v)} for rot, v in rows.items()}
+                rows[rot].append(
+                    {
+                        "pair": name,
+                        "iterations": rep.iterations,
+                        "final_cost": rep.final_cost,
+                        "seconds": dt,
+                        "max_abs_diff_to_kabsch": float(err),
+                    }
+                )
+    summary = {
+        rot: {
+            "median_iterations": float(np.median([r["iterations"] for r in v])),
+            "max_iterations": int(max(r["iterations"] for r in v)),
+            "median_seconds": float(np.median([r["seconds"] for r in v])),
+            "converged_to_kabsch": float(np.mean([r["max_abs_diff_to_kabsch"] < 1e-6 for r in v])),
+            "runs": len(v),
+        }
+        for rot, v in rows.items()
+    }
     print(json.dumps(summary, indent=2))
     (Path(__file__).parent / "results" / "gn_parametrization.json").write_text(
-        json.dumps({"date": str(date.today()), "summary": summary, "runs": rows}, indent=2))
+        json.dumps({"date": str(date.today()), "summary": summary, "runs": rows}, indent=2)
+    )
 
 
 if __name__ == "__main__":

@@ -63,12 +63,20 @@ def main():
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             id_times.append(time.perf_counter() - t0)
-    out = {"date": str(date.today()), "device": str(dev), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-           "torch_threads": torch.get_num_threads(), "noc_parameters": count_parameters(noc),
-           "id_parameters": count_parameters(idn), "preprocess_s": prep_s,
-           "noc_s_per_frame_median": float(np.median(times)), "detections": int(len(d["boxes"])),
-           "id_s_per_batch_median": float(np.median(id_times)), "id_batch": args.detections,
-           "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}
+    out = {
+        "date": str(date.today()),
+        "device": str(dev),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        "torch_threads": torch.get_num_threads(),
+        "noc_parameters": count_parameters(noc),
+        "id_parameters": count_parameters(idn),
+        "preprocess_s": prep_s,
+        "noc_s_per_frame_median": float(np.median(times)),
+        "detections": int(len(d["boxes"])),
+        "id_s_per_batch_median": float(np.median(id_times)),
+        "id_batch": args.detections,
+        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
+    }
     print(json.dumps(out, indent=2))
     dst = Path(__file__).parent / "results" / "network_speed.json"
     dst.write_text(json.dumps(out, indent=2))

@@ -61,15 +61,24 @@ def main():
     ap.add_argument("--skip-pairs", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(os.cpu_count() or 1)
-    out = {"date": str(date.today()), "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
-           f"{'CUDA ' + torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'CPU only'}",
-           "args": {k: str(v) for k, v in vars(args).items()}}
+    out = {
+        "date": str(date.today()),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
+        f"{'CUDA ' + torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'CPU only'}",
+        "args": {k: str(v) for k, v in vars(args).items()},
+    }
     t0 = time.perf_counter()
-    train_roots = [render(args.work / f"train{s}", SynthConfig(scene_seed=200 + s, frames=args.train_frames, fps=2.0,
-                                                                 speed=0.4)) for s in range(args.train_scenes)]
-    test_roots = [render(args.work / f"test{s}", SynthConfig(scene_seed=100 + s, frames=args.test_frames, fps=2.0,
-                                                               speed=0.4, pairs=args.pairs_per_bin))
-                  for s in range(args.test_scenes)]
+    train_roots = [
+        render(args.work / f"train{s}", SynthConfig(scene_seed=200 + s, frames=args.train_frames, fps=2.0, speed=0.4))
+        for s in range(args.train_scenes)
+    ]
+    test_roots = [
+        render(
+            args.work / f"test{s}",
+            SynthConfig(scene_seed=100 + s, frames=args.test_frames, fps=2.0, speed=0.4, pairs=args.pairs_per_bin),
+        )
+        for s in range(args.test_scenes)
+    ]
     out["render_s"] = time.perf_counter() - t0
     train_ds, test_ds = open_dataset(train_roots), open_dataset(test_roots)
     out["train_frames"], out["test_frames"] = len(train_ds), len(test_ds)
@@ -85,9 +94,13 @@ def main():
         res = train(conf, train_ds, folder, resume=True)
         losses = [h["loss"] for h in res["history"] if "loss" in h]
         k = max(1, len(losses) // 10)
-        runs[network] = {"iterations": res["step"], "train_s_this_call": time.perf_counter() - t1,
-                         "loss_first_10pct": sum(losses[:k]) / k, "loss_last_10pct": sum(losses[-k:]) / k,
-                         "config": conf.to_dict()}
+        runs[network] = {
+            "iterations": res["step"],
+            "train_s_this_call": time.perf_counter() - t1,
+            "loss_first_10pct": sum(losses[:k]) / k,
+            "loss_last_10pct": sum(losses[-k:]) / k,
+            "config": conf.to_dict(),
+        }
         print(network, json.dumps({k: v for k, v in runs[network].items() if k != "config"}), flush=True)
     out["training"] = runs
 
@@ -104,8 +117,12 @@ def main():
     print("id held-out", json.dumps(out["id_eval"]), flush=True)
 
     if not args.skip_pairs:
-        variants = {"keypoints": ("none", True), "keypoints+objects (network)": ("network", True),
-                    "objects only (network)": ("network", False), "keypoints+objects (gt)": ("gt", True)}
+        variants = {
+            "keypoints": ("none", True),
+            "keypoints+objects (network)": ("network", True),
+            "objects only (network)": ("network", False),
+            "keypoints+objects (gt)": ("gt", True),
+        }
         out["pairs"] = {}
         for name, (source, keypoints) in variants.items():
             conf = preset("tum")
@@ -118,10 +135,19 @@ def main():
             for root in test_roots:
                 res = run_pairs(conf, root, pair_specs(root), args.work / "cache" / root.name)
                 records += res.records
-            out["pairs"][name] = {"recall": recall(records), "seconds": time.perf_counter() - t1,
-                                  "used_objects": sum(r["used_objects"] for r in records), "pairs": len(records)}
-            print(name, json.dumps(out["pairs"][name]["recall"]), "used objects", out["pairs"][name]["used_objects"],
-                  flush=True)
+            out["pairs"][name] = {
+                "recall": recall(records),
+                "seconds": time.perf_counter() - t1,
+                "used_objects": sum(r["used_objects"] for r in records),
+                "pairs": len(records),
+            }
+            print(
+                name,
+                json.dumps(out["pairs"][name]["recall"]),
+                "used objects",
+                out["pairs"][name]["used_objects"],
+                flush=True,
+            )
     suffix = "" if args.noc_name == "noc" else f"-{args.noc_name}"
     dst = Path(__file__).parent / "results" / f"networks-id-lr{args.id_lr:g}{suffix}.json"
     dst.write_text(json.dumps(out, indent=2))

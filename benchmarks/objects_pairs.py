@@ -42,7 +42,9 @@ def main():
     for s in range(args.scenes):
         root = args.work / f"scene{s}"
         if not (root / "pairs.txt").is_file():
-            generate(SynthConfig(scene_seed=100 + s, frames=args.frames, fps=2.0, speed=0.4, pairs=args.pairs_per_bin), root)
+            generate(
+                SynthConfig(scene_seed=100 + s, frames=args.frames, fps=2.0, speed=0.4, pairs=args.pairs_per_bin), root
+            )
         specs = []
         for line in (root / "pairs.txt").read_text().splitlines():
             if line and not line.startswith("#"):
@@ -50,8 +52,14 @@ def main():
                 specs.append(PairSpec(None, int(i), int(j), float(o)))
         scenes.append((root, specs))
     render_s = time.perf_counter() - t0
-    out = {"date": str(date.today()), "matcher": args.matcher, "scenes": args.scenes, "render_s": render_s,
-           "perturbation": PERTURBED, "variants": {}}
+    out = {
+        "date": str(date.today()),
+        "matcher": args.matcher,
+        "scenes": args.scenes,
+        "render_s": render_s,
+        "perturbation": PERTURBED,
+        "variants": {},
+    }
     for name, v in VARIANTS.items():
         conf = preset("tum")
         conf.features.extractor = args.matcher
@@ -63,8 +71,12 @@ def main():
         for root, specs in scenes:
             res = run_pairs(conf, root, specs, args.work / "cache" / root.name)
             records += res.records
-        out["variants"][name] = {"recall": recall(records), "seconds": time.perf_counter() - t1,
-                                 "used_objects": sum(r["used_objects"] for r in records), "pairs": len(records)}
+        out["variants"][name] = {
+            "recall": recall(records),
+            "seconds": time.perf_counter() - t1,
+            "used_objects": sum(r["used_objects"] for r in records),
+            "pairs": len(records),
+        }
         print(name, json.dumps(out["variants"][name]["recall"]), flush=True)
     dst = Path(__file__).parent / "results" / f"objects_pairs-{args.matcher}.json"
     dst.write_text(json.dumps(out, indent=2))

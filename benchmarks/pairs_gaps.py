@@ -30,8 +30,14 @@ def main():
     args = ap.parse_args()
     n = len(open_sequence(args.data))
     gaps = [int(g) for g in args.gaps.split(",")]
-    out = {"data": str(args.data), "frames": n, "date": str(date.today()), "machine": platform.processor() or platform.machine(),
-           "cpus": __import__("os").cpu_count(), "results": {}}
+    out = {
+        "data": str(args.data),
+        "frames": n,
+        "date": str(date.today()),
+        "machine": platform.processor() or platform.machine(),
+        "cpus": __import__("os").cpu_count(),
+        "results": {},
+    }
     seq = open_sequence(args.data)
     for m in args.matchers.split(","):
         conf = preset("tum")
@@ -42,8 +48,10 @@ def main():
         extract(seq[0].color, ec)  # warm-up: model load
         t0 = time.perf_counter()
         counts = [len(extract(seq[k].color, ec)) for k in range(min(10, n))]
-        out.setdefault("extract", {})[m] = {"seconds_per_image": (time.perf_counter() - t0) / len(counts),
-                                            "median_keypoints": float(np.median(counts))}
+        out.setdefault("extract", {})[m] = {
+            "seconds_per_image": (time.perf_counter() - t0) / len(counts),
+            "median_keypoints": float(np.median(counts)),
+        }
         for g in gaps:
             specs = [PairSpec(None, i, i + g) for i in range(n - g)]
             t0 = time.perf_counter()
@@ -54,10 +62,14 @@ def main():
                 for k, v in r["timings"].items():
                     stages.setdefault(k, []).append(v)
             errs = [(r["trans_err_cm"], r["rot_err_deg"]) for r in res.records if r["success"]]
-            row = {"pairs": len(specs), "registered": sum(r["success"] for r in res.records),
-                   "recall": res.recall["all"], "wall_s": wall,
-                   "median_stage_s": {k: float(np.median(v)) for k, v in stages.items()},
-                   "median_err_cm_deg": np.median(errs, axis=0).tolist() if errs else None}
+            row = {
+                "pairs": len(specs),
+                "registered": sum(r["success"] for r in res.records),
+                "recall": res.recall["all"],
+                "wall_s": wall,
+                "median_stage_s": {k: float(np.median(v)) for k, v in stages.items()},
+                "median_err_cm_deg": np.median(errs, axis=0).tolist() if errs else None,
+            }
             out["results"][f"{m}/gap{g}"] = row
             print(m, g, json.dumps(row["recall"]), f"{wall:.0f}s", flush=True)
     dst = Path(__file__).parent / "results" / f"pairs_gaps-{args.data.name}.json"

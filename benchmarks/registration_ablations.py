@@ -22,7 +22,7 @@ from omslam.data import open_sequence
 from omslam.features import extract
 from omslam.geometry import pose_error, relative
 from omslam.registration.pairwise import prepare_frame, register_pair
-from omslam.registration.verify import free_space_violation
+from omslam.registration.verify import check_pose
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -39,8 +39,14 @@ def errors(fds, pairs, conf):
         if r.success:
             out.append(pose_error(r.T_ij, relative(fds[a].frame.pose, fds[b].frame.pose)))
     e = np.array(out)
-    return {"registered": len(out), "pairs": len(pairs), "mean_cm": float(e[:, 0].mean()), "mean_deg": float(e[:, 1].mean()),
-            "median_cm": float(np.median(e[:, 0])), "max_cm": float(e[:, 0].max())}
+    return {
+        "registered": len(out),
+        "pairs": len(pairs),
+        "mean_cm": float(e[:, 0].mean()),
+        "mean_deg": float(e[:, 1].mean()),
+        "median_cm": float(np.median(e[:, 0])),
+        "max_cm": float(e[:, 0].max()),
+    }
 
 
 def main():
@@ -50,13 +56,19 @@ def main():
     base = RegistrationConfig(max_free_space_violation=1.0)
     fr1 = open_sequence(REPO / "data" / "tum" / "fr1_desk9")
     fr3 = open_sequence(args.fr3)
-    sets = {"fr1_desk9 (10 pairs, 2-8 frames apart)": (fr1, [(a, b) for a in range(0, 9, 2) for b in range(a + 2, 9, 2)]),
-            "fr3_cabinet58 (30 pairs, 1-3 keyframes apart)": (fr3, [(a, b) for a in range(12) for b in range(a + 1, min(a + 4, 12))])}
+    sets = {
+        "fr1_desk9 (10 pairs, 2-8 frames apart)": (fr1, [(a, b) for a in range(0, 9, 2) for b in range(a + 2, 9, 2)]),
+        "fr3_cabinet58 (30 pairs, 1-3 keyframes apart)": (
+            fr3,
+            [(a, b) for a in range(12) for b in range(a + 1, min(a + 4, 12))],
+        ),
+    }
     variants = {
         "reject 15 cm (paper)": replace(base, gn_reject=(0.15,), icp=False),
         "reject 15/10/5 cm": replace(base, icp=False),
-        "reject 15/10/5 + ICP blindly": replace(base, icp_keypoint_noise=10.0, icp_max_shift_m=10.0, icp_max_shift_deg=180.0,
-                                                 icp_min_fitness=0.0),
+        "reject 15/10/5 + ICP blindly": replace(
+            base, icp_keypoint_noise=10.0, icp_max_shift_m=10.0, icp_max_shift_deg=180.0, icp_min_fitness=0.0
+        ),
         "reject 15/10/5 + ICP gated (default)": base,
     }
     out = {"date": str(date.today()), "ablations": {}}
@@ -77,7 +89,7 @@ def main():
         if not r.success:
             continue
         dt, dr = pose_error(r.T_ij, relative(fds[a].frame.pose, fds[b].frame.pose))
-        v = free_space_violation(r.T_ij, fds[a].frame.depth, fds[b].frame.depth, fr3.K, base.max_depth)
+        v = check_pose(r.T_ij, fds[a].frame.depth, fds[b].frame.depth, fr3.K, base.max_depth).violating
         rows.append((dt <= 30 and dr <= 15, v))
     good = np.array([v for ok, v in rows if ok])
     bad = np.array([v for ok, v in rows if not ok])

@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from datetime import date
 from pathlib import Path
 
-from rich.console import Console
-
+from omslam.data import open_sequence
 from omslam.pipeline.configure import build_config
 from omslam.pipeline.outputs import write_run_folder
-from omslam.data import open_sequence
 from omslam.pipeline.run import run
 
 
@@ -32,16 +29,30 @@ def main():
     full = open_sequence(args.data)
     rows = []
     for robust in ("gnc", "cauchy", "huber", "dcs", "none"):
-        conf = build_config(args.data, "tum", stride=args.stride, mesh=False,
-                            **{"features.extractor": args.matcher, "graph.robust": robust})
+        conf = build_config(
+            args.data,
+            "tum",
+            stride=args.stride,
+            mesh=False,
+            **{"features.extractor": args.matcher, "graph.robust": robust},
+        )
         t0 = time.perf_counter()
         s = write_run_folder(run(conf, full, args.work / args.data.name), args.work / args.data.name)
-        rows.append({"robust": robust, "ate_rmse_m": s.ate_rmse_m, "loops_kept": s.loops_kept,
-                     "loops_rejected": s.loops_rejected, "graph_s": s.timings["graph"],
-                     "wall_s": time.perf_counter() - t0, "pairs_cached": s.pairs_cached})
+        rows.append(
+            {
+                "robust": robust,
+                "ate_rmse_m": s.ate_rmse_m,
+                "loops_kept": s.loops_kept,
+                "loops_rejected": s.loops_rejected,
+                "graph_s": s.timings["graph"],
+                "wall_s": time.perf_counter() - t0,
+                "pairs_cached": s.pairs_cached,
+            }
+        )
         print(json.dumps(rows[-1]), flush=True)
     (Path(__file__).parent / "results" / f"robust-{args.data.name}.json").write_text(
-        json.dumps({"date": str(date.today()), "data": str(args.data), "rows": rows}, indent=2))
+        json.dumps({"date": str(date.today()), "data": str(args.data), "rows": rows}, indent=2)
+    )
 
 
 if __name__ == "__main__":

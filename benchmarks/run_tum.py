@@ -55,8 +55,14 @@ def one(method: str, data: Path, stride: int, out: Path, extra: list[str]) -> di
         extra_info = {}
     wall = time.perf_counter() - t0
     d, _, _ = evaluate(est, read_tum(data / "groundtruth.txt"))
-    return {"method": method, "ate_rmse_m": d["ate_m"]["rmse"], "matched": d["ate_m"]["count"], "wall_s": wall,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, **extra_info}
+    return {
+        "method": method,
+        "ate_rmse_m": d["ate_m"]["rmse"],
+        "matched": d["ate_m"]["count"],
+        "wall_s": wall,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        **extra_info,
+    }
 
 
 def main():
@@ -73,16 +79,35 @@ def main():
     rows = []
     for m in args.methods.split(","):
         with tempfile.TemporaryDirectory() as tmp:
-            cp = subprocess.run([sys.executable, __file__, str(args.data), "--stride", str(args.stride), "--child", m,
-                                 "--out", str(Path(tmp) / "run")], capture_output=True, text=True)
+            cp = subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    str(args.data),
+                    "--stride",
+                    str(args.stride),
+                    "--child",
+                    m,
+                    "--out",
+                    str(Path(tmp) / "run"),
+                ],
+                capture_output=True,
+                text=True,
+            )
             if cp.returncode != 0:
                 print(cp.stderr[-2000:], file=sys.stderr)
                 rows.append({"method": m, "error": cp.stderr.strip().splitlines()[-1] if cp.stderr else "failed"})
                 continue
             rows.append(json.loads(cp.stdout.strip().splitlines()[-1]))
             print(json.dumps(rows[-1]), flush=True)
-    res = {"data": str(args.data), "stride": args.stride, "date": str(date.today()), "cpus": os.cpu_count(),
-           "machine": platform.machine(), "rows": rows}
+    res = {
+        "data": str(args.data),
+        "stride": args.stride,
+        "date": str(date.today()),
+        "cpus": os.cpu_count(),
+        "machine": platform.machine(),
+        "rows": rows,
+    }
     dst = HERE / "results" / f"run-{args.data.name}-{args.stride}.json"
     dst.write_text(json.dumps(res, indent=2))
     print("wrote", dst)

@@ -36,15 +36,40 @@ def main():
     for n in [int(v) for v in args.lengths.split(",")]:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            cp = subprocess.run([sys.executable, "-m", "omslam", "run", str(seq), "--stride", "1", "--max-frames",
-                                 str(n), "--matcher", args.matcher, "--no-mesh", "--out", f"{tmp}/r"],
-                                capture_output=True, text=True)
+            cp = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "omslam",
+                    "run",
+                    str(seq),
+                    "--stride",
+                    "1",
+                    "--max-frames",
+                    str(n),
+                    "--matcher",
+                    args.matcher,
+                    "--no-mesh",
+                    "--out",
+                    f"{tmp}/r",
+                ],
+                capture_output=True,
+                text=True,
+            )
             wall = time.perf_counter() - t0
             rep = json.loads(Path(f"{tmp}/r/report.json").read_text()) if cp.returncode == 0 else {}
         s = rep.get("summary", {})
-        rows.append({"frames": n, "wall_s": wall, "pairs": s.get("pairs_tried"), "ate_rmse_m": s.get("ate_rmse_m"),
-                     "timings": s.get("timings"), "peak_rss_mb_children":
-                     resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, "rc": cp.returncode})
+        rows.append(
+            {
+                "frames": n,
+                "wall_s": wall,
+                "pairs": s.get("pairs_tried"),
+                "ate_rmse_m": s.get("ate_rmse_m"),
+                "timings": s.get("timings"),
+                "peak_rss_mb_children": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+                "rc": cp.returncode,
+            }
+        )
         print(json.dumps(rows[-1]), flush=True)
     out = {"date": str(date.today()), "cpus": os.cpu_count(), "matcher": args.matcher, "rows": rows}
     (Path(__file__).parent / "results" / f"scaling-{args.matcher}.json").write_text(json.dumps(out, indent=2))

@@ -1,6 +1,6 @@
 """Rendering speed and memory of omslam synth at 640x480 (frames per second, peak RSS).
 
-    python3 benchmarks/synth_speed.py --frames 60
+python3 benchmarks/synth_speed.py --frames 60
 """
 
 from __future__ import annotations

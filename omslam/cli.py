@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.console import Console
@@ -15,8 +14,12 @@ from rich.text import Text
 from .errors import ConfigError, OmslamError
 from .pipeline.configure import build_config
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="RGB-D SLAM with object correspondences (ObjectMatch) for low-frame-rate video.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="RGB-D SLAM with object correspondences (ObjectMatch) for low-frame-rate video.",
+)
 console = Console()
 err_console = Console(stderr=True)
 
@@ -30,21 +33,51 @@ def _print_version(value: bool) -> None:
 
 
 @app.callback()
-def _root(version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
-                                       help="Print the version and exit.")):
+def _root(
+    version: bool = typer.Option(
+        False, "--version", is_eager=True, callback=_print_version, help="Print the version and exit."
+    ),
+):
     """RGB-D SLAM with object correspondences (ObjectMatch) for low-frame-rate video."""
 
 
 # Where the CLI sets a configuration field, errors about that field name the flag.
-FLAGS = {"stride": "--stride", "start": "--start", "end": "--end", "max_frames": "--max-frames", "preset": "--preset",
-         "features.extractor": "--matcher", "features.max_keypoints": "--max-keypoints", "graph.robust": "--robust",
-         "objects.source": "--objects", "objects.device": "--device", "objects.noc_weights": "--noc-weights",
-         "objects.id_weights": "--id-weights", "objects.scan2cad": "--scan2cad", "align": "--align",
-         "association": "--association", "max_diff": "--max-diff", "delta": "--delta", "delta_unit": "--delta-unit",
-         "integrator": "--integrator", "voxel": "--voxel", "frames": "--frames", "fps": "--fps", "layout": "--layout",
-         "path": "--path", "size": "--width/--height", "pairs": "--pairs", "optimizer": "--optimizer",
-         "network_preset": "--preset", "shard": "--shard", "shards": "--shards", "compare": "--compare", "backbone": "--backbone", "crop_size": "--crop-size",
-         "modalities": "--modalities"}
+FLAGS = {
+    "stride": "--stride",
+    "start": "--start",
+    "end": "--end",
+    "max_frames": "--max-frames",
+    "preset": "--preset",
+    "features.extractor": "--matcher",
+    "features.max_keypoints": "--max-keypoints",
+    "graph.robust": "--robust",
+    "objects.source": "--objects",
+    "objects.device": "--device",
+    "objects.noc_weights": "--noc-weights",
+    "objects.id_weights": "--id-weights",
+    "objects.scan2cad": "--scan2cad",
+    "align": "--align",
+    "association": "--association",
+    "max_diff": "--max-diff",
+    "delta": "--delta",
+    "delta_unit": "--delta-unit",
+    "integrator": "--integrator",
+    "voxel": "--voxel",
+    "frames": "--frames",
+    "fps": "--fps",
+    "layout": "--layout",
+    "path": "--path",
+    "size": "--width/--height",
+    "pairs": "--pairs",
+    "optimizer": "--optimizer",
+    "network_preset": "--preset",
+    "shard": "--shard",
+    "shards": "--shards",
+    "compare": "--compare",
+    "backbone": "--backbone",
+    "crop_size": "--crop-size",
+    "modalities": "--modalities",
+}
 
 
 def error_line(exc: OmslamError) -> str:
@@ -74,8 +107,16 @@ def cli_errors(fn):
 
 def _progress() -> Progress:
     """Progress bars on stderr (nothing when stderr is not a terminal)."""
-    return Progress(TextColumn("{task.description:<22}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TimeRemainingColumn(), console=err_console, transient=False, disable=not err_console.is_terminal)
+    return Progress(
+        TextColumn("{task.description:<22}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=err_console,
+        transient=False,
+        disable=not err_console.is_terminal,
+    )
 
 
 def _warn(message: str) -> None:
@@ -87,19 +128,24 @@ def _warn(message: str) -> None:
 def eval_cmd(
     estimate: Path = typer.Argument(..., help="Estimated trajectory (TUM format)."),
     groundtruth: Path = typer.Argument(..., help="Ground-truth trajectory (TUM format)."),
-    align: str = typer.Option("se3", help="Alignment before ATE: se3 (as evaluate_ate.py, evo -a), "
-                              "sim3 (evo -as), origin (evo --align_origin) or none."),
+    align: str = typer.Option(
+        "se3",
+        help="Alignment before ATE: se3 (as evaluate_ate.py, evo -a), "
+        "sim3 (evo -as), origin (evo --align_origin) or none.",
+    ),
     max_diff: float = typer.Option(0.02, help="Largest stamp difference (s) for matching poses."),
     offset: float = typer.Option(0.0, help="Time offset (s) added to the estimate's stamps."),
-    association: str = typer.Option("tum", help="tum: one-to-one greedy (associate.py); "
-                                    "evo: nearest stamp (evo's sync)."),
+    association: str = typer.Option(
+        "tum", help="tum: one-to-one greedy (associate.py); evo: nearest stamp (evo's sync)."
+    ),
     delta: float = typer.Option(1.0, help="RPE distance between compared poses."),
     delta_unit: str = typer.Option("frames", help="RPE delta unit: frames, seconds or meters."),
-    all_pairs: bool = typer.Option(False, help="RPE from every pose (TUM evaluate_rpe.py) instead of a "
-                                   "chain of poses delta apart (evo's default)."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write all numbers and settings as JSON."),
-    plot: Optional[Path] = typer.Option(None, help="Write a PNG: top view and error along the path."),
-    evo_zip: Optional[Path] = typer.Option(None, help="Write an evo result zip (for evo_res)."),
+    all_pairs: bool = typer.Option(
+        False, help="RPE from every pose (TUM evaluate_rpe.py) instead of a chain of poses delta apart (evo's default)."
+    ),
+    json_path: Path | None = typer.Option(None, "--json", help="Write all numbers and settings as JSON."),
+    plot: Path | None = typer.Option(None, help="Write a PNG: top view and error along the path."),
+    evo_zip: Path | None = typer.Option(None, help="Write an evo result zip (for evo_res)."),
 ):
     """ATE and RPE of a trajectory against ground truth, with the numbers evo and the TUM tools give.
 
@@ -107,29 +153,65 @@ def eval_cmd(
     """
     from .evaluation.pipeline import evaluate_files, print_evaluation
 
-    d, ate, _ = evaluate_files(estimate, groundtruth, align=align, max_diff=max_diff, offset=offset,
-                               association=association, delta=delta, delta_unit=delta_unit, all_pairs=all_pairs,
-                               json_path=json_path, plot=plot, evo_zip=evo_zip)
+    d, ate, _ = evaluate_files(
+        estimate,
+        groundtruth,
+        align=align,
+        max_diff=max_diff,
+        offset=offset,
+        association=association,
+        delta=delta,
+        delta_unit=delta_unit,
+        all_pairs=all_pairs,
+        json_path=json_path,
+        plot=plot,
+        evo_zip=evo_zip,
+    )
     print_evaluation(console, d, ate)
 
 
-def _run_options(stride=None, start=None, end=None, max_frames=None, matcher=None, max_keypoints=None, robust=None,
-                 loop_filters=None, objects=None, mesh=None, scan2cad=None) -> dict:
-    return {"stride": stride, "start": start, "end": end, "max_frames": max_frames, "features.extractor": matcher,
-            "features.max_keypoints": max_keypoints, "graph.robust": robust, "graph.loop_filters": loop_filters,
-            "objects.source": objects, "mesh": mesh, "objects.scan2cad": None if scan2cad is None else str(scan2cad)}
+def _run_options(
+    stride=None,
+    start=None,
+    end=None,
+    max_frames=None,
+    matcher=None,
+    max_keypoints=None,
+    robust=None,
+    loop_filters=None,
+    objects=None,
+    mesh=None,
+    scan2cad=None,
+) -> dict:
+    return {
+        "stride": stride,
+        "start": start,
+        "end": end,
+        "max_frames": max_frames,
+        "features.extractor": matcher,
+        "features.max_keypoints": max_keypoints,
+        "graph.robust": robust,
+        "graph.loop_filters": loop_filters,
+        "objects.source": objects,
+        "mesh": mesh,
+        "objects.scan2cad": None if scan2cad is None else str(scan2cad),
+    }
 
 
-def _network_settings(noc_weights=None, id_weights=None, device=None, trust_checkpoint=False,
-                      partial_load=False) -> dict:
+def _network_settings(
+    noc_weights=None, id_weights=None, device=None, trust_checkpoint=False, partial_load=False
+) -> dict:
     """The network flags as configuration fields (None: not given)."""
-    return {"objects.noc_weights": None if noc_weights is None else str(noc_weights),
-            "objects.id_weights": None if id_weights is None else str(id_weights), "objects.device": device,
-            "objects.trust_checkpoint": True if trust_checkpoint else None,
-            "objects.partial_load": True if partial_load else None}
+    return {
+        "objects.noc_weights": None if noc_weights is None else str(noc_weights),
+        "objects.id_weights": None if id_weights is None else str(id_weights),
+        "objects.device": device,
+        "objects.trust_checkpoint": True if trust_checkpoint else None,
+        "objects.partial_load": True if partial_load else None,
+    }
 
 
-def _intrinsics(value: Optional[str]):
+def _intrinsics(value: str | None):
     if value is None:
         return None
     from .data.intrinsics import parse_intrinsics_option
@@ -139,43 +221,57 @@ def _intrinsics(value: Optional[str]):
 
 StrideOpt = typer.Option(None, help="Use every N-th frame (preset: 30 for TUM, 20 for ScanNet).")
 MatcherOpt = typer.Option(None, "--matcher", help="Keypoints: aliked (default), disk (both + LightGlue) or sift.")
-NocWeightsOpt = typer.Option(None, "--noc-weights", help="NOC network: the release's model_sym.pth or an omslam "
-                             "checkpoint (omslam train noc).")
-IdWeightsOpt = typer.Option(None, "--id-weights", help="Identification network: the release's all_5/ folder or an "
-                            "omslam checkpoint (omslam train objectid).")
+NocWeightsOpt = typer.Option(
+    None, "--noc-weights", help="NOC network: the release's model_sym.pth or an omslam checkpoint (omslam train noc)."
+)
+IdWeightsOpt = typer.Option(
+    None,
+    "--id-weights",
+    help="Identification network: the release's all_5/ folder or an omslam checkpoint (omslam train objectid).",
+)
 DeviceOpt = typer.Option(None, "--device", help="auto (CUDA when present), cpu or cuda.")
-TrustOpt = typer.Option(False, "--trust-checkpoint", help="Allow checkpoints that need arbitrary code to unpickle "
-                        "(only for files from a source you trust).")
-PartialOpt = typer.Option(False, "--partial-load", help="Load checkpoints with missing, unexpected or mis-shaped "
-                          "tensors (they are listed).")
+TrustOpt = typer.Option(
+    False,
+    "--trust-checkpoint",
+    help="Allow checkpoints that need arbitrary code to unpickle (only for files from a source you trust).",
+)
+PartialOpt = typer.Option(
+    False, "--partial-load", help="Load checkpoints with missing, unexpected or mis-shaped tensors (they are listed)."
+)
 
 
 @app.command("run")
 @cli_errors
 def run_cmd(
     data: Path = typer.Argument(..., help="TUM folder, ScanNet export folder or .sens file."),
-    out: Optional[Path] = typer.Option(None, help="Run folder (default runs/<sequence>-<stride>)."),
-    preset_name: Optional[str] = typer.Option(None, "--preset", help="tum or scannet (default: from the data)."),
-    config: Optional[Path] = typer.Option(None, help="YAML file overriding preset settings (e.g. a config.yaml)."),
-    stride: Optional[int] = StrideOpt,
-    start: Optional[int] = typer.Option(None, help="First frame index."),
-    end: Optional[int] = typer.Option(None, help="Stop before this frame index."),
-    max_frames: Optional[int] = typer.Option(None, help="Use at most this many keyframes."),
-    matcher: Optional[str] = MatcherOpt,
-    max_keypoints: Optional[int] = typer.Option(None, help="Keypoints per frame (default 1024)."),
-    robust: Optional[str] = typer.Option(None, help="Loop-closure robustness: gnc (default), cauchy, huber, dcs, none."),
-    loop_filters: Optional[bool] = typer.Option(None, "--loop-filters/--no-loop-filters",
-                                                help="The paper's loop-closure translation filters (ScanNet preset: on)."),
-    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (default), gt (omslam synth "
-                                          "truth, or Scan2CAD with --scan2cad) or network (--noc-weights, --id-weights)."),
-    scan2cad: Optional[Path] = typer.Option(None, help="Scan2CAD full_annotations.json (with --objects gt on ScanNet)."),
-    noc_weights: Optional[Path] = NocWeightsOpt,
-    id_weights: Optional[Path] = IdWeightsOpt,
-    device: Optional[str] = DeviceOpt,
+    out: Path | None = typer.Option(None, help="Run folder (default runs/<sequence>-<stride>)."),
+    preset_name: str | None = typer.Option(None, "--preset", help="tum or scannet (default: from the data)."),
+    config: Path | None = typer.Option(None, help="YAML file overriding preset settings (e.g. a config.yaml)."),
+    stride: int | None = StrideOpt,
+    start: int | None = typer.Option(None, help="First frame index."),
+    end: int | None = typer.Option(None, help="Stop before this frame index."),
+    max_frames: int | None = typer.Option(None, help="Use at most this many keyframes."),
+    matcher: str | None = MatcherOpt,
+    max_keypoints: int | None = typer.Option(None, help="Keypoints per frame (default 1024)."),
+    robust: str | None = typer.Option(None, help="Loop-closure robustness: gnc (default), cauchy, huber, dcs, none."),
+    loop_filters: bool | None = typer.Option(
+        None,
+        "--loop-filters/--no-loop-filters",
+        help="The paper's loop-closure translation filters (ScanNet preset: on).",
+    ),
+    objects: str | None = typer.Option(
+        None,
+        help="Object correspondences: none (default), gt (omslam synth "
+        "truth, or Scan2CAD with --scan2cad) or network (--noc-weights, --id-weights).",
+    ),
+    scan2cad: Path | None = typer.Option(None, help="Scan2CAD full_annotations.json (with --objects gt on ScanNet)."),
+    noc_weights: Path | None = NocWeightsOpt,
+    id_weights: Path | None = IdWeightsOpt,
+    device: str | None = DeviceOpt,
     trust_checkpoint: bool = TrustOpt,
     partial_load: bool = PartialOpt,
-    mesh: Optional[bool] = typer.Option(None, "--mesh/--no-mesh", help="Fuse mesh.ply (and mesh.png) after the run."),
-    intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file, overriding the data's."),
+    mesh: bool | None = typer.Option(None, "--mesh/--no-mesh", help="Fuse mesh.ply (and mesh.png) after the run."),
+    intrinsics: str | None = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file, overriding the data's."),
 ):
     """Register a sequence at a low frame rate: trajectory, pose graph, edges, ATE report.
 
@@ -184,10 +280,15 @@ def run_cmd(
     """
     from .data import open_sequence
 
-    conf = build_config(data, preset_name, config, **_run_options(stride, start, end, max_frames, matcher,
-                                                                    max_keypoints, robust, loop_filters, objects, mesh,
-                                                                    scan2cad),
-                        **_network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load))
+    conf = build_config(
+        data,
+        preset_name,
+        config,
+        **_run_options(
+            stride, start, end, max_frames, matcher, max_keypoints, robust, loop_filters, objects, mesh, scan2cad
+        ),
+        **_network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load),
+    )
     K = _intrinsics(intrinsics)
     full = open_sequence(data, K)
     _run_and_write(conf, full, out or Path("runs") / f"{full.name}-{conf.stride}", K)
@@ -234,16 +335,16 @@ def demo_cmd(out: Path = typer.Option(Path("runs/demo"), help="Run folder.")):
 def pairs_cmd(
     data: Path = typer.Argument(..., help="A sequence, or a folder of ScanNet scenes for 'scene id0 id1' lines."),
     pairs: Path = typer.Option(..., "--pairs", help="Pairs file: 'i j [overlap]' or 'scene id0 id1 [overlap]'."),
-    matcher: Optional[str] = MatcherOpt,
-    max_keypoints: Optional[int] = typer.Option(None, help="Keypoints per frame (default 1024)."),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Per-pair records and recall tables as JSON."),
-    cache: Optional[Path] = typer.Option(None, help="Cache folder for features and results (default: none)."),
-    intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
-    objects: Optional[str] = typer.Option(None, help="Object correspondences: none (default), gt or network."),
-    scan2cad: Optional[Path] = typer.Option(None, help="Scan2CAD full_annotations.json (with --objects gt)."),
-    noc_weights: Optional[Path] = NocWeightsOpt,
-    id_weights: Optional[Path] = IdWeightsOpt,
-    device: Optional[str] = DeviceOpt,
+    matcher: str | None = MatcherOpt,
+    max_keypoints: int | None = typer.Option(None, help="Keypoints per frame (default 1024)."),
+    json_path: Path | None = typer.Option(None, "--json", help="Per-pair records and recall tables as JSON."),
+    cache: Path | None = typer.Option(None, help="Cache folder for features and results (default: none)."),
+    intrinsics: str | None = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
+    objects: str | None = typer.Option(None, help="Object correspondences: none (default), gt or network."),
+    scan2cad: Path | None = typer.Option(None, help="Scan2CAD full_annotations.json (with --objects gt)."),
+    noc_weights: Path | None = NocWeightsOpt,
+    id_weights: Path | None = IdWeightsOpt,
+    device: str | None = DeviceOpt,
     trust_checkpoint: bool = TrustOpt,
     partial_load: bool = PartialOpt,
     noc_noise: float = typer.Option(0.0, help="Perturb ground-truth NOCs by this Gaussian sigma (NOC units)."),
@@ -258,11 +359,14 @@ def pairs_cmd(
         raise OmslamError(pairs, "pairs file is missing")
     specs = parse_pairs(pairs.read_text(), pairs)
     layout_probe = data if specs[0].scene is None else data / specs[0].scene
-    conf = build_config(layout_probe, None, None, **_run_options(matcher=matcher, max_keypoints=max_keypoints,
-                                                                 objects=objects, scan2cad=scan2cad),
-                        **_network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load),
-                        **{"objects.noc_noise": noc_noise, "objects.scale_error": scale_error,
-                           "objects.wrong_id_rate": wrong_id_rate})
+    conf = build_config(
+        layout_probe,
+        None,
+        None,
+        **_run_options(matcher=matcher, max_keypoints=max_keypoints, objects=objects, scan2cad=scan2cad),
+        **_network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load),
+        **{"objects.noc_noise": noc_noise, "objects.scale_error": scale_error, "objects.wrong_id_rate": wrong_id_rate},
+    )
     with _progress() as progress:
         res = run_pairs(conf, data, specs, cache, K=_intrinsics(intrinsics), progress=progress, pairs_path=str(pairs))
     console.print(recall_table(res, f"pose recall, {conf.features.extractor}, {len(specs)} pairs, {res.seconds:.1f} s"))
@@ -275,18 +379,18 @@ def pairs_cmd(
 def objects_cmd(
     data: Path = typer.Argument(..., help="TUM folder, ScanNet export folder or .sens file."),
     out: Path = typer.Option(..., help="Run folder; observations are cached in <out>/objects/."),
-    noc_weights: Optional[Path] = NocWeightsOpt,
-    id_weights: Optional[Path] = IdWeightsOpt,
+    noc_weights: Path | None = NocWeightsOpt,
+    id_weights: Path | None = IdWeightsOpt,
     vis: bool = typer.Option(False, "--vis", help="Write <out>/objects/vis/<frame>.png: masks, classes, NOC colours."),
     stride: int = typer.Option(1, help="Use every N-th frame."),
     start: int = typer.Option(0, help="First frame index."),
-    end: Optional[int] = typer.Option(None, help="Stop before this frame index."),
-    max_frames: Optional[int] = typer.Option(None, help="At most this many frames."),
+    end: int | None = typer.Option(None, help="Stop before this frame index."),
+    max_frames: int | None = typer.Option(None, help="At most this many frames."),
     batch: int = typer.Option(4, help="Frames per network batch."),
-    device: Optional[str] = DeviceOpt,
+    device: str | None = DeviceOpt,
     trust_checkpoint: bool = TrustOpt,
     partial_load: bool = PartialOpt,
-    intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
+    intrinsics: str | None = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
 ):
     """Detect objects with the NOC and identification networks and cache them for omslam run.
 
@@ -298,16 +402,26 @@ def objects_cmd(
 
     if stride < 1 or batch < 1:
         raise OmslamError("--stride/--batch", "must be at least 1")
-    conf = apply_overrides(RunConfig(), {"objects.source": "network", **{
-        k: v for k, v in _network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load).items()
-        if v is not None}}).objects
+    conf = apply_overrides(
+        RunConfig(),
+        {
+            "objects.source": "network",
+            **{
+                k: v
+                for k, v in _network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load).items()
+                if v is not None
+            },
+        },
+    ).objects
     seq = open_sequence(data, _intrinsics(intrinsics)).subsample(stride, start, end, max_frames)
     if len(seq) == 0:
         raise OmslamError(data, "no frames selected")
     with _progress() as progress:
         res = main(conf, seq, out, vis, batch, progress)
-    console.print(f"{res.frames} frames, {res.detections} detections "
-                  f"({', '.join(f'{c} {n}' for c, n in sorted(res.per_class.items())) or 'none'}); cache {res.cache}")
+    console.print(
+        f"{res.frames} frames, {res.detections} detections "
+        f"({', '.join(f'{c} {n}' for c, n in sorted(res.per_class.items())) or 'none'}); cache {res.cache}"
+    )
 
 
 checkpoints_app = typer.Typer(no_args_is_help=True, help="Inspect network checkpoints.")
@@ -346,9 +460,24 @@ train_app = typer.Typer(no_args_is_help=True, help="Train the NOC or the identif
 app.add_typer(train_app, name="train")
 
 
-def _train(network: str, data: list[Path], out: Path, val: Optional[list[Path]], preset_name: Optional[str],
-           recipe: Optional[str], iterations, batch, lr, optimizer, seed, threads, scan2cad, resume, min_gap,
-           network_overrides: dict):
+def _train(
+    network: str,
+    data: list[Path],
+    out: Path,
+    val: list[Path] | None,
+    preset_name: str | None,
+    recipe: str | None,
+    iterations,
+    batch,
+    lr,
+    optimizer,
+    seed,
+    threads,
+    scan2cad,
+    resume,
+    min_gap,
+    network_overrides: dict,
+):
     from dataclasses import replace
 
     from .objects.dataset import open_dataset
@@ -358,10 +487,21 @@ def _train(network: str, data: list[Path], out: Path, val: Optional[list[Path]],
     if recipe not in TRAIN_PRESETS or TRAIN_PRESETS[recipe].network != network:
         names = [k for k, v in TRAIN_PRESETS.items() if v.network == network]
         raise OmslamError("--recipe", f"unknown recipe {recipe!r}; choose {', '.join(names)}")
-    changes = {"preset": preset_name, "iterations": iterations, "batch": batch, "lr": lr, "optimizer": optimizer,
-               "seed": seed, "threads": threads, "min_gap": min_gap}
-    conf = replace(TRAIN_PRESETS[recipe], **{k: v for k, v in changes.items() if v is not None},
-                   network_overrides={k: v for k, v in network_overrides.items() if v is not None})
+    changes = {
+        "preset": preset_name,
+        "iterations": iterations,
+        "batch": batch,
+        "lr": lr,
+        "optimizer": optimizer,
+        "seed": seed,
+        "threads": threads,
+        "min_gap": min_gap,
+    }
+    conf = replace(
+        TRAIN_PRESETS[recipe],
+        **{k: v for k, v in changes.items() if v is not None},
+        network_overrides={k: v for k, v in network_overrides.items() if v is not None},
+    )
     if conf.iterations < 1 or conf.batch < 1:
         raise OmslamError("--iterations/--batch", "must be at least 1")
     ds = open_dataset(data, scan2cad)
@@ -370,7 +510,9 @@ def _train(network: str, data: list[Path], out: Path, val: Optional[list[Path]],
         res = train(conf, ds, out, val_ds, resume, progress)
     last = [h for h in res["history"] if "loss" in h][-1]
     vals = [h["validation"] for h in res["history"] if "validation" in h]
-    console.print(f"step {res['step']}: loss {last['loss']:.4f}; checkpoint {out / 'model.pth'}; curves {out / 'loss.png'}")
+    console.print(
+        f"step {res['step']}: loss {last['loss']:.4f}; checkpoint {out / 'model.pth'}; curves {out / 'loss.png'}"
+    )
     if vals:
         console.print(f"validation: {vals[-1]}")
 
@@ -386,43 +528,94 @@ ResumeOpt = typer.Option(False, "--resume", help="Continue from <out>/last.pth."
 
 @train_app.command("noc")
 @cli_errors
-def train_noc_cmd(data: list[Path] = TrainData, out: Path = TrainOut, val: Optional[list[Path]] = ValOpt,
-                  recipe: Optional[str] = RecipeOpt, preset_name: Optional[str] = PresetOpt,
-                  iterations: Optional[int] = typer.Option(None), batch: Optional[int] = typer.Option(None),
-                  lr: Optional[float] = typer.Option(None), optimizer: Optional[str] = typer.Option(None, help="adam or sgd."),
-                  seed: Optional[int] = typer.Option(None), threads: Optional[int] = typer.Option(None),
-                  scan2cad: Optional[Path] = Scan2cadTrainOpt, resume: bool = ResumeOpt,
-                  backbone: Optional[str] = typer.Option(None, help="resnet18 or resnet50 (overrides the preset)."),
-                  input_scale: Optional[float] = typer.Option(None, help="Resize frames by this before the network."),
-                  modalities: Optional[str] = typer.Option(None, help="Comma list among color,depth,normal.")):
+def train_noc_cmd(
+    data: list[Path] = TrainData,
+    out: Path = TrainOut,
+    val: list[Path] | None = ValOpt,
+    recipe: str | None = RecipeOpt,
+    preset_name: str | None = PresetOpt,
+    iterations: int | None = typer.Option(None),
+    batch: int | None = typer.Option(None),
+    lr: float | None = typer.Option(None),
+    optimizer: str | None = typer.Option(None, help="adam or sgd."),
+    seed: int | None = typer.Option(None),
+    threads: int | None = typer.Option(None),
+    scan2cad: Path | None = Scan2cadTrainOpt,
+    resume: bool = ResumeOpt,
+    backbone: str | None = typer.Option(None, help="resnet18 or resnet50 (overrides the preset)."),
+    input_scale: float | None = typer.Option(None, help="Resize frames by this before the network."),
+    modalities: str | None = typer.Option(None, help="Comma list among color,depth,normal."),
+):
     """Train the NOC network (Mask R-CNN + NOC, scale, symmetry heads) on frames with object truth.
 
     Example: omslam train noc runs/synth1 runs/synth2 --val runs/synth9 --out runs/noc --iterations 2000
     """
-    _train("noc", data, out, val, preset_name, recipe, iterations, batch, lr, optimizer, seed, threads, scan2cad,
-           resume, None, {"backbone": backbone, "input_scale": input_scale,
-                          "modalities": None if modalities is None else modalities.split(",")})
+    _train(
+        "noc",
+        data,
+        out,
+        val,
+        preset_name,
+        recipe,
+        iterations,
+        batch,
+        lr,
+        optimizer,
+        seed,
+        threads,
+        scan2cad,
+        resume,
+        None,
+        {
+            "backbone": backbone,
+            "input_scale": input_scale,
+            "modalities": None if modalities is None else modalities.split(","),
+        },
+    )
 
 
 @train_app.command("objectid")
 @cli_errors
-def train_objectid_cmd(data: list[Path] = TrainData, out: Path = TrainOut, val: Optional[list[Path]] = ValOpt,
-                       recipe: Optional[str] = RecipeOpt, preset_name: Optional[str] = PresetOpt,
-                       iterations: Optional[int] = typer.Option(None), batch: Optional[int] = typer.Option(None),
-                       lr: Optional[float] = typer.Option(None),
-                       optimizer: Optional[str] = typer.Option(None, help="adam or sgd."),
-                       seed: Optional[int] = typer.Option(None), threads: Optional[int] = typer.Option(None),
-                       scan2cad: Optional[Path] = Scan2cadTrainOpt, resume: bool = ResumeOpt,
-                       min_gap: Optional[int] = typer.Option(None, help="Positives at least this many frames apart."),
-                       crop_size: Optional[int] = typer.Option(None, help="Crop size in pixels (release 224, >= 112)."),
-                       background: Optional[bool] = typer.Option(None, "--background/--no-background",
-                                                                 help="The background branches.")):
+def train_objectid_cmd(
+    data: list[Path] = TrainData,
+    out: Path = TrainOut,
+    val: list[Path] | None = ValOpt,
+    recipe: str | None = RecipeOpt,
+    preset_name: str | None = PresetOpt,
+    iterations: int | None = typer.Option(None),
+    batch: int | None = typer.Option(None),
+    lr: float | None = typer.Option(None),
+    optimizer: str | None = typer.Option(None, help="adam or sgd."),
+    seed: int | None = typer.Option(None),
+    threads: int | None = typer.Option(None),
+    scan2cad: Path | None = Scan2cadTrainOpt,
+    resume: bool = ResumeOpt,
+    min_gap: int | None = typer.Option(None, help="Positives at least this many frames apart."),
+    crop_size: int | None = typer.Option(None, help="Crop size in pixels (release 224, >= 112)."),
+    background: bool | None = typer.Option(None, "--background/--no-background", help="The background branches."),
+):
     """Train the identification network with a triplet loss on frames with object truth.
 
     Example: omslam train objectid runs/synth1 runs/synth2 --val runs/synth9 --out runs/objectid
     """
-    _train("objectid", data, out, val, preset_name, recipe, iterations, batch, lr, optimizer, seed, threads, scan2cad,
-           resume, min_gap, {"crop_size": crop_size, "background": background})
+    _train(
+        "objectid",
+        data,
+        out,
+        val,
+        preset_name,
+        recipe,
+        iterations,
+        batch,
+        lr,
+        optimizer,
+        seed,
+        threads,
+        scan2cad,
+        resume,
+        min_gap,
+        {"crop_size": crop_size, "background": background},
+    )
 
 
 @app.command("synth")
@@ -433,8 +626,14 @@ def synth_cmd(
     frames: int = typer.Option(60, help="Number of frames."),
     fps: float = typer.Option(30.0, help="Frame rate of the rendered sequence."),
     speed: float = typer.Option(0.3, help="Camera speed: m/s for walk and orbit, rad/s for look."),
-    path: str = typer.Option("walk", help="Camera path: walk (around the room), orbit (an object), look (turn in place)."),
-    layout: str = typer.Option("tum", help="tum (rgb/, depth/ /5000, rgb.txt ...) or scannet (color/, depth/ mm, pose/)."),
+    path: str = typer.Option(
+        "walk",
+        help="Camera path: walk (around the room), orbit (an object), look (turn in place), "
+        "sweep (look left and right; --speed: peak turn rate).",
+    ),
+    layout: str = typer.Option(
+        "tum", help="tum (rgb/, depth/ /5000, rgb.txt ...) or scannet (color/, depth/ mm, pose/)."
+    ),
     width: int = typer.Option(640),
     height: int = typer.Option(480),
     pairs: int = typer.Option(0, help="Pair mode: sample N pairs per overlap bin into pairs.txt."),
@@ -449,32 +648,38 @@ def synth_cmd(
     conf = SynthConfig(scene_seed, frames, fps, speed, path, layout, width, height, pairs=pairs, clean=clean)
     with _progress() as progress:
         info = generate(conf, out, progress)
-    console.print(f"wrote {frames} frames ({layout} layout, {info['objects']} objects"
-                  + (f", {info['pairs']} pairs" if "pairs" in info else "") + f") to {out}")
+    console.print(
+        f"wrote {frames} frames ({layout} layout, {info['objects']} objects"
+        + (f", {info['pairs']} pairs" if "pairs" in info else "")
+        + f") to {out}"
+    )
 
 
 @app.command("fuse")
 @cli_errors
 def fuse_cmd(
-    source: Path = typer.Argument(..., help="A run folder (uses its data and trajectory), or a sequence with --trajectory."),
-    trajectory: Optional[Path] = typer.Option(None, help="TUM trajectory to fuse along (e.g. ground truth)."),
-    out: Optional[Path] = typer.Option(None, help="Mesh path (.ply); default <run>/mesh.ply or mesh.ply."),
+    source: Path = typer.Argument(
+        ..., help="A run folder (uses its data and trajectory), or a sequence with --trajectory."
+    ),
+    trajectory: Path | None = typer.Option(None, help="TUM trajectory to fuse along (e.g. ground truth)."),
+    out: Path | None = typer.Option(None, help="Mesh path (.ply); default <run>/mesh.ply or mesh.ply."),
     voxel: float = typer.Option(0.01, help="Voxel size (m)."),
     trunc: float = typer.Option(0.04, help="TSDF truncation (m)."),
     depth_max: float = typer.Option(3.0, help="Ignore depth beyond this (m)."),
     integrator: str = typer.Option("scalable", help="scalable (ScalableTSDFVolume) or vbg (VoxelBlockGrid)."),
     every: int = typer.Option(1, help="Fuse every n-th frame."),
     max_gap: float = typer.Option(1.5, help="Skip frames between trajectory poses further apart than this (s)."),
-    compare: Optional[Path] = typer.Option(None, help="Reference mesh (PLY) to score against, after alignment."),
+    compare: Path | None = typer.Option(None, help="Reference mesh (PLY) to score against, after alignment."),
     compare_gt: bool = typer.Option(False, help="Score against a mesh fused along the ground-truth trajectory."),
-    intrinsics: Optional[str] = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
+    intrinsics: str | None = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
 ):
     """Fuse a coloured TSDF mesh from a sequence and a trajectory, with a picture and optional accuracy.
 
     Examples: omslam fuse runs/demo    |    omslam fuse data/tum/fr1_desk9 --trajectory gt.txt --out gt.ply
     """
     from .fusion.tsdf import FuseConfig
-    from .pipeline.fuse import main as fuse_main, run_folder_inputs
+    from .pipeline.fuse import main as fuse_main
+    from .pipeline.fuse import run_folder_inputs
 
     K = _intrinsics(intrinsics)
     if trajectory is None:
@@ -488,12 +693,15 @@ def fuse_cmd(
     conf = FuseConfig(voxel, trunc, depth_max, integrator, max_gap=max_gap, every=every)
     with _progress() as progress:
         rep = fuse_main(data, trajectory, out, conf, K=K, compare=compare, compare_gt=compare_gt, progress=progress)
-    console.print(f"mesh {rep['mesh']}: {rep['vertices']} vertices from {rep['frames_fused']} frames "
-                  f"in {rep['seconds']:.1f} s")
+    console.print(
+        f"mesh {rep['mesh']}: {rep['vertices']} vertices from {rep['frames_fused']} frames in {rep['seconds']:.1f} s"
+    )
     if "accuracy" in rep:
         a = rep["accuracy"]
-        console.print(f"accuracy {a['accuracy_mean_m'] * 100:.2f} cm, completeness {a['completeness_mean_m'] * 100:.2f} cm, "
-                      f"Chamfer {a['chamfer_m'] * 100:.2f} cm, F-score@5cm {a['fscore']:.3f}")
+        console.print(
+            f"accuracy {a['accuracy_mean_m'] * 100:.2f} cm, completeness {a['completeness_mean_m'] * 100:.2f} cm, "
+            f"Chamfer {a['chamfer_m'] * 100:.2f} cm, F-score@5cm {a['fscore']:.3f}"
+        )
 
 
 @app.command("batch")
@@ -502,9 +710,12 @@ def batch_cmd(
     manifest: Path = typer.Argument(..., help="CSV (name,data,stride,options) or YAML (jobs: / grid:) manifest."),
     out: Path = typer.Option(..., help="Folder of the job folders and summary.csv / summary.md."),
     jobs: int = typer.Option(1, "--jobs", help="Local worker processes."),
-    shard: Optional[str] = typer.Option(None, help="Run shard I/N of the jobs (I from 0); default from the array-job "
-                                        "environment (JOB_COMPLETION_INDEX, SLURM_ARRAY_TASK_ID, AWS_BATCH_JOB_ARRAY_INDEX)."),
-    shards: Optional[int] = typer.Option(None, help="Number of shards, where the environment gives only the index."),
+    shard: str | None = typer.Option(
+        None,
+        help="Run shard I/N of the jobs (I from 0); default from the array-job "
+        "environment (JOB_COMPLETION_INDEX, SLURM_ARRAY_TASK_ID, AWS_BATCH_JOB_ARRAY_INDEX).",
+    ),
+    shards: int | None = typer.Option(None, help="Number of shards, where the environment gives only the index."),
     merge: bool = typer.Option(False, "--merge", help="Combine the shards' summaries into summary.csv."),
 ):
     """Run omslam over many sequences or settings; skip finished jobs; one summary; exit 1 if a job failed.
@@ -524,8 +735,15 @@ def batch_cmd(
         console.print(f"{len(mine)} of {len(job_list)} jobs" + (f" (shard {index}/{count})" if count > 1 else ""))
 
         def done(r):
-            console.print(f"{r.status:8s} {r.name}" + (f": {r.error}" if r.error else
-                          (f"  ATE {r.ate_rmse_m * 100:.2f} cm" if r.ate_rmse_m is not None else "")), highlight=False)
+            console.print(
+                f"{r.status:8s} {r.name}"
+                + (
+                    f": {r.error}"
+                    if r.error
+                    else (f"  ATE {r.ate_rmse_m * 100:.2f} cm" if r.ate_rmse_m is not None else "")
+                ),
+                highlight=False,
+            )
 
         results = batch.run_batch(mine, out, jobs, done)
         batch.write_summary(out, results, "summary" if count == 1 else f"summary-shard-{index}-of-{count}")

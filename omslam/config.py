@@ -89,19 +89,25 @@ class GraphConfig:
     dcs_phi: float = 1.0
     gnc_min_weight: float = 0.5  # an uncertain edge GNC weighs below this is reported as rejected
     edge_sigma_t: float = 0.05  # m, translation tolerance of a registered edge (sets its information scale)
-    constant_velocity_sigma_deg: float = 20.0  # a guessed edge, weak enough to be overruled ...
-    constant_velocity_sigma_m: float = 0.5  # ... for a frame nothing registers to
     max_all_pairs: int = 300  # register every pair while the count stays below this
     candidates_per_frame: int = 6  # beyond that budget: loop candidates per frame
-    min_loop_fitness: float = 0.3  # ICP fitness a loop closure needs (0 disables)
-    # A loop closure may disagree with the odometry chain only by what the chain's drift explains:
-    # base + drift x (path length, accumulated turn) between the two frames.
+    # ICP fitness (points with a partner) is at most the overlap the pose predicts: a loop closure
+    # needs fitness >= this fraction of that overlap (0 disables).
+    min_fitness_ratio: float = 0.35
+    # A loop closure inside a verified chain (frames joined by registered edges, never by guesses)
+    # may disagree with the chain only by what its drift explains: base + drift x (path length,
+    # accumulated turn) between the two frames. Edges that join two chains must agree with each
+    # other within the same base, plus drift over each frame's path to its chain's first frame.
     chain_check: bool = True
     chain_base_m: float = 0.15
     chain_base_deg: float = 10.0
     chain_drift: float = 0.15
     information_scale: float = 1.0
     bridge_gap: int = 2  # a failed odometry pair is bridged by trying frames up to this far ahead
+    relocalization_pairs: int = 20  # a keyframe no verified edge reaches is tried against this many more
+    # Two chains joined by a single edge have nothing to check it against: it must then carry at
+    # least this many keypoint inliers (wrong low-overlap poses come from a handful of matches).
+    join_single_min_inliers: int = 20
 
 
 @dataclass
@@ -119,8 +125,12 @@ class ObjectSourceConfig:
     partial_load: bool = False  # accept checkpoints with missing / unexpected / mis-shaped tensors
 
     def perturbation(self) -> dict:
-        return {"noc_noise": self.noc_noise, "scale_error": self.scale_error, "wrong_id_rate": self.wrong_id_rate,
-                "seed": self.seed}
+        return {
+            "noc_noise": self.noc_noise,
+            "scale_error": self.scale_error,
+            "wrong_id_rate": self.wrong_id_rate,
+            "seed": self.seed,
+        }
 
 
 @dataclass
@@ -146,8 +156,12 @@ def preset(name: str) -> RunConfig:
     if name == "tum":
         return RunConfig(preset="tum", stride=30)
     if name == "scannet":
-        return RunConfig(preset="scannet", stride=20, mesh_depth_max=4.0,
-                         graph=GraphConfig(odometry_uncertain_above=0.50, loop_filters=True))
+        return RunConfig(
+            preset="scannet",
+            stride=20,
+            mesh_depth_max=4.0,
+            graph=GraphConfig(odometry_uncertain_above=0.50, loop_filters=True),
+        )
     raise ConfigError("preset", f"unknown preset {name!r}; choose tum or scannet")
 
 
@@ -159,8 +173,9 @@ def _describe(tp) -> str:
         return "one of " + ", ".join(str(a) for a in get_args(tp))
     if _optional(tp) is not None:
         return _describe(_optional(tp)) + " or null"
-    return {int: "a whole number", float: "a number", bool: "true or false", str: "text",
-            tuple: "a list"}.get(tp, str(tp))
+    return {int: "a whole number", float: "a number", bool: "true or false", str: "text", tuple: "a list"}.get(
+        tp, str(tp)
+    )
 
 
 def _optional(tp):
@@ -199,8 +214,9 @@ def coerce(value: Any, tp, field_name: str) -> Any:
             raise bad
         return value
     if tp is tuple:
-        if not isinstance(value, (list, tuple)) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                            for v in value):
+        if not isinstance(value, (list, tuple)) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
+        ):
             raise bad
         return tuple(float(v) for v in value)
     if tp is dict:
@@ -211,9 +227,20 @@ def coerce(value: Any, tp, field_name: str) -> Any:
 
 
 # Settings with a lower bound (the rest are only type-checked).
-MINIMUMS = {"stride": 1, "start": 0, "max_frames": 2, "features.max_keypoints": 1, "registration.min_inliers": 3,
-            "registration.gn_iterations": 1, "registration.icp_voxel": 1e-4, "graph.bridge_gap": 1,
-            "graph.max_all_pairs": 0, "graph.candidates_per_frame": 1, "mesh_depth_max": 0.1}
+MINIMUMS = {
+    "stride": 1,
+    "start": 0,
+    "max_frames": 2,
+    "features.max_keypoints": 1,
+    "registration.min_inliers": 3,
+    "registration.gn_iterations": 1,
+    "registration.icp_voxel": 1e-4,
+    "graph.bridge_gap": 1,
+    "graph.max_all_pairs": 0,
+    "graph.candidates_per_frame": 1,
+    "graph.relocalization_pairs": 0,
+    "mesh_depth_max": 0.1,
+}
 
 
 def validate(obj, prefix: str = ""):

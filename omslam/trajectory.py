@@ -35,7 +35,7 @@ class Trajectory:
         return len(self.stamps)
 
     @classmethod
-    def from_poses(cls, stamps, poses) -> "Trajectory":
+    def from_poses(cls, stamps, poses) -> Trajectory:
         poses = np.asarray(poses, dtype=float).reshape(-1, 4, 4)
         return cls(np.asarray(stamps, dtype=float), poses[:, :3, 3].copy(), matrix_to_quat(poses[:, :3, :3]))
 
@@ -44,7 +44,7 @@ class Trajectory:
         R = quat_to_matrix(self.quats).reshape(-1, 3, 3)
         return np.stack([make_pose(r, t) for r, t in zip(R, self.positions)]) if len(self) else np.zeros((0, 4, 4))
 
-    def subset(self, idx) -> "Trajectory":
+    def subset(self, idx) -> Trajectory:
         return Trajectory(self.stamps[idx], self.positions[idx], self.quats[idx], list(self.notes))
 
     def path_length(self) -> float:
@@ -59,8 +59,9 @@ def parse_tum(text: str, path: str | Path = "<trajectory>") -> Trajectory:
             continue
         fields = line.replace(",", " ").split()
         if len(fields) != 8:
-            raise OmslamError(path, f"line {lineno}: expected 8 values (timestamp tx ty tz qx qy qz qw), "
-                              f"found {len(fields)}")
+            raise OmslamError(
+                path, f"line {lineno}: expected 8 values (timestamp tx ty tz qx qy qz qw), found {len(fields)}"
+            )
         try:
             values = [float(f) for f in fields]
         except ValueError:
@@ -76,8 +77,9 @@ def parse_tum(text: str, path: str | Path = "<trajectory>") -> Trajectory:
     norms = np.linalg.norm(quats, axis=1)
     bad = np.flatnonzero(np.abs(norms - 1.0) > QUAT_NORM_TOLERANCE)
     if bad.size:
-        raise OmslamError(path, f"line {lines[bad[0]]}: quaternion norm {norms[bad[0]]:.4f} is not 1 "
-                          "(expected qx qy qz qw)")
+        raise OmslamError(
+            path, f"line {lines[bad[0]]}: quaternion norm {norms[bad[0]]:.4f} is not 1 (expected qx qy qz qw)"
+        )
     quats = quats / norms[:, None]
     notes = []
     order = np.argsort(stamps, kind="stable")
@@ -161,7 +163,9 @@ def associate_evo(a: np.ndarray, b: np.ndarray, max_diff: float = 0.01, offset: 
         return np.zeros(0, int), np.zeros(0, int)
     order = np.argsort(long_, kind="stable")
     sl = long_[order]
-    pos = np.clip(np.searchsorted(sl, short, side="right"), 1, len(sl) - 1) if len(sl) > 1 else np.zeros(len(short), int)
+    pos = (
+        np.clip(np.searchsorted(sl, short, side="right"), 1, len(sl) - 1) if len(sl) > 1 else np.zeros(len(short), int)
+    )
     lower = np.maximum(pos - 1, 0)
     # Ties go to the earlier stamp, as in evo.
     take_upper = np.abs(sl[pos] - short) < np.abs(short - sl[lower])

@@ -1,14 +1,13 @@
 import csv
 
 import pytest
+from conftest import FR1
 from typer.testing import CliRunner
 
 from omslam.cli import app
 from omslam.errors import OmslamError
 from omslam.pipeline.batch import expand_grid, read_manifest, shard_from_env, shard_jobs
 from omslam.synth.generate import SynthConfig, generate
-
-from conftest import FR1
 
 runner = CliRunner()
 
@@ -19,10 +18,12 @@ def manifest(tmp_path_factory):
     syn = root / "synth_walk"
     generate(SynthConfig(scene_seed=2, frames=4, fps=3.0, width=320, height=240, fx=262.5, fy=262.5), syn)
     m = root / "jobs.csv"
-    m.write_text("name,data,stride,options\n"
-                 f"desk,{FR1},2,--matcher sift --no-mesh\n"
-                 f"synth,{syn},1,--matcher sift --no-mesh\n"
-                 f"broken,{root / 'no_such_sequence'},1,--no-mesh\n")
+    m.write_text(
+        "name,data,stride,options\n"
+        f"desk,{FR1},2,--matcher sift --no-mesh\n"
+        f"synth,{syn},1,--matcher sift --no-mesh\n"
+        f"broken,{root / 'no_such_sequence'},1,--no-mesh\n"
+    )
     return m
 
 

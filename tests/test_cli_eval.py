@@ -2,12 +2,11 @@ import json
 
 import numpy as np
 import pytest
+from conftest import FR1
 from typer.testing import CliRunner
 
 from omslam.cli import app
 from omslam.trajectory import Trajectory, read_tum, write_tum
-
-from conftest import FR1
 
 runner = CliRunner()
 
@@ -24,8 +23,20 @@ def est_file(tmp_path):
 
 
 def test_eval_outputs(tmp_path, est_file):
-    res = runner.invoke(app, ["eval", str(est_file), str(FR1 / "groundtruth.txt"), "--json", str(tmp_path / "r.json"),
-                              "--plot", str(tmp_path / "p.png"), "--evo-zip", str(tmp_path / "r.zip")])
+    res = runner.invoke(
+        app,
+        [
+            "eval",
+            str(est_file),
+            str(FR1 / "groundtruth.txt"),
+            "--json",
+            str(tmp_path / "r.json"),
+            "--plot",
+            str(tmp_path / "p.png"),
+            "--evo-zip",
+            str(tmp_path / "r.zip"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "rmse" in res.output
     d = json.loads((tmp_path / "r.json").read_text())
@@ -39,12 +50,15 @@ def test_eval_outputs(tmp_path, est_file):
     assert len(r.np_arrays["error_array"]) == d["ate_m"]["count"]
 
 
-@pytest.mark.parametrize("make, msg", [
-    (lambda p: None, "trajectory file is missing"),
-    (lambda p: p.write_text(""), "no poses found"),
-    (lambda p: p.write_text("garbage here\n"), "expected 8 values"),
-    (lambda p: p.write_text("1 0 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n3 0 0 0 0 0 0 1\n"), "only 0 poses match"),
-])
+@pytest.mark.parametrize(
+    "make, msg",
+    [
+        (lambda p: None, "trajectory file is missing"),
+        (lambda p: p.write_text(""), "no poses found"),
+        (lambda p: p.write_text("garbage here\n"), "expected 8 values"),
+        (lambda p: p.write_text("1 0 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n3 0 0 0 0 0 0 1\n"), "only 0 poses match"),
+    ],
+)
 def test_eval_bad_input(tmp_path, make, msg):
     p = tmp_path / "bad.txt"
     make(p)

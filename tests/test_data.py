@@ -4,14 +4,14 @@ import struct
 import cv2
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from conftest import FR1, FR3
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from omslam.data import open_sequence
 from omslam.data.intrinsics import tum_camera_from_name
 from omslam.data.scannet import read_sens_index, write_sens
 from omslam.errors import OmslamError
-
-from conftest import FR1, FR3
 
 
 def test_fr1_desk9():
@@ -42,8 +42,10 @@ def test_subsample():
     assert [r.index for r in s.subsample(stride=2, end=5).records] == [0, 2, 4]
 
 
-@pytest.mark.parametrize("name, cam", [("fr1_desk", 1), ("rgbd_dataset_freiburg2_xyz", 2), ("fr3_cabinet58", 3),
-                                       ("office", None), ("fr12", None)])
+@pytest.mark.parametrize(
+    "name, cam",
+    [("fr1_desk", 1), ("rgbd_dataset_freiburg2_xyz", 2), ("fr3_cabinet58", 3), ("office", None), ("fr12", None)],
+)
 def test_camera_from_name(name, cam):
     assert tum_camera_from_name(name) == cam
 
@@ -90,8 +92,9 @@ def test_bad_images(tmp_path):
 def make_frames(n=3, h=48, w=64, seed=0):
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:h, 0:w]
-    colors = [np.stack([xx * 255 // w, yy * 255 // h, np.full_like(xx, 40 * k + 20)], -1).astype(np.uint8)
-              for k in range(n)]
+    colors = [
+        np.stack([xx * 255 // w, yy * 255 // h, np.full_like(xx, 40 * k + 20)], -1).astype(np.uint8) for k in range(n)
+    ]
     depths = [rng.integers(0, 4000, (h, w), dtype=np.uint16) for _ in range(n)]
     poses = [np.eye(4) for _ in range(n)]
     for k, P in enumerate(poses):
@@ -128,7 +131,7 @@ def test_sens_truncated_and_corrupt(tmp_path):
         read_sens_index(tmp_path / "t.sens")
     bad = bytearray(data)
     n_off = 12 + len(b"omslam") + 256 + 8 + 16 + 4
-    bad[n_off:n_off + 8] = struct.pack("<Q", 10**15)  # absurd frame count: refused before allocating
+    bad[n_off : n_off + 8] = struct.pack("<Q", 10**15)  # absurd frame count: refused before allocating
     (tmp_path / "c.sens").write_bytes(bytes(bad))
     with pytest.raises(OmslamError, match="cannot hold"):
         read_sens_index(tmp_path / "c.sens")

@@ -4,13 +4,11 @@ import copy
 
 import numpy as np
 import pytest
+from conftest import FR1, FR3
 from scipy.spatial.transform import Rotation, Slerp
 
-from omslam.trajectory import associate_evo, associate_tum
 from omslam.evaluation.metrics import ate, match, rpe
-from omslam.trajectory import Trajectory, read_tum
-
-from conftest import FR1, FR3
+from omslam.trajectory import Trajectory, associate_evo, associate_tum, read_tum
 
 evo_traj = pytest.importorskip("evo.core.trajectory")
 from evo.core import metrics as evo_metrics  # noqa: E402
@@ -77,8 +75,7 @@ def test_ate_matches_evo(case, method):
     gt = smooth_gt()
     est = noisy_estimate(gt, **case)
     ours = ate(match(gt, est, 0.01, association="evo"), method)
-    ref, n = evo_ape(gt, est, 0.01, align=method in ("se3", "sim3"), scale=method == "sim3",
-                     origin=method == "origin")
+    ref, n = evo_ape(gt, est, 0.01, align=method in ("se3", "sim3"), scale=method == "sim3", origin=method == "origin")
     assert ours.stats.count == n
     for k in ("rmse", "mean", "median", "std", "min", "max", "sse"):
         assert getattr(ours.stats, k) == pytest.approx(ref[k], rel=1e-6, abs=1e-12), k
@@ -119,8 +116,10 @@ def test_tum_association_is_one_to_one_and_strict():
     assert len(ie) == 1  # shorter list drives: one b stamp, one match
 
 
-@pytest.mark.parametrize("delta, unit, all_pairs", [(1, "frames", False), (10, "frames", False),
-                                                   (10, "frames", True), (0.5, "meters", False)])
+@pytest.mark.parametrize(
+    "delta, unit, all_pairs",
+    [(1, "frames", False), (10, "frames", False), (10, "frames", True), (0.5, "meters", False)],
+)
 def test_rpe_matches_evo(delta, unit, all_pairs):
     gt = smooth_gt()
     est = noisy_estimate(gt, noise=0.005)
@@ -138,8 +137,9 @@ def test_shipped_ground_truth_against_evo(root):
     """Ground truth of the shipped TUM data vs a perturbed copy at the frame stamps."""
     gt = read_tum(root / "groundtruth.txt")
     rng = np.random.default_rng(3)
-    stamps = np.array([float(l.split()[0]) for l in (root / "rgb.txt").read_text().splitlines()
-                       if l and not l.startswith("#")])
+    stamps = np.array(
+        [float(l.split()[0]) for l in (root / "rgb.txt").read_text().splitlines() if l and not l.startswith("#")]
+    )
     idx = np.abs(gt.stamps[None] - stamps[:, None]).argmin(1)
     est = Trajectory(stamps, gt.positions[idx] + rng.normal(scale=0.01, size=(len(idx), 3)), gt.quats[idx])
     ours = ate(match(gt, est, 0.02, association="evo"))

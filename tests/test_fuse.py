@@ -3,6 +3,7 @@ import json
 import numpy as np
 import open3d as o3d
 import pytest
+from conftest import FR1
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
@@ -14,8 +15,6 @@ from omslam.pipeline.fuse import main as fuse_main
 from omslam.synth.generate import SynthConfig, generate
 from omslam.synth.scene import make_room, room_meshes
 from omslam.trajectory import Trajectory, write_tum
-
-from conftest import FR1
 
 runner = CliRunner()
 
@@ -32,8 +31,13 @@ def synthetic(tmp_path_factory):
 def test_fused_mesh_reproduces_the_room(synthetic, tmp_path, integrator):
     out, conf = synthetic
     voxel = 0.02
-    rep = fuse_main(out, out / "groundtruth.txt", tmp_path / "m.ply",
-                    FuseConfig(voxel=voxel, trunc=0.08, depth_max=6.0, integrator=integrator), compare_gt=False)
+    rep = fuse_main(
+        out,
+        out / "groundtruth.txt",
+        tmp_path / "m.ply",
+        FuseConfig(voxel=voxel, trunc=0.08, depth_max=6.0, integrator=integrator),
+        compare_gt=False,
+    )
     assert rep["frames_fused"] == 12 and (tmp_path / "m.png").is_file()
     mesh = o3d.io.read_triangle_mesh(str(tmp_path / "m.ply"))
     assert len(mesh.vertices) > 5000 and mesh.has_vertex_colors()
@@ -75,8 +79,9 @@ def test_interpolation_is_exact_on_constant_velocity():
 def test_trajectory_of_another_sequence_fails_clearly(tmp_path):
     t = Trajectory.from_poses([1.0, 2.0, 3.0], np.tile(np.eye(4), (3, 1, 1)))
     write_tum(tmp_path / "other.txt", t)
-    res = runner.invoke(app, ["fuse", str(FR1), "--trajectory", str(tmp_path / "other.txt"),
-                              "--out", str(tmp_path / "m.ply")])
+    res = runner.invoke(
+        app, ["fuse", str(FR1), "--trajectory", str(tmp_path / "other.txt"), "--out", str(tmp_path / "m.ply")]
+    )
     assert res.exit_code == 2 and "another sequence" in res.output
     assert not (tmp_path / "m.ply").exists()
     assert not list(tmp_path.glob(".m.ply*"))  # no partial file left behind
@@ -85,9 +90,13 @@ def test_trajectory_of_another_sequence_fails_clearly(tmp_path):
 def test_unwritable_and_wrong_suffix(tmp_path):
     f = tmp_path / "file"
     f.write_text("x")
-    res = runner.invoke(app, ["fuse", str(FR1), "--trajectory", str(FR1 / "groundtruth.txt"), "--out", str(f / "m.ply")])
+    res = runner.invoke(
+        app, ["fuse", str(FR1), "--trajectory", str(FR1 / "groundtruth.txt"), "--out", str(f / "m.ply")]
+    )
     assert res.exit_code == 2 and "not writable" in res.output
-    res = runner.invoke(app, ["fuse", str(FR1), "--trajectory", str(FR1 / "groundtruth.txt"), "--out", str(tmp_path / "m.obj")])
+    res = runner.invoke(
+        app, ["fuse", str(FR1), "--trajectory", str(FR1 / "groundtruth.txt"), "--out", str(tmp_path / "m.obj")]
+    )
     assert res.exit_code == 2 and ".ply" in res.output
 
 

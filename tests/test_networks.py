@@ -25,8 +25,7 @@ from omslam.errors import OmslamError
 from omslam.objects import checkpoints as ck
 from omslam.objects.idnet import IDNet, IDNetConfig, crop_window, crops
 from omslam.objects.nocnet import NOC_PRESETS, LevelROIAlign, NOCNet, UnroundedAnchors
-from omslam.objects.preprocess import pixel_grid
-from omslam.objects.preprocess import colour_depth, colour_normals, noc_inputs, pad_batch
+from omslam.objects.preprocess import colour_depth, colour_normals, noc_inputs, pad_batch, pixel_grid
 
 FIXTURES = Path(__file__).parent / "fixtures" / "checkpoints"
 runner = CliRunner()
@@ -54,6 +53,7 @@ def recognizable(rows) -> dict[str, torch.Tensor]:
 
 
 # ------------------------------------------------------------------------------------------ preprocessing
+
 
 def test_depth_colouring_is_matplotlib_jet_r():
     from matplotlib import colormaps
@@ -86,6 +86,7 @@ def test_inputs_are_padded_to_multiples_of_32_with_the_mean_colour():
 
 
 # ------------------------------------------------------------------------------ Detectron2 behaviours
+
 
 @pytest.fixture(scope="module")
 def release_net():
@@ -128,6 +129,7 @@ def test_pixel_grid_are_cell_centres():
 
 
 # ------------------------------------------------------------------------------------- released files
+
 
 def test_release_noc_checkpoint_loads_completely_and_every_tensor_lands_where_it_should(tmp_path, release_net):
     rows = tsv("nocpred_model_sym.tsv")
@@ -174,9 +176,14 @@ def test_release_noc_checkpoint_loads_completely_and_every_tensor_lands_where_it
     mask = own["roi_heads.mask_predictor.mask_fcn_logits.bias"]
     base = 1000 * (index["roi_heads.mask_head.predictor.bias"] + 1)
     assert mask[0] == 0 and mask[1:].tolist() == [base + r for r in range(9)]
-    assert sorted(rep.filled) == sorted(["roi_heads.box_predictor.bbox_pred.weight", "roi_heads.box_predictor.bbox_pred.bias",
-                                         "roi_heads.mask_predictor.mask_fcn_logits.weight",
-                                         "roi_heads.mask_predictor.mask_fcn_logits.bias"])
+    assert sorted(rep.filled) == sorted(
+        [
+            "roi_heads.box_predictor.bbox_pred.weight",
+            "roi_heads.box_predictor.bbox_pred.bias",
+            "roi_heads.mask_predictor.mask_fcn_logits.weight",
+            "roi_heads.mask_predictor.mask_fcn_logits.bias",
+        ]
+    )
 
 
 def test_incomplete_checkpoints_fail_unless_partial(tmp_path):
@@ -199,8 +206,9 @@ def test_incomplete_checkpoints_fail_unless_partial(tmp_path):
     assert res.exit_code == 1 and "does not load completely" in res.output and "mis-shaped" in res.output
 
 
-@pytest.mark.parametrize("name,background,count", [("objectid_all_5.tsv", True, 404),
-                                                    ("objectid_no_background.tsv", False, 204)])
+@pytest.mark.parametrize(
+    "name,background,count", [("objectid_all_5.tsv", True, 404), ("objectid_no_background.tsv", False, 204)]
+)
 def test_release_objectid_checkpoints_load_completely(tmp_path, name, background, count):
     rows = tsv(name)
     assert len(rows) == count
@@ -208,8 +216,11 @@ def test_release_objectid_checkpoints_load_completely(tmp_path, name, background
     folder = tmp_path / "all_5"
     folder.mkdir()
     torch.save({"model": state, "epoch": 5}, folder / "last_model.pth")
-    cfg = {"MODEL": {"DEPTH": 18, "EMBED_DIM": 1024, "FREEZE_BN": True, "GLOBAL_POOL_TYPE": "Max"},
-           "INPUT": {"DEPTH": True, "NORMAL": False, "BG_INPUT": background}, "DATA": {"BOX_SCALE": 4.0}}
+    cfg = {
+        "MODEL": {"DEPTH": 18, "EMBED_DIM": 1024, "FREEZE_BN": True, "GLOBAL_POOL_TYPE": "Max"},
+        "INPUT": {"DEPTH": True, "NORMAL": False, "BG_INPUT": background},
+        "DATA": {"BOX_SCALE": 4.0},
+    }
     (folder / "config.yaml").write_text(json.dumps(cfg))
     model, rep = ck.load_id(folder)
     assert rep.complete and model.conf.background is background and model.conf.box_scale == 4.0
@@ -265,6 +276,7 @@ def test_bad_checkpoint_files_give_one_line_errors(tmp_path):
 
 # ---------------------------------------------------------------------------------- omslam checkpoints
 
+
 def small_noc_conf(**kw):
     return dataclasses.replace(NOC_PRESETS["cpu_small"], **kw)
 
@@ -277,8 +289,9 @@ def test_own_checkpoint_round_trip(tmp_path):
     assert raw["format"] == "omslam-checkpoint" and raw["kind"] == "noc" and raw["step"] == 7
     back, rep = ck.load_noc(tmp_path / "m.pth")
     assert rep.complete and back.conf == net.conf
-    x = noc_inputs(np.random.default_rng(0).integers(0, 255, (96, 128, 3), dtype=np.uint8),
-                   np.full((96, 128), 2.0, np.float32))
+    x = noc_inputs(
+        np.random.default_rng(0).integers(0, 255, (96, 128, 3), dtype=np.uint8), np.full((96, 128), 2.0, np.float32)
+    )
     with torch.no_grad():
         a, b = net([x])[0], back([x])[0]
     assert len(a["boxes"]) > 0 and torch.equal(a["boxes"], b["boxes"]) and torch.equal(a["noc"], b["noc"])
@@ -307,6 +320,7 @@ def test_crops_use_the_context_factor_clamped_to_the_image():
 
 # ------------------------------------------------------------------------------------------- losses
 
+
 def test_symmetric_noc_loss_forgives_the_symmetry():
     from omslam.objects.losses import rotation_y, symmetric_noc_l1
 
@@ -327,8 +341,13 @@ def test_procrustes_loss_is_zero_for_true_nocs():
     pose[:3, :3] = rotation_y(0.7)
     pose[:3, 3] = torch.tensor([0.2, -0.1, 2.5])
     pts = torch.einsum("ij,jhw->ihw", pose[:3, :3], noc[0] * scale[:, None, None]) + pose[:3, 3, None, None]
-    t = {"valid": torch.ones(1, 8, 8, dtype=torch.bool), "points": pts[None], "scales": scale[None],
-         "poses": pose[None], "symmetry": torch.tensor([0])}
+    t = {
+        "valid": torch.ones(1, 8, 8, dtype=torch.bool),
+        "points": pts[None],
+        "scales": scale[None],
+        "poses": pose[None],
+        "symmetry": torch.tensor([0]),
+    }
     rot, trans = procrustes_losses(noc, t)
     assert rot < 1e-4 and trans < 1e-6
     rot, _ = procrustes_losses(noc + 0.2 * torch.randn_like(noc), t)
@@ -344,6 +363,7 @@ def test_average_precision():
 
 
 # ------------------------------------------------------------------------------ training and inference
+
 
 @pytest.fixture(scope="module")
 def tiny_synth(tmp_path_factory):
@@ -378,8 +398,9 @@ def test_objectid_training_lowers_the_triplet_loss(tiny_synth, tmp_path):
     from omslam.objects.training import TrainConfig, train
 
     ds = open_dataset([tiny_synth])
-    conf = TrainConfig(network="objectid", iterations=10, batch=3, lr=1e-3, warmup=2, save_every=100,
-                       val_every=10, min_gap=2, seed=0)
+    conf = TrainConfig(
+        network="objectid", iterations=10, batch=3, lr=1e-3, warmup=2, save_every=100, val_every=10, min_gap=2, seed=0
+    )
     res = train(conf, ds, tmp_path / "id", val=ds)
     losses = [h["loss"] for h in res["history"] if "loss" in h]
     assert np.mean(losses[-3:]) < np.mean(losses[:3])
@@ -405,8 +426,21 @@ def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_pat
     from omslam.objects.network import NetworkObjects
 
     noc, idw = tiny_weights
-    argv = ["objects", str(tiny_synth), "--out", str(tmp_path / "r"), "--noc-weights", str(noc),
-            "--id-weights", str(idw), "--vis", "--max-frames", "3", "--batch", "2"]
+    argv = [
+        "objects",
+        str(tiny_synth),
+        "--out",
+        str(tmp_path / "r"),
+        "--noc-weights",
+        str(noc),
+        "--id-weights",
+        str(idw),
+        "--vis",
+        "--max-frames",
+        "3",
+        "--batch",
+        "2",
+    ]
     res = runner.invoke(app, argv)
     assert res.exit_code == 0, res.output
     summary = json.loads((tmp_path / "r" / "objects" / "summary.json").read_text())
@@ -425,21 +459,28 @@ def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_pat
 
 def truth_record(frame, truth) -> dict:
     """Ground-truth objects in the network's output format (cache arrays, 32 x 32 grids)."""
-    from omslam.objects.observation import mask_box
     from omslam.objects.classes import SYMMETRIES
+    from omslam.objects.observation import mask_box
 
     boxes = np.array([mask_box(o.mask) for o in truth], np.float32).reshape(-1, 4)
     uv = pixel_grid(torch.from_numpy(boxes), 32).permute(0, 2, 3, 1).numpy()
     h, w = frame.depth.shape
     ui = np.clip(np.floor(uv[..., 0]).astype(int), 0, w - 1)
     vi = np.clip(np.floor(uv[..., 1]).astype(int), 0, h - 1)
-    noc = np.array([np.where(o.mask[vi[k], ui[k]][..., None], o.noc[vi[k], ui[k]], 0) for k, o in enumerate(truth)],
-                   np.float32).reshape(-1, 32, 32, 3)
-    return {"classes": np.array([o.class_id for o in truth], int), "scores": np.ones(len(truth)), "boxes": boxes,
-            "masks": np.array([o.mask for o in truth], bool).reshape(-1, h, w), "noc": noc, "uv": uv,
-            "scales": np.array([np.abs(o.scale) for o in truth], np.float32).reshape(-1, 3),
-            "symmetry": np.array([SYMMETRIES.index(o.symmetry) for o in truth], int),
-            "embeddings": np.zeros((len(truth), 4))}
+    noc = np.array(
+        [np.where(o.mask[vi[k], ui[k]][..., None], o.noc[vi[k], ui[k]], 0) for k, o in enumerate(truth)], np.float32
+    ).reshape(-1, 32, 32, 3)
+    return {
+        "classes": np.array([o.class_id for o in truth], int),
+        "scores": np.ones(len(truth)),
+        "boxes": boxes,
+        "masks": np.array([o.mask for o in truth], bool).reshape(-1, h, w),
+        "noc": noc,
+        "uv": uv,
+        "scales": np.array([np.abs(o.scale) for o in truth], np.float32).reshape(-1, 3),
+        "symmetry": np.array([SYMMETRIES.index(o.symmetry) for o in truth], int),
+        "embeddings": np.zeros((len(truth), 4)),
+    }
 
 
 def test_network_observations_feed_the_object_term(tiny_synth):
@@ -470,8 +511,8 @@ class TruthPredictor:
     evaluate_noc asks for (in its order), optionally degraded."""
 
     def __init__(self, ds, frames, noc_shift=0.0, class_shift=0):
-        from omslam.objects.evaluate import _pick
         from omslam.objects.dataset import frame_truth
+        from omslam.objects.evaluate import _pick
 
         self.conf = NOC_PRESETS["cpu_small"]
         self.training = False
@@ -480,11 +521,17 @@ class TruthPredictor:
             frame, obs = frame_truth(ds, item)
             rec = truth_record(frame, [o for o in obs if o.mask.sum() >= 16])
             noc = np.where(np.any(rec["noc"] != 0, axis=-1, keepdims=True), rec["noc"] + noc_shift, 0)
-            self.queue.append({"boxes": torch.from_numpy(rec["boxes"]), "scores": torch.ones(len(rec["boxes"])),
-                               "classes": torch.from_numpy((rec["classes"] + class_shift) % 9),
-                               "noc": torch.from_numpy(noc).permute(0, 3, 1, 2).float(),
-                               "pixel_grid": torch.from_numpy(rec["uv"]).permute(0, 3, 1, 2),
-                               "scales": torch.from_numpy(rec["scales"]), "symmetry": torch.from_numpy(rec["symmetry"])})
+            self.queue.append(
+                {
+                    "boxes": torch.from_numpy(rec["boxes"]),
+                    "scores": torch.ones(len(rec["boxes"])),
+                    "classes": torch.from_numpy((rec["classes"] + class_shift) % 9),
+                    "noc": torch.from_numpy(noc).permute(0, 3, 1, 2).float(),
+                    "pixel_grid": torch.from_numpy(rec["uv"]).permute(0, 3, 1, 2),
+                    "scales": torch.from_numpy(rec["scales"]),
+                    "symmetry": torch.from_numpy(rec["symmetry"]),
+                }
+            )
 
     def eval(self):
         return self
@@ -494,8 +541,8 @@ class TruthPredictor:
 
 
 def test_noc_evaluation_scores_truth_perfectly_and_errors_as_errors(tiny_synth):
-    from omslam.objects.evaluate import evaluate_noc
     from omslam.objects.dataset import open_dataset
+    from omslam.objects.evaluate import evaluate_noc
 
     ds = open_dataset([tiny_synth])
     perfect = evaluate_noc(TruthPredictor(ds, 4), ds, 4)
@@ -510,9 +557,27 @@ def test_pairs_with_network_objects(tiny_synth, tiny_weights, tmp_path):
     noc, idw = tiny_weights
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("0 1\n1 3\n")
-    res = runner.invoke(app, ["pairs", str(tiny_synth), "--pairs", str(pairs), "--matcher", "sift", "--objects",
-                              "network", "--noc-weights", str(noc), "--id-weights", str(idw),
-                              "--cache", str(tmp_path / "c"), "--json", str(tmp_path / "p.json")])
+    res = runner.invoke(
+        app,
+        [
+            "pairs",
+            str(tiny_synth),
+            "--pairs",
+            str(pairs),
+            "--matcher",
+            "sift",
+            "--objects",
+            "network",
+            "--noc-weights",
+            str(noc),
+            "--id-weights",
+            str(idw),
+            "--cache",
+            str(tmp_path / "c"),
+            "--json",
+            str(tmp_path / "p.json"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     records = json.loads((tmp_path / "p.json").read_text())["pairs"]
     assert any((tmp_path / "c" / "objects").rglob("*.npz")) and len(records) == 2 and "used_objects" in records[0]
@@ -521,29 +586,69 @@ def test_pairs_with_network_objects(tiny_synth, tiny_weights, tmp_path):
 def test_run_with_network_objects_end_to_end(tiny_synth, tiny_weights, tmp_path):
     noc, idw = tiny_weights
     out = tmp_path / "run"
-    res = runner.invoke(app, ["run", str(tiny_synth), "--stride", "1", "--matcher", "sift", "--objects", "network",
-                              "--noc-weights", str(noc), "--id-weights", str(idw), "--no-mesh", "--out", str(out)])
+    res = runner.invoke(
+        app,
+        [
+            "run",
+            str(tiny_synth),
+            "--stride",
+            "1",
+            "--matcher",
+            "sift",
+            "--objects",
+            "network",
+            "--noc-weights",
+            str(noc),
+            "--id-weights",
+            str(idw),
+            "--no-mesh",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert (out / "trajectory.txt").is_file() and any((out / "objects").rglob("*.npz"))
     assert "network" in (out / "config.yaml").read_text()
 
 
 def test_network_objects_without_weights_say_how_to_get_them(tiny_synth, tmp_path):
-    res = runner.invoke(app, ["run", str(tiny_synth), "--stride", "1", "--objects", "network", "--out", str(tmp_path / "x")])
+    res = runner.invoke(
+        app, ["run", str(tiny_synth), "--stride", "1", "--objects", "network", "--out", str(tmp_path / "x")]
+    )
     assert res.exit_code == 2 and "release" in res.output and "omslam train" in res.output
 
 
 def test_cli_train_noc_runs(tiny_synth, tmp_path):
-    res = runner.invoke(app, ["train", "noc", str(tiny_synth), "--out", str(tmp_path / "t"), "--iterations", "2",
-                              "--val", str(tiny_synth), "--input-scale", "1.0", "--modalities", "color,depth"])
+    res = runner.invoke(
+        app,
+        [
+            "train",
+            "noc",
+            str(tiny_synth),
+            "--out",
+            str(tmp_path / "t"),
+            "--iterations",
+            "2",
+            "--val",
+            str(tiny_synth),
+            "--input-scale",
+            "1.0",
+            "--modalities",
+            "color,depth",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "ap50" in res.output and (tmp_path / "t" / "model.pth").is_file()
     net, _ = ck.load_noc(tmp_path / "t")
     assert net.conf.input_scale == 1.0 and net.conf.modalities == ("color", "depth")
     for bad in (["--backbone", "vgg"], ["--modalities", "color,thermal"]):
-        res = runner.invoke(app, ["train", "noc", str(tiny_synth), "--out", str(tmp_path / "b"), "--iterations", "1", *bad])
+        res = runner.invoke(
+            app, ["train", "noc", str(tiny_synth), "--out", str(tmp_path / "b"), "--iterations", "1", *bad]
+        )
         assert res.exit_code == 2 and "Traceback" not in res.output, res.output
-    res = runner.invoke(app, ["train", "noc", str(tiny_synth), "--out", str(tmp_path / "t"), "--recipe", "objectid-cpu"])
+    res = runner.invoke(
+        app, ["train", "noc", str(tiny_synth), "--out", str(tmp_path / "t"), "--recipe", "objectid-cpu"]
+    )
     assert res.exit_code == 2
 
 
@@ -570,8 +675,8 @@ def test_training_on_scannet_layout_with_scan2cad_annotations(tmp_path):
     `omslam train noc --scan2cad` takes its supervision from the annotation reader."""
     from scipy.spatial.transform import Rotation
 
-    from omslam.objects.sources import SHAPENET_CLASSES
     from omslam.objects.dataset import frame_truth, open_dataset
+    from omslam.objects.sources import SHAPENET_CLASSES
     from omslam.synth.generate import SynthConfig, generate
 
     root = tmp_path / "scene0007_00"
@@ -580,17 +685,34 @@ def test_training_on_scannet_layout_with_scan2cad_annotations(tmp_path):
     models = []
     for o in json.loads((root / "objects.json").read_text())["objects"]:
         x, y, z, w = Rotation.from_matrix(np.array(o["rotation"])).as_quat()
-        models.append({"catid_cad": synset[o["class"]], "id_cad": str(o["id"]), "sym": "__SYM_NONE", "center": [0, 0, 0],
-                       "bbox": (np.array(o["extent"]) / 2).tolist(),
-                       "trs": {"translation": o["translation"], "rotation": [w, x, y, z], "scale": [1, 1, 1]}})
+        models.append(
+            {
+                "catid_cad": synset[o["class"]],
+                "id_cad": str(o["id"]),
+                "sym": "__SYM_NONE",
+                "center": [0, 0, 0],
+                "bbox": (np.array(o["extent"]) / 2).tolist(),
+                "trs": {"translation": o["translation"], "rotation": [w, x, y, z], "scale": [1, 1, 1]},
+            }
+        )
     ann = tmp_path / "full_annotations.json"
-    ann.write_text(json.dumps([{"id_scan": root.name, "aligned_models": models,
-                                "trs": {"translation": [0, 0, 0], "rotation": [1, 0, 0, 0], "scale": [1, 1, 1]}}]))
+    ann.write_text(
+        json.dumps(
+            [
+                {
+                    "id_scan": root.name,
+                    "aligned_models": models,
+                    "trs": {"translation": [0, 0, 0], "rotation": [1, 0, 0, 0], "scale": [1, 1, 1]},
+                }
+            ]
+        )
+    )
     ds = open_dataset([root], ann)
     _, obs = frame_truth(ds, ds.items[0])
     assert obs
-    res = runner.invoke(app, ["train", "noc", str(root), "--scan2cad", str(ann), "--out", str(tmp_path / "t"),
-                              "--iterations", "2"])
+    res = runner.invoke(
+        app, ["train", "noc", str(root), "--scan2cad", str(ann), "--out", str(tmp_path / "t"), "--iterations", "2"]
+    )
     assert res.exit_code == 0, res.output
 
 
@@ -598,8 +720,9 @@ def test_symmetric_losses_have_gradients():
     from omslam.objects.losses import symmetric_noc_l1
 
     pred = (torch.rand(3, 3, 8, 8) - 0.5).requires_grad_()
-    loss = symmetric_noc_l1(pred, torch.rand(3, 3, 8, 8) - 0.5, torch.ones(3, 8, 8, dtype=torch.bool),
-                            torch.tensor([0, 1, 3]))
+    loss = symmetric_noc_l1(
+        pred, torch.rand(3, 3, 8, 8) - 0.5, torch.ones(3, 8, 8, dtype=torch.bool), torch.tensor([0, 1, 3])
+    )
     loss.backward()
     assert torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
 

@@ -4,13 +4,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from omslam.config import FeatureConfig, RegistrationConfig
+from omslam.config import FeatureConfig, GraphConfig, RegistrationConfig
 from omslam.data import open_sequence
 from omslam.data.frame import Frame
 from omslam.features import extract
 from omslam.geometry import make_pose, pose_error, relative
 from omslam.graph.filters import Rule, decide
-from omslam.config import GraphConfig
 from omslam.objects.matching import match_objects
 from omslam.objects.observation import ObjectObservation, sample
 from omslam.objects.sources import Perturbed, Scan2CADTruth, SynthTruth
@@ -24,15 +23,15 @@ from omslam.synth.overlap import overlap
 def orbit(tmp_path_factory):
     out = tmp_path_factory.mktemp("objects") / "orbit"
     # A narrow (34 deg) view orbiting a sofa: frames 0 and 7 see it from opposite sides.
-    generate(SynthConfig(scene_seed=6, frames=8, fps=1.0, speed=1.1, path="orbit", width=320, height=240,
-                         clean=True), out)
+    generate(
+        SynthConfig(scene_seed=6, frames=8, fps=1.0, speed=1.1, path="orbit", width=320, height=240, clean=True), out
+    )
     return out
 
 
 def prepared(seq, src, k, conf):
     f = seq[k]
-    return prepare_frame(f, extract(f.color, FeatureConfig("sift")), conf,
-                         src(f, seq.records[k].name) if src else None)
+    return prepare_frame(f, extract(f.color, FeatureConfig("sift")), conf, src(f, seq.records[k].name) if src else None)
 
 
 def test_zero_overlap_registers_from_the_shared_object(orbit):
@@ -83,7 +82,7 @@ def test_wrong_object_match_is_outvoted_by_keypoints():
 def test_object_filters_reject_far_or_degenerate_objects():
     from omslam.registration.pairwise import PairResult
 
-    conf = GraphConfig(loop_filters=True, chain_check=False, min_loop_fitness=0)
+    conf = GraphConfig(loop_filters=True, chain_check=False, min_fitness_ratio=0)
     base = dict(i=0, j=5, T_ij=make_pose(np.eye(3), [0.3, 0, 0]), success=True, used_objects=True)
     far = PairResult(**base, objects=[{"class": "sofa", "extent": [1, 1, 1], "z_i": 3.0, "z_j": 2.6}])
     assert not decide(0, 5, far, conf).accepted and decide(0, 5, far, conf).rule is Rule.OBJECT_FILTER
@@ -94,8 +93,9 @@ def test_object_filters_reject_far_or_degenerate_objects():
 
 
 def _obs(instance, symmetry="none", cls="chair", n=40):
-    o = ObjectObservation(cls, 5, np.ones((4, 4), bool), np.zeros((4, 4, 3)), np.array([0.5, 0.9, 0.5]), symmetry,
-                          instance=instance)
+    o = ObjectObservation(
+        cls, 5, np.ones((4, 4), bool), np.zeros((4, 4, 3)), np.array([0.5, 0.9, 0.5]), symmetry, instance=instance
+    )
     o.points_noc = np.zeros((n, 3))
     return o
 
@@ -123,10 +123,22 @@ def test_perturbation_is_deterministic_and_wrong_ids(orbit):
 
 def test_scan2cad_reader_maps_a_hand_built_annotation(tmp_path):
     """Camera at the scan origin looking along +z at a wall 2 m away; a chair box centred at (1, 0, 2)."""
-    ann = [{"id_scan": "scene0000_00", "trs": {"translation": [0, 0, 0], "rotation": [1, 0, 0, 0], "scale": [1, 1, 1]},
-            "aligned_models": [{"catid_cad": "03001627", "id_cad": "x", "sym": "__SYM_NONE", "center": [0, 0, 0],
-                                "bbox": [0.25, 0.4, 0.25],
-                                "trs": {"translation": [1.0, 0.0, 2.0], "rotation": [1, 0, 0, 0], "scale": [1, 1, 1]}}]}]
+    ann = [
+        {
+            "id_scan": "scene0000_00",
+            "trs": {"translation": [0, 0, 0], "rotation": [1, 0, 0, 0], "scale": [1, 1, 1]},
+            "aligned_models": [
+                {
+                    "catid_cad": "03001627",
+                    "id_cad": "x",
+                    "sym": "__SYM_NONE",
+                    "center": [0, 0, 0],
+                    "bbox": [0.25, 0.4, 0.25],
+                    "trs": {"translation": [1.0, 0.0, 2.0], "rotation": [1, 0, 0, 0], "scale": [1, 1, 1]},
+                }
+            ],
+        }
+    ]
     path = tmp_path / "full_annotations.json"
     path.write_text(json.dumps(ann))
     K = np.array([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
@@ -150,8 +162,22 @@ def test_run_with_ground_truth_objects(tmp_path):
 
     data = tmp_path / "walk"
     generate(SynthConfig(scene_seed=6, frames=5, fps=1.0, speed=1.1, path="orbit", width=320, height=240), data)
-    res = CliRunner().invoke(app, ["run", str(data), "--stride", "1", "--matcher", "sift", "--objects", "gt",
-                                   "--no-mesh", "--out", str(tmp_path / "r")])
+    res = CliRunner().invoke(
+        app,
+        [
+            "run",
+            str(data),
+            "--stride",
+            "1",
+            "--matcher",
+            "sift",
+            "--objects",
+            "gt",
+            "--no-mesh",
+            "--out",
+            str(tmp_path / "r"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     rows = list(csv.DictReader((tmp_path / "r" / "edges.csv").open()))
     assert any(r["used_objects"] == "1" and int(r["object_points"]) > 0 for r in rows)

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from conftest import FR1, FR3
 from scipy.spatial.transform import Rotation
 
 from omslam.config import FeatureConfig, RegistrationConfig
@@ -7,17 +8,18 @@ from omslam.data import open_sequence
 from omslam.data.frame import Frame
 from omslam.features import extract
 from omslam.geometry import make_pose, pose_error, relative
-from omslam.registration.energy import KeypointBlock, PoseVariable, Problem
 from omslam.geometry.kabsch import kabsch, kabsch_filter
+from omslam.registration.energy import KeypointBlock, PoseVariable, Problem
 from omslam.registration.pairwise import prepare_frame, register_pair
-
-from conftest import FR1, FR3
 
 
 def random_pose(seed=0, angle=30.0, shift=0.5):
     rng = np.random.default_rng(seed)
-    R = Rotation.from_rotvec(np.radians(angle) * Rotation.random(random_state=seed).as_rotvec() /
-                             np.linalg.norm(Rotation.random(random_state=seed).as_rotvec())).as_matrix()
+    R = Rotation.from_rotvec(
+        np.radians(angle)
+        * Rotation.random(random_state=seed).as_rotvec()
+        / np.linalg.norm(Rotation.random(random_state=seed).as_rotvec())
+    ).as_matrix()
     return make_pose(R, rng.uniform(-shift, shift, 3))
 
 
@@ -118,10 +120,10 @@ def test_textureless_and_depthless_frames_fail_with_reason(fr1):
 
 
 def test_free_space_check_separates_right_from_wrong_poses(fr1):
-    from omslam.registration.verify import free_space_violation
+    from omslam.registration.verify import check_pose
 
     a, b = fr1[0], fr1[6]
     T = relative(a.pose, b.pose)
-    assert free_space_violation(T, a.depth, b.depth, a.K, 4.0) < 0.05
+    assert check_pose(T, a.depth, b.depth, a.K, 4.0).violating < 0.05
     wrong = T @ make_pose(Rotation.from_euler("y", 25, degrees=True).as_matrix(), [0.3, 0, -0.4])
-    assert free_space_violation(wrong, a.depth, b.depth, a.K, 4.0) > 0.15
+    assert check_pose(wrong, a.depth, b.depth, a.K, 4.0).violating > 0.15

@@ -4,6 +4,7 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import FR1
 from typer.testing import CliRunner
 
 from omslam.cli import app
@@ -15,8 +16,6 @@ from omslam.pipeline import run as run_mod
 from omslam.pipeline.outputs import write_run_folder
 from omslam.pipeline.run import run
 from omslam.trajectory import read_tum
-
-from conftest import FR1
 
 runner = CliRunner()
 
@@ -40,8 +39,17 @@ def test_end_to_end_fr1_desk9_aliked(demo_run):
     (peers.md) and a motionless camera 3.6 cm; 1 cm separates working from broken with margin.
     """
     out, output = demo_run
-    for name in ("trajectory.txt", "config.yaml", "pose_graph.g2o", "edges.csv", "report.json", "report.md",
-                 "trajectory.png", "mesh.ply", "mesh.png"):
+    for name in (
+        "trajectory.txt",
+        "config.yaml",
+        "pose_graph.g2o",
+        "edges.csv",
+        "report.json",
+        "report.md",
+        "trajectory.png",
+        "mesh.ply",
+        "mesh.png",
+    ):
         assert (out / name).is_file(), name
     traj = read_tum(out / "trajectory.txt")
     assert len(traj) == 5
@@ -89,7 +97,7 @@ def test_rerun_resumes_and_is_deterministic(tmp_path, monkeypatch):
     assert fresh.pairs_cached == 0
 
 
-def test_unregistrable_frame_still_gives_complete_trajectory(tmp_path):
+def test_unregistrable_frame_is_reported_not_guessed(tmp_path):
     import cv2
 
     d = tmp_path / "fr1_broken"
@@ -98,11 +106,17 @@ def test_unregistrable_frame_still_gives_complete_trajectory(tmp_path):
     cv2.imwrite(str(rgb[4]), np.full((480, 640, 3), 90, np.uint8))  # keyframe 2: no texture at all
     s = run_folder(sift_conf(), open_sequence(d), tmp_path / "r")
     traj = read_tum(tmp_path / "r" / "trajectory.txt")
-    assert len(traj) == 5 and np.all(np.isfinite(traj.positions))
-    assert s.odometry_failed == 2 and s.constant_velocity == 1
+    seq = open_sequence(d).subsample(2)
+    assert len(traj) == 4 and np.all(np.isfinite(traj.positions))
+    assert seq.timestamps[2] not in traj.stamps  # the frame nothing registers to has no pose at all
+    assert s.odometry_failed == 2 and s.registered == 4 and s.unregistered == [seq.records[2].name]
+    assert s.relocalization_pairs == 0  # every pair with it was already tried (all pairs of 5 frames)
     rows = {(r["i"], r["j"]): r for r in csv.DictReader((tmp_path / "r" / "edges.csv").open())}
     assert rows[("1", "2")]["success"] == "0" and "keypoint" in rows[("1", "2")]["reason"]
-    assert s.ate_rmse_m is not None and s.ate_rmse_m < 0.05
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert report["summary"]["unregistered"] == [seq.records[2].name]
+    assert "the 4 registered of 5 keyframes" in (tmp_path / "r" / "report.md").read_text()
+    assert s.ate_rmse_m is not None and s.ate_rmse_m < 0.02 and s.ate_count == 4
 
 
 def test_gnc_rejects_an_injected_false_loop_closure():
@@ -118,31 +132,37 @@ def test_gnc_rejects_an_injected_false_loop_closure():
     info = np.diag([1 / 0.005**2] * 3 + [1 / 0.01**2] * 3)
 
     def noisy(T):
-        return T @ make_pose(Rotation.from_rotvec(rng.normal(scale=0.003, size=3)).as_matrix(),
-                             rng.normal(scale=0.005, size=3))
+        return T @ make_pose(
+            Rotation.from_rotvec(rng.normal(scale=0.003, size=3)).as_matrix(), rng.normal(scale=0.005, size=3)
+        )
 
     edges = [Edge(k, k + 1, noisy(np.linalg.inv(gt[k]) @ gt[k + 1]), info, True, "odometry") for k in range(n - 1)]
-    edges += [Edge(0, 11, np.linalg.inv(gt[0]) @ gt[11], info, False, "loop"),
-              Edge(2, 9, np.linalg.inv(gt[2]) @ gt[9], info, False, "loop")]
+    edges += [
+        Edge(0, 11, np.linalg.inv(gt[0]) @ gt[11], info, False, "loop"),
+        Edge(2, 9, np.linalg.inv(gt[2]) @ gt[9], info, False, "loop"),
+    ]
     false = make_pose(Rotation.from_rotvec([0.4, 0, 0]).as_matrix(), [0.8, -0.5, 0.3])
     edges.append(Edge(3, 8, false, info, False, "loop"))
-    g = optimize(n, edges, GraphConfig(robust="gnc"))
+    g = optimize(list(range(n)), edges, GraphConfig(robust="gnc"))
     assert g.weights[(3, 8)] < 0.5
     assert g.weights[(0, 11)] > 0.5 and g.weights[(2, 9)] > 0.5
     err = np.linalg.norm(g.poses[:, :3, 3] - gt[:, :3, 3], axis=1).max()
-    plain = optimize(n, edges, GraphConfig(robust="none"))
+    plain = optimize(list(range(n)), edges, GraphConfig(robust="none"))
     err_plain = np.linalg.norm(plain.poses[:, :3, 3] - gt[:, :3, 3], axis=1).max()
     assert err < 0.05 < err_plain
 
 
-@pytest.mark.parametrize("args, msg", [
-    (["--stride", "20"], "leaves 1 of 9 frames"),
-    (["--stride", "0"], "--stride: must be at least 1"),
-    (["--matcher", "orb"], "--matcher: expected one of aliked, disk, sift, got 'orb'"),
-    (["--objects", "magic"], "--objects: expected one of none, gt, network"),
-    (["--objects", "network", "--stride", "2"], "needs both networks"),
-    (["--objects", "gt", "--stride", "2"], "no object ground truth"),
-])
+@pytest.mark.parametrize(
+    "args, msg",
+    [
+        (["--stride", "20"], "leaves 1 of 9 frames"),
+        (["--stride", "0"], "--stride: must be at least 1"),
+        (["--matcher", "orb"], "--matcher: expected one of aliked, disk, sift, got 'orb'"),
+        (["--objects", "magic"], "--objects: expected one of none, gt, network"),
+        (["--objects", "network", "--stride", "2"], "needs both networks"),
+        (["--objects", "gt", "--stride", "2"], "no object ground truth"),
+    ],
+)
 def test_run_bad_options(tmp_path, args, msg):
     res = runner.invoke(app, ["run", str(FR1), "--out", str(tmp_path / "r"), *args])
     assert res.exit_code == 2, res.output
@@ -167,8 +187,9 @@ def test_run_bad_inputs(tmp_path):
 def test_pairs_command(tmp_path):
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("# i j overlap\n0 2 0.9\n0 8 0.6\n3 7\n")
-    res = runner.invoke(app, ["pairs", str(FR1), "--pairs", str(pairs), "--matcher", "sift",
-                              "--json", str(tmp_path / "p.json")])
+    res = runner.invoke(
+        app, ["pairs", str(FR1), "--pairs", str(pairs), "--matcher", "sift", "--json", str(tmp_path / "p.json")]
+    )
     assert res.exit_code == 0, res.output
     d = json.loads((tmp_path / "p.json").read_text())
     assert len(d["pairs"]) == 3
@@ -181,20 +202,21 @@ def test_pairs_command(tmp_path):
     assert res.exit_code == 2 and "outside 0..8" in res.output
 
 
-def test_loop_closure_must_agree_with_the_odometry_chain():
+def test_loop_closure_must_agree_with_the_chain():
     from omslam.config import GraphConfig
+    from omslam.graph.consensus import build_chains
     from omslam.graph.filters import Rule, decide
-    from omslam.pipeline.run import chain_travel
     from omslam.registration.pairwise import PairResult
 
-    chain = np.stack([make_pose(np.eye(3), [0.1 * k, 0, 0]) for k in range(6)])
-    cum = chain_travel(chain)
+    step = make_pose(np.eye(3), [0.1, 0, 0])
+    chains = build_chains(6, {(k, k + 1): step for k in range(5)})
+    cum = chains.travel()
     np.testing.assert_allclose(cum[5] - cum[1], [0.4, 0.0], atol=1e-12)
-    conf = GraphConfig(min_loop_fitness=0)
-    expected = np.linalg.inv(chain[1]) @ chain[5]
+    conf = GraphConfig(min_fitness_ratio=0)
+    expected = np.linalg.inv(chains.poses[1]) @ chains.poses[5]
     agree = PairResult(1, 5, expected @ make_pose(np.eye(3), [0.05, 0, 0]), True)
     far = PairResult(1, 5, make_pose(np.eye(3), [-0.6, 0.3, 0]), True)
     path, turn = cum[5] - cum[1]
     assert decide(1, 5, agree, conf, expected, path, turn).accepted
     d = decide(1, 5, far, conf, expected, path, turn)
-    assert not d.accepted and d.rule is Rule.CHAIN_CONSISTENCY and d.message.startswith("odometry consistency")
+    assert not d.accepted and d.rule is Rule.CHAIN_CONSISTENCY and d.message.startswith("chain consistency")

@@ -101,8 +101,9 @@ def test_overlap_on_hand_built_cases():
 
 def test_scannet_layout_and_pairs(tmp_path):
     out = tmp_path / "scene"
-    info = generate(SynthConfig(scene_seed=5, frames=8, fps=1.0, width=W, height=H, fx=130, fy=130,
-                                layout="scannet", pairs=2), out)
+    info = generate(
+        SynthConfig(scene_seed=5, frames=8, fps=1.0, width=W, height=H, fx=130, fy=130, layout="scannet", pairs=2), out
+    )
     seq = open_sequence(out)
     assert len(seq) == 8 and seq.dataset == "scannet"
     assert (out / "instance" / "0.png").is_file() and (out / "noc" / "7.png").is_file()
@@ -120,8 +121,10 @@ def test_deterministic(tmp_path):
             assert fa.read_bytes() == (tmp_path / "b" / sub / fa.name).read_bytes()
 
 
-@pytest.mark.parametrize("args, msg", [(["--frames", "-3"], "at least 1"), (["--layout", "x"], "unknown layout"),
-                                       (["--fps", "0"], "positive")])
+@pytest.mark.parametrize(
+    "args, msg",
+    [(["--frames", "-3"], "at least 1"), (["--layout", "x"], "unknown layout"), (["--fps", "0"], "positive")],
+)
 def test_bad_arguments(tmp_path, args, msg):
     res = CliRunner().invoke(app, ["synth", str(tmp_path / "o"), *args])
     assert res.exit_code == 2 and msg in res.output

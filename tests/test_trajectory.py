@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from omslam.errors import OmslamError
 from omslam.trajectory import Trajectory, format_tum, parse_tum, read_tum, write_tum
@@ -23,6 +24,7 @@ def test_roundtrip(tmp_path, rng):
     P = np.tile(np.eye(4), (5, 1, 1))
     P[:, :3, 3] = rng.normal(size=(5, 3))
     from scipy.spatial.transform import Rotation
+
     P[:, :3, :3] = Rotation.random(5, random_state=1).as_matrix()
     t = Trajectory.from_poses(np.arange(5) + 0.5, P)
     write_tum(tmp_path / "t.txt", t)
@@ -37,17 +39,20 @@ def test_unsorted_is_sorted_with_note():
     assert t.notes and "sorted" in t.notes[0]
 
 
-@pytest.mark.parametrize("text, msg", [
-    ("", "no poses"),
-    ("# only\n", "no poses"),
-    ("1 0 0 0 0 0 0\n", "expected 8 values"),
-    ("1 0 0 nan 0 0 0 1\n", "NaN"),
-    ("1 0 0 inf 0 0 0 1\n", "NaN"),
-    ("1 0 0 0 0 0 0 2\n", "quaternion norm"),
-    ("1 0 0 0 0 0 0 0\n", "quaternion norm"),
-    ("1 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n", "duplicate"),
-    ("1 a 0 0 0 0 0 1\n", "not a number"),
-])
+@pytest.mark.parametrize(
+    "text, msg",
+    [
+        ("", "no poses"),
+        ("# only\n", "no poses"),
+        ("1 0 0 0 0 0 0\n", "expected 8 values"),
+        ("1 0 0 nan 0 0 0 1\n", "NaN"),
+        ("1 0 0 inf 0 0 0 1\n", "NaN"),
+        ("1 0 0 0 0 0 0 2\n", "quaternion norm"),
+        ("1 0 0 0 0 0 0 0\n", "quaternion norm"),
+        ("1 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n", "duplicate"),
+        ("1 a 0 0 0 0 0 1\n", "not a number"),
+    ],
+)
 def test_bad_trajectories(text, msg):
     with pytest.raises(OmslamError, match=msg):
         parse_tum(text, "t.txt")
@@ -75,3 +80,19 @@ def test_parser_fuzz(text):
     assert len(t) > 0 and np.all(np.isfinite(t.positions))
     assert np.all(np.diff(t.stamps) > 0)
     parse_tum(format_tum(t))
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_outputs_follow_the_umask(tmp_path, umask, mode):
+    """Atomic writes must not leave mkstemp's 0600: on a shared cluster others read the results."""
+    import os
+
+    from omslam.io import write_text
+
+    old = os.umask(umask)
+    try:
+        write_text(tmp_path / "f.txt", "x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "f.txt").stat().st_mode & 0o777 == mode
+    assert [p.name for p in tmp_path.iterdir()] == ["f.txt"]  # no temp file left

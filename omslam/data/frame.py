@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from collections.abc import Sequence as Seq
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Sequence as Seq
 
 import numpy as np
 
@@ -74,8 +75,9 @@ class Sequence:
     def has_groundtruth(self) -> bool:
         return any(r.pose is not None for r in self.records)
 
-    def subsample(self, stride: int = 1, start: int = 0, end: int | None = None,
-                  max_frames: int | None = None) -> "Sequence":
+    def subsample(
+        self, stride: int = 1, start: int = 0, end: int | None = None, max_frames: int | None = None
+    ) -> Sequence:
         """Frames start, start+stride, ... before ``end`` (exclusive), at most ``max_frames``."""
         picked: Seq[FrameRecord] = self.records[start:end:stride]
         if max_frames is not None:

@@ -50,5 +50,6 @@ def read_depth(path: str | Path, scale: float) -> np.ndarray:
 
 def check_same_size(color: np.ndarray, depth: np.ndarray, path: str | Path) -> None:
     if color.shape[:2] != depth.shape[:2]:
-        raise OmslamError(path, f"colour is {color.shape[1]}x{color.shape[0]} but depth is "
-                          f"{depth.shape[1]}x{depth.shape[0]}")
+        raise OmslamError(
+            path, f"colour is {color.shape[1]}x{color.shape[0]} but depth is {depth.shape[1]}x{depth.shape[0]}"
+        )

@@ -23,8 +23,9 @@ def detect_layout(path: Path) -> str:
         sens = sorted(path.glob("*.sens"))
         if len(sens) == 1:
             return "sens"
-        raise OmslamError(path, "not a sequence folder: expected rgb.txt (TUM), color/ + depth/ (ScanNet "
-                          "export) or one .sens file")
+        raise OmslamError(
+            path, "not a sequence folder: expected rgb.txt (TUM), color/ + depth/ (ScanNet export) or one .sens file"
+        )
     raise OmslamError(path, "does not exist" if not path.exists() else "not a folder or .sens file")
 
 

@@ -67,8 +67,16 @@ def open_scannet_export(root: str | Path, K: np.ndarray | None = None) -> Sequen
         color = read_color(color_files[rec.index], size=(depth.shape[1], depth.shape[0]))
         return color, depth
 
-    return Sequence(root.resolve().name, str(root), K, records, load, "scannet", DEPTH_SCALE,
-                    str(pose_dir) if any(r.pose is not None for r in records) else None)
+    return Sequence(
+        root.resolve().name,
+        str(root),
+        K,
+        records,
+        load,
+        "scannet",
+        DEPTH_SCALE,
+        str(pose_dir) if any(r.pose is not None for r in records) else None,
+    )
 
 
 @dataclass(frozen=True)
@@ -108,8 +116,9 @@ def read_sens_index(path: str | Path) -> tuple[SensHeader, list[SensFrameIndex]]
 
     def need(pos: int, n: int, what: str):
         if n < 0 or pos + n > file_size:
-            raise OmslamError(path, f"truncated or corrupt .sens: {what} needs {n} bytes at offset {pos}, "
-                              f"file has {file_size}")
+            raise OmslamError(
+                path, f"truncated or corrupt .sens: {what} needs {n} bytes at offset {pos}, file has {file_size}"
+            )
 
     with open(path, "rb") as f:
         need(0, 12, "header")
@@ -133,10 +142,12 @@ def read_sens_index(path: str | Path) -> tuple[SensHeader, list[SensFrameIndex]]
             raise OmslamError(path, f"corrupt .sens: depth shift {shift}")
         pos = f.tell()
         if num_frames * FRAME_HEADER.size > file_size - pos:
-            raise OmslamError(path, f"truncated or corrupt .sens: header says {num_frames} frames, "
-                              f"the file cannot hold them")
-        header = SensHeader(sensor, mats[0], mats[1], mats[2], mats[3], cc, dc, cw, ch, dw, dh, float(shift),
-                            int(num_frames))
+            raise OmslamError(
+                path, f"truncated or corrupt .sens: header says {num_frames} frames, the file cannot hold them"
+            )
+        header = SensHeader(
+            sensor, mats[0], mats[1], mats[2], mats[3], cc, dc, cw, ch, dw, dh, float(shift), int(num_frames)
+        )
         frames = []
         for k in range(num_frames):
             need(pos, FRAME_HEADER.size, f"frame {k} header")
@@ -164,8 +175,11 @@ def decode_sens_frame(path: Path, h: SensHeader, fr: SensFrameIndex, k: int) -> 
     elif h.color_compression == 0 and len(cbytes) == h.color_width * h.color_height * 3:
         color = np.frombuffer(cbytes, np.uint8).reshape(h.color_height, h.color_width, 3).copy()
     else:
-        raise OmslamError(path, f"frame {k}: unsupported or inconsistent colour data "
-                          f"({COLOR_CODECS[h.color_compression]}, {len(cbytes)} bytes)")
+        raise OmslamError(
+            path,
+            f"frame {k}: unsupported or inconsistent colour data "
+            f"({COLOR_CODECS[h.color_compression]}, {len(cbytes)} bytes)",
+        )
     if h.depth_compression == 1:
         try:
             raw = zlib.decompress(dbytes)
@@ -176,9 +190,10 @@ def decode_sens_frame(path: Path, h: SensHeader, fr: SensFrameIndex, k: int) -> 
     else:
         raise OmslamError(path, f"frame {k}: unsupported depth compression {DEPTH_CODECS[h.depth_compression]}")
     if len(raw) != h.depth_width * h.depth_height * 2:
-        raise OmslamError(path, f"frame {k}: depth has {len(raw)} bytes, expected "
-                          f"{h.depth_width}x{h.depth_height}x2")
-    depth = np.frombuffer(raw, "<u2").reshape(h.depth_height, h.depth_width).astype(np.float32) / np.float32(h.depth_shift)
+        raise OmslamError(path, f"frame {k}: depth has {len(raw)} bytes, expected {h.depth_width}x{h.depth_height}x2")
+    depth = np.frombuffer(raw, "<u2").reshape(h.depth_height, h.depth_width).astype(np.float32) / np.float32(
+        h.depth_shift
+    )
     if color.shape[:2] != depth.shape:
         color = cv2.resize(color, (h.depth_width, h.depth_height), interpolation=cv2.INTER_AREA)
     return color, depth
@@ -190,15 +205,33 @@ def open_sens(path: str | Path, K: np.ndarray | None = None) -> Sequence:
     if K is None:
         K = header.intrinsic_depth[:3, :3].copy()
     use_stamps = any(fr.stamp_color for fr in index)
-    records = [FrameRecord(k, (fr.stamp_color / 1e6) if use_stamps else k / FPS, str(k), _valid_pose(fr.pose))
-               for k, fr in enumerate(index)]
-    return Sequence(path.stem, str(path), K, records,
-                    lambda rec: decode_sens_frame(path, header, index[rec.index], rec.index),
-                    "scannet", header.depth_shift, str(path))
+    records = [
+        FrameRecord(k, (fr.stamp_color / 1e6) if use_stamps else k / FPS, str(k), _valid_pose(fr.pose))
+        for k, fr in enumerate(index)
+    ]
+    return Sequence(
+        path.stem,
+        str(path),
+        K,
+        records,
+        lambda rec: decode_sens_frame(path, header, index[rec.index], rec.index),
+        "scannet",
+        header.depth_shift,
+        str(path),
+    )
 
 
-def write_sens(path: str | Path, colors, depths, poses, K_depth: np.ndarray, K_color: np.ndarray | None = None,
-               stamps_us=None, depth_shift: float = 1000.0, sensor: str = "omslam") -> None:
+def write_sens(
+    path: str | Path,
+    colors,
+    depths,
+    poses,
+    K_depth: np.ndarray,
+    K_color: np.ndarray | None = None,
+    stamps_us=None,
+    depth_shift: float = 1000.0,
+    sensor: str = "omslam",
+) -> None:
     """Write a version-4 ``.sens`` file (JPEG colour, zlib depth); colors [H x W x 3] RGB, depths uint16."""
     from ..io import atomic_path
 

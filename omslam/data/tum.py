@@ -7,8 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import OmslamError
-from ..trajectory import associate_tum
-from ..trajectory import read_tum
+from ..trajectory import associate_tum, read_tum
 from .frame import FrameRecord, Sequence
 from .images import check_same_size, read_color, read_depth
 from .intrinsics import TUM_CAMERAS, matrix, read_intrinsics_file, tum_camera_from_name
@@ -47,9 +46,12 @@ def resolve_intrinsics(root: Path, K: np.ndarray | None) -> np.ndarray:
         return read_intrinsics_file(root / "intrinsics.txt")
     cam = tum_camera_from_name(root.resolve().name)
     if cam is None:
-        raise OmslamError(root, "unknown camera: the folder name names no freiburg1/2/3 camera "
-                          "(fr1_*, rgbd_dataset_freiburg2_*) and there is no intrinsics.txt; "
-                          "pass --intrinsics fx,fy,cx,cy")
+        raise OmslamError(
+            root,
+            "unknown camera: the folder name names no freiburg1/2/3 camera "
+            "(fr1_*, rgbd_dataset_freiburg2_*) and there is no intrinsics.txt; "
+            "pass --intrinsics fx,fy,cx,cy",
+        )
     return matrix(*TUM_CAMERAS[cam])
 
 
@@ -72,7 +74,7 @@ def open_tum(root: str | Path, K: np.ndarray | None = None) -> Sequence:
         pose = None
         if gt is not None:
             k = int(np.abs(gt.stamps - stamp).argmin())
-            if abs(gt.stamps[k] - stamp) < MAX_GT_DIFF:
+            if abs(gt.stamps[k] - stamp) < MAX_GT_DIFF and poses is not None:
                 pose = poses[k]
         name = Path(rgb_name).stem
         records.append(FrameRecord(n, stamp, name, pose))
@@ -85,5 +87,6 @@ def open_tum(root: str | Path, K: np.ndarray | None = None) -> Sequence:
         check_same_size(color, d, depth_path)
         return color, d
 
-    return Sequence(root.resolve().name, str(root), K, records, load, "tum", DEPTH_SCALE,
-                    str(gt_path) if gt is not None else None)
+    return Sequence(
+        root.resolve().name, str(root), K, records, load, "tum", DEPTH_SCALE, str(gt_path) if gt is not None else None
+    )

@@ -57,6 +57,7 @@ def umeyama_poses(est_poses: np.ndarray, gt_poses: np.ndarray, arm: float = 1.0)
     """Rigid fit of whole poses [N x 4 x 4]: Umeyama on camera centres and the tips of their axes
     (``arm`` metres out). Positions alone leave the rotation undetermined for a short or straight
     path, which does not matter for ATE but does for anything seen from the cameras (meshes)."""
+
     def augmented(P):
         c = P[:, :3, 3]
         tips = [c + arm * P[:, :3, k] for k in range(3)]

@@ -8,9 +8,8 @@ import numpy as np
 
 from ..errors import ConfigError, OmslamError
 from ..geometry import invert
-from ..trajectory import Trajectory
+from ..trajectory import ASSOCIATIONS, Trajectory
 from .alignment import Alignment, align
-from ..trajectory import ASSOCIATIONS
 
 MIN_MATCHED = 3
 DELTA_UNITS = ("frames", "seconds", "meters")
@@ -28,10 +27,18 @@ class Stats:
     count: int
 
     @classmethod
-    def of(cls, e: np.ndarray) -> "Stats":
+    def of(cls, e: np.ndarray) -> Stats:
         e = np.asarray(e, dtype=float)
-        return cls(float(np.sqrt(np.mean(e**2))), float(e.mean()), float(np.median(e)), float(e.std()),
-                   float(e.min()), float(e.max()), float((e**2).sum()), int(len(e)))
+        return cls(
+            float(np.sqrt(np.mean(e**2))),
+            float(e.mean()),
+            float(np.median(e)),
+            float(e.std()),
+            float(e.min()),
+            float(e.max()),
+            float((e**2).sum()),
+            int(len(e)),
+        )
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -71,12 +78,22 @@ class RpeResult:
     all_pairs: bool = False
 
 
-def match(gt: Trajectory, est: Trajectory, max_diff: float = 0.02, offset: float = 0.0,
-          association: str = "tum", gt_name: str = "ground truth", est_name: str = "estimate") -> Matched:
+def match(
+    gt: Trajectory,
+    est: Trajectory,
+    max_diff: float = 0.02,
+    offset: float = 0.0,
+    association: str = "tum",
+    gt_name: str = "ground truth",
+    est_name: str = "estimate",
+) -> Matched:
     ia, ib = ASSOCIATIONS[association](gt.stamps, est.stamps, max_diff, offset)
     if len(ia) < MIN_MATCHED:
-        raise OmslamError(est_name, f"only {len(ia)} poses match {gt_name} within {max_diff} s "
-                          f"(offset {offset} s); at least {MIN_MATCHED} are needed")
+        raise OmslamError(
+            est_name,
+            f"only {len(ia)} poses match {gt_name} within {max_diff} s "
+            f"(offset {offset} s); at least {MIN_MATCHED} are needed",
+        )
     return Matched(gt.subset(ia), est.subset(ib), association, max_diff, offset)
 
 
@@ -130,11 +147,11 @@ def rpe(m: Matched, delta: float = 1, unit: str = "frames", all_pairs: bool = Fa
     if not pairs:
         raise ConfigError("delta", f"no pose pairs are {delta} {unit} apart in the matched trajectory")
     Q, P = m.gt.poses(), m.est.poses()
-    te, re = [], []
+    trans, rot = [], []
     for i, j in pairs:
         E = invert(invert(Q[i]) @ Q[j]) @ (invert(P[i]) @ P[j])
-        te.append(np.linalg.norm(E[:3, 3]))
+        trans.append(np.linalg.norm(E[:3, 3]))
         c = np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        re.append(np.degrees(np.arccos(c)))
-    te, re = np.array(te), np.array(re)
+        rot.append(np.degrees(np.arccos(c)))
+    te, re = np.array(trans), np.array(rot)
     return RpeResult(Stats.of(te), Stats.of(re), float(delta), unit, te, re, all_pairs)

@@ -6,11 +6,10 @@ from pathlib import Path
 
 from rich.console import Console
 
-from ..errors import ConfigError, OmslamError
+from ..errors import ConfigError
 from ..io import write_json
-from ..trajectory import Trajectory, read_tum
+from ..trajectory import ASSOCIATIONS, Trajectory, read_tum
 from .alignment import ALIGNMENTS
-from ..trajectory import ASSOCIATIONS
 from .metrics import AteResult, ate, match, rpe
 from .report import plot_ate, result_dict, stats_table, write_evo_zip
 
@@ -24,8 +23,20 @@ def check_options(align: str, association: str, max_diff: float) -> None:
         raise ConfigError("max_diff", "must be positive")
 
 
-def evaluate(est: Trajectory, gt: Trajectory, *, align="se3", max_diff=0.02, offset=0.0, association="tum",
-             delta=1.0, delta_unit="frames", all_pairs=False, est_name="estimate", gt_name="ground truth"):
+def evaluate(
+    est: Trajectory,
+    gt: Trajectory,
+    *,
+    align="se3",
+    max_diff=0.02,
+    offset=0.0,
+    association="tum",
+    delta=1.0,
+    delta_unit="frames",
+    all_pairs=False,
+    est_name="estimate",
+    gt_name="ground truth",
+):
     check_options(align, association, max_diff)
     m = match(gt, est, max_diff, offset, association, gt_name=gt_name, est_name=est_name)
     a = ate(m, align)
@@ -49,15 +60,17 @@ def evaluate_files(est_path: Path, gt_path: Path, *, json_path=None, plot=None, 
 
 def print_evaluation(console: Console, d: dict, a: AteResult) -> None:
     s = d["settings"]
-    console.print(f"[bold]ATE[/] {s['align']} alignment, {s['association']} association, "
-                  f"max diff {s['max_diff']} s, offset {s['offset']} s", highlight=False)
+    console.print(
+        f"[bold]ATE[/] {s['align']} alignment, {s['association']} association, "
+        f"max diff {s['max_diff']} s, offset {s['offset']} s",
+        highlight=False,
+    )
     console.print(stats_table("", {"ATE (m)": a.stats}))
     if "rpe" in d:
         from .metrics import Stats
 
         r = d["rpe"]
         console.print(f"[bold]RPE[/] delta {r['delta']:g} {r['delta_unit']}", highlight=False)
-        console.print(stats_table("",
-                                  {"trans (m)": Stats(**r["trans_m"]), "rot (deg)": Stats(**r["rot_deg"])}))
+        console.print(stats_table("", {"trans (m)": Stats(**r["trans_m"]), "rot (deg)": Stats(**r["rot_deg"])}))
     for note in d.get("notes", []):
         console.print(f"[yellow]note:[/] {note}")

@@ -22,12 +22,20 @@ def result_dict(ate: AteResult, rpe: RpeResult | None = None, gt_path: str = "",
         "estimate": str(est_path),
         "settings": ate.settings,
         "ate_m": ate.stats.as_dict(),
-        "alignment": {"method": ate.align_method, "scale": ate.alignment.scale,
-                      "matrix_sim3": ate.alignment.matrix.tolist()},
+        "alignment": {
+            "method": ate.align_method,
+            "scale": ate.alignment.scale,
+            "matrix_sim3": ate.alignment.matrix.tolist(),
+        },
     }
     if rpe is not None:
-        out["rpe"] = {"delta": rpe.delta, "delta_unit": rpe.delta_unit, "all_pairs": rpe.all_pairs,
-                      "trans_m": rpe.trans.as_dict(), "rot_deg": rpe.rot.as_dict()}
+        out["rpe"] = {
+            "delta": rpe.delta,
+            "delta_unit": rpe.delta_unit,
+            "all_pairs": rpe.all_pairs,
+            "trans_m": rpe.trans.as_dict(),
+            "rot_deg": rpe.rot.as_dict(),
+        }
     return out
 
 
@@ -46,12 +54,19 @@ def stats_table(title: str, columns: dict[str, Stats], unit_hint: str = "") -> T
 
 def write_evo_zip(path: str | Path, ate: AteResult, gt_name: str, est_name: str) -> None:
     """A result zip in evo's layout, so ``evo_res`` can merge it with evo's own results."""
-    info = {"title": f"APE w.r.t. translation part (m), {ate.align_method} alignment (omslam)",
-            "ref_name": gt_name, "est_name": est_name, "label": "APE (m)"}
+    info = {
+        "title": f"APE w.r.t. translation part (m), {ate.align_method} alignment (omslam)",
+        "ref_name": gt_name,
+        "est_name": est_name,
+        "label": "APE (m)",
+    }
     stats = {k: getattr(ate.stats, k) for k in STAT_ORDER}
-    arrays = {"error_array": ate.errors, "timestamps": ate.stamps,
-              "seconds_from_start": ate.stamps - ate.stamps[0],
-              "alignment_transformation_sim3": ate.alignment.matrix}
+    arrays = {
+        "error_array": ate.errors,
+        "timestamps": ate.stamps,
+        "seconds_from_start": ate.stamps - ate.stamps[0],
+        "alignment_transformation_sim3": ate.alignment.matrix,
+    }
     with atomic_path(path) as tmp:
         with zipfile.ZipFile(tmp, "w") as zf:
             zf.writestr("info.json", json.dumps(info))
@@ -100,12 +115,21 @@ def plot_ate(path: str | Path, ate: AteResult, title: str = "") -> None:
 
 def markdown_report(d: dict) -> str:
     a = d["ate_m"]
-    lines = [f"# ATE ({d['settings']['align']} alignment, {a['count']} matched poses)", "",
-             "| statistic | ATE (m) |", "| --- | ---: |"]
+    lines = [
+        f"# ATE ({d['settings']['align']} alignment, {a['count']} matched poses)",
+        "",
+        "| statistic | ATE (m) |",
+        "| --- | ---: |",
+    ]
     lines += [f"| {k} | {a[k]:.6f} |" for k in STAT_ORDER]
     if "rpe" in d:
         r = d["rpe"]
-        lines += ["", f"## RPE (delta {r['delta']:g} {r['delta_unit']})", "",
-                  "| statistic | translation (m) | rotation (deg) |", "| --- | ---: | ---: |"]
+        lines += [
+            "",
+            f"## RPE (delta {r['delta']:g} {r['delta_unit']})",
+            "",
+            "| statistic | translation (m) | rotation (deg) |",
+            "| --- | ---: | ---: |",
+        ]
         lines += [f"| {k} | {r['trans_m'][k]:.6f} | {r['rot_deg'][k]:.6f} |" for k in STAT_ORDER]
     return "\n".join(lines) + "\n"

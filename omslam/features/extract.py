@@ -20,8 +20,13 @@ from ..errors import InputError
 from .weights import weight_file
 
 EXTRACTORS: dict[str, dict] = {
-    "aliked": {"name": "aliked", "model": "aliked-n16", "max_keypoints": 1024, "detection_threshold": 0.01,
-               "nms_radius": 2},
+    "aliked": {
+        "name": "aliked",
+        "model": "aliked-n16",
+        "max_keypoints": 1024,
+        "detection_threshold": 0.01,
+        "nms_radius": 2,
+    },
     "disk": {"name": "disk", "max_keypoints": 1024, "window_size": 5},
     "sift": {"name": "sift", "max_keypoints": 2048, "contrast_threshold": 0.02, "root_sift": True},
 }
@@ -41,12 +46,17 @@ class Features:
         return len(self.keypoints)
 
     def to_npz(self) -> dict:
-        return {"keypoints": self.keypoints, "descriptors": self.descriptors, "scores": self.scores,
-                "image_size": np.array(self.image_size)}
+        return {
+            "keypoints": self.keypoints,
+            "descriptors": self.descriptors,
+            "scores": self.scores,
+            "image_size": np.array(self.image_size),
+        }
 
     @classmethod
-    def from_npz(cls, d) -> "Features":
-        return cls(d["keypoints"], d["descriptors"], d["scores"], tuple(int(v) for v in d["image_size"]))
+    def from_npz(cls, d) -> Features:
+        w, h = (int(v) for v in d["image_size"])
+        return cls(d["keypoints"], d["descriptors"], d["scores"], (w, h))
 
 
 def device() -> torch.device:
@@ -57,8 +67,12 @@ def device() -> torch.device:
 def _aliked(model: str, max_keypoints: int, detection_threshold: float, nms_radius: int):
     from kornia.feature import ALIKED
 
-    net = ALIKED(model_name=model, max_num_keypoints=max_keypoints, detection_threshold=detection_threshold,
-                 nms_radius=nms_radius)
+    net = ALIKED(
+        model_name=model,
+        max_num_keypoints=max_keypoints,
+        detection_threshold=detection_threshold,
+        nms_radius=nms_radius,
+    )
     state = torch.load(weight_file(f"{model}.pth"), map_location="cpu", weights_only=True)
     missing, unexpected = net.load_state_dict(state, strict=False)
     # dkd.hw_grid is a coordinate buffer the detector builds itself.
@@ -91,22 +105,33 @@ def _extract_aliked(color: np.ndarray, conf: dict) -> Features:
     net = _aliked(conf["model"], conf["max_keypoints"], conf["detection_threshold"], conf["nms_radius"])
     with torch.inference_mode():
         f = net(_to_tensor(color))[0]
-    return Features(f.keypoints.cpu().numpy().astype(np.float32), f.descriptors.cpu().numpy().astype(np.float32),
-                    f.keypoint_scores.cpu().numpy().astype(np.float32), (color.shape[1], color.shape[0]))
+    return Features(
+        f.keypoints.cpu().numpy().astype(np.float32),
+        f.descriptors.cpu().numpy().astype(np.float32),
+        f.keypoint_scores.cpu().numpy().astype(np.float32),
+        (color.shape[1], color.shape[0]),
+    )
 
 
 def _extract_disk(color: np.ndarray, conf: dict) -> Features:
     net = _disk()
     with torch.inference_mode():
-        f = net(_to_tensor(color), n=conf["max_keypoints"], window_size=conf["window_size"],
-                pad_if_not_divisible=True)[0]
-    return Features(f.keypoints.cpu().numpy().astype(np.float32), f.descriptors.cpu().numpy().astype(np.float32),
-                    f.detection_scores.cpu().numpy().astype(np.float32), (color.shape[1], color.shape[0]))
+        f = net(_to_tensor(color), n=conf["max_keypoints"], window_size=conf["window_size"], pad_if_not_divisible=True)[
+            0
+        ]
+    return Features(
+        f.keypoints.cpu().numpy().astype(np.float32),
+        f.descriptors.cpu().numpy().astype(np.float32),
+        f.detection_scores.cpu().numpy().astype(np.float32),
+        (color.shape[1], color.shape[0]),
+    )
 
 
 def _extract_sift(color: np.ndarray, conf: dict) -> Features:
     gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY)
-    sift = cv2.SIFT_create(nfeatures=conf["max_keypoints"], contrastThreshold=conf["contrast_threshold"])
+    sift = cv2.SIFT_create(  # type: ignore[attr-defined]
+        nfeatures=conf["max_keypoints"], contrastThreshold=conf["contrast_threshold"]
+    )
     kps, desc = sift.detectAndCompute(gray, None)
     h, w = gray.shape
     if desc is None or not kps:

@@ -14,13 +14,16 @@ from .extract import Features, device
 from .weights import weight_file
 
 
-
 def matcher_settings(conf: FeatureConfig) -> dict:
     """LightGlue for the learned features, the ratio test for SIFT, with the configured settings."""
     if conf.extractor == "sift":
         return {"name": "ratio", "ratio": conf.sift_ratio, "mutual": conf.sift_mutual}
-    return {"name": "lightglue", "filter_threshold": conf.lightglue_filter_threshold,
-            "depth_confidence": conf.lightglue_depth_confidence, "width_confidence": conf.lightglue_width_confidence}
+    return {
+        "name": "lightglue",
+        "filter_threshold": conf.lightglue_filter_threshold,
+        "depth_confidence": conf.lightglue_depth_confidence,
+        "width_confidence": conf.lightglue_width_confidence,
+    }
 
 
 @functools.lru_cache(maxsize=2)
@@ -28,19 +31,32 @@ def _lightglue(features: str, filter_threshold: float, depth_confidence: float, 
     from kornia.feature import LightGlue
 
     # Adaptive depth/width pruning (LightGlue's defaults) halves CPU time; one pair at a time it is deterministic.
-    net = LightGlue(features=None, input_dim=128, add_scale_ori=False, filter_threshold=filter_threshold,
-                    depth_confidence=depth_confidence, width_confidence=width_confidence, flash=False)
+    net = LightGlue(
+        features=None,
+        input_dim=128,
+        add_scale_ori=False,
+        filter_threshold=filter_threshold,
+        depth_confidence=depth_confidence,
+        width_confidence=width_confidence,
+        flash=False,
+    )
     state = torch.load(weight_file(f"{features}_lightglue.pth"), map_location="cpu", weights_only=True)
     for i in range(net.conf.n_layers):
-        state = {k.replace(f"self_attn.{i}.", f"transformers.{i}.self_attn.")
-                 .replace(f"cross_attn.{i}.", f"transformers.{i}.cross_attn."): v for k, v in state.items()}
+        state = {
+            k.replace(f"self_attn.{i}.", f"transformers.{i}.self_attn.").replace(
+                f"cross_attn.{i}.", f"transformers.{i}.cross_attn."
+            ): v
+            for k, v in state.items()
+        }
     # The DISK file carries an unused scalar ``log_assignment.{i}.r`` (all ones) from an older release.
     state = {k: v for k, v in state.items() if not (k.startswith("log_assignment.") and k.endswith(".r"))}
     missing, unexpected = net.load_state_dict(state, strict=False)
     # confidence_thresholds is a buffer LightGlue computes itself; nothing else may be missing.
     bad = [k for k in missing if k != "confidence_thresholds"] + list(unexpected)
     if bad:
-        raise InputError(weight_file(f"{features}_lightglue.pth"), f"LightGlue weights do not fit the network: {bad[:5]}")
+        raise InputError(
+            weight_file(f"{features}_lightglue.pth"), f"LightGlue weights do not fit the network: {bad[:5]}"
+        )
     return net.eval().to(device())
 
 
@@ -49,9 +65,11 @@ def _match_lightglue(f0: Features, f1: Features, features: str, conf: dict):
     dev = device()
 
     def side(f: Features):
-        return {"keypoints": torch.from_numpy(f.keypoints)[None].to(dev),
-                "descriptors": torch.from_numpy(f.descriptors)[None].to(dev),
-                "image_size": torch.tensor([f.image_size], dtype=torch.float32, device=dev)}
+        return {
+            "keypoints": torch.from_numpy(f.keypoints)[None].to(dev),
+            "descriptors": torch.from_numpy(f.descriptors)[None].to(dev),
+            "image_size": torch.tensor([f.image_size], dtype=torch.float32, device=dev),
+        }
 
     with torch.inference_mode():
         out = net({"image0": side(f0), "image1": side(f1)})

@@ -66,8 +66,10 @@ def mesh_picture(mesh: o3d.geometry.TriangleMesh, camera_poses: np.ndarray, w: i
     first_fwd = camera_poses[0, :3, 2]
     side = first_fwd - up * (first_fwd @ up)
     side = side / max(np.linalg.norm(side), 1e-9)
-    views = [("top", _look_at(centre + up * 1.3 * radius, centre, side)),
-             ("oblique", _look_at(centre - side * 1.1 * radius + up * 0.8 * radius, centre, up))]
+    views = [
+        ("top", _look_at(centre + up * 1.3 * radius, centre, side)),
+        ("oblique", _look_at(centre - side * 1.1 * radius + up * 0.8 * radius, centre, up)),
+    ]
     tiles = []
     for name, pose in views:
         img = cv2.cvtColor(render_view(mesh, pose, K, w, h), cv2.COLOR_RGB2BGR)

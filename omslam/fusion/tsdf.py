@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from ..errors import ConfigError, OmslamError
+from ..errors import ConfigError
 
 INTEGRATORS = ("scalable", "vbg")
 
@@ -36,16 +36,23 @@ class Integrator:
         self.conf, self.K = conf, K
         if conf.integrator == "scalable":
             self.vol = o3d.pipelines.integration.ScalableTSDFVolume(
-                voxel_length=conf.voxel, sdf_trunc=conf.trunc,
-                color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
+                voxel_length=conf.voxel,
+                sdf_trunc=conf.trunc,
+                color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8,
+            )
             self.intr = o3d.camera.PinholeCameraIntrinsic(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
         else:
             dev = o3d.core.Device("CUDA:0" if o3d.core.cuda.is_available() else "CPU:0")
             self.dev = dev
             self.vbg = o3d.t.geometry.VoxelBlockGrid(
-                attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3d.core.float32,) * 3,
-                attr_channels=((1), (1), (3)), voxel_size=conf.voxel, block_resolution=16,
-                block_count=conf.block_count, device=dev)
+                attr_names=("tsdf", "weight", "color"),
+                attr_dtypes=(o3d.core.float32,) * 3,
+                attr_channels=((1), (1), (3)),
+                voxel_size=conf.voxel,
+                block_resolution=16,
+                block_count=conf.block_count,
+                device=dev,
+            )
             self.Kt = o3d.core.Tensor(K, o3d.core.float64)
         self.frames = 0
 
@@ -54,17 +61,23 @@ class Integrator:
         extrinsic = np.linalg.inv(pose)
         if self.conf.integrator == "scalable":
             rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-                o3d.geometry.Image(np.ascontiguousarray(color)), o3d.geometry.Image(np.ascontiguousarray(depth)),
-                depth_scale=1.0, depth_trunc=self.conf.depth_max, convert_rgb_to_intensity=False)
+                o3d.geometry.Image(np.ascontiguousarray(color)),
+                o3d.geometry.Image(np.ascontiguousarray(depth)),
+                depth_scale=1.0,
+                depth_trunc=self.conf.depth_max,
+                convert_rgb_to_intensity=False,
+            )
             self.vol.integrate(rgbd, self.intr, extrinsic)
         else:
             d = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth))).to(self.dev)
             c = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(color, np.float32) / 255.0)).to(self.dev)
             ext = o3d.core.Tensor(extrinsic, o3d.core.float64)
-            coords = self.vbg.compute_unique_block_coordinates(d, self.Kt, ext, 1.0, self.conf.depth_max,
-                                                               self.conf.trunc / self.conf.voxel)
-            self.vbg.integrate(coords, d, c, self.Kt, self.Kt, ext, 1.0, self.conf.depth_max,
-                               self.conf.trunc / self.conf.voxel)
+            coords = self.vbg.compute_unique_block_coordinates(
+                d, self.Kt, ext, 1.0, self.conf.depth_max, self.conf.trunc / self.conf.voxel
+            )
+            self.vbg.integrate(
+                coords, d, c, self.Kt, self.Kt, ext, 1.0, self.conf.depth_max, self.conf.trunc / self.conf.voxel
+            )
         self.frames += 1
 
     def mesh(self) -> o3d.geometry.TriangleMesh:

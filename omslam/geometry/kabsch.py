@@ -53,8 +53,15 @@ class KabschResult:
         return int(self.inliers.sum())
 
 
-def kabsch_filter(src: np.ndarray, dst: np.ndarray, threshold: float, min_inliers: int = 5,
-                  max_ratio: float = 100.0, min_spread: float = 0.02, drop_fraction: float = 0.1) -> KabschResult:
+def kabsch_filter(
+    src: np.ndarray,
+    dst: np.ndarray,
+    threshold: float,
+    min_inliers: int = 5,
+    max_ratio: float = 100.0,
+    min_spread: float = 0.02,
+    drop_fraction: float = 0.1,
+) -> KabschResult:
     """Fit, then drop the worst violators and refit until every residual is under ``threshold``.
 
     Worst-first removal (BundleFusion) survives outlier rates that removing every violator at once
@@ -69,8 +76,12 @@ def kabsch_filter(src: np.ndarray, dst: np.ndarray, threshold: float, min_inlier
     while True:
         idx = np.flatnonzero(keep)
         if len(idx) < max(min_inliers, 3):
-            return KabschResult(T, np.zeros(n, bool), False,
-                                f"{len(idx)} matches agree within {threshold * 100:.0f} cm, {min_inliers} needed")
+            return KabschResult(
+                T,
+                np.zeros(n, bool),
+                False,
+                f"{len(idx)} matches agree within {threshold * 100:.0f} cm, {min_inliers} needed",
+            )
         T = kabsch(src[idx], dst[idx])
         r = residuals(T, src[idx], dst[idx])
         bad = np.flatnonzero(r > threshold)

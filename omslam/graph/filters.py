@@ -7,7 +7,7 @@ Every decision carries the rule that made it (an Enum, for counting) and a messa
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -16,18 +16,23 @@ from ..geometry import pose_error
 from ..registration.pairwise import PairResult
 
 
-class Rule(str, Enum):
+class Rule(StrEnum):
     """What decided an edge; the value is how reports count it."""
 
     REGISTRATION_FAILED = "registration failed"
     ODOMETRY = "odometry"
     ODOMETRY_UNCERTAIN = "odometry uncertain"
-    ICP_FITNESS = "ICP fitness"
-    CHAIN_CONSISTENCY = "odometry consistency"
+    ICP_OVERLAP = "ICP fitness vs predicted overlap"
+    CHAIN_CONSISTENCY = "chain consistency"
+    JOIN = "joins two chains"
+    JOIN_DISAGREES = "disagrees with the other edges joining two chains"
+    JOIN_UNVERIFIED = "the only edge between two chains, too weak alone"
+    JOIN_AMBIGUOUS = "two chains joined two ways"
     OBJECT_FILTER = "object filter"
     TRANSLATION_FILTER = "translation filter"
     LOOP_CERTAIN = "loop closure certain"
     LOOP_ROBUST = "loop closure"
+    UNREGISTERED = "frames not registered"
     GNC = "GNC rejected"
 
 
@@ -35,7 +40,7 @@ class Rule(str, Enum):
 class EdgeDecision:
     i: int  # keyframe positions in the run
     j: int
-    kind: str  # odometry | loop | bridge
+    kind: str  # odometry | bridge | loop | relocalization
     accepted: bool
     certain: bool  # a known inlier for GNC
     rule: Rule
@@ -47,7 +52,7 @@ def rejected_by_gnc(d: EdgeDecision, weight: float) -> EdgeDecision:
 
 
 def chain_disagreement(T_ij: np.ndarray, expected: np.ndarray) -> tuple[float, float]:
-    """(translation m, rotation deg) between a measured edge and the odometry chain's relative pose."""
+    """(translation m, rotation deg) between a measured edge and the chain's relative pose."""
     dt_cm, dr = pose_error(T_ij, expected)
     return dt_cm / 100.0, dr
 
@@ -64,32 +69,26 @@ def object_filter(r: PairResult, conf: GraphConfig) -> str | None:
     return None
 
 
-def decide(i: int, j: int, r: PairResult, conf: GraphConfig, expected: np.ndarray | None = None,
-           path_m: float = 0.0, turn_deg: float = 0.0) -> EdgeDecision:
-    """``expected``: T_ij from the odometry chain; ``path_m``/``turn_deg``: the chain's travel between
-    i and j, which bounds how far its drift can explain a disagreement."""
+def gate(i: int, j: int, r: PairResult, conf: GraphConfig, kind: str | None = None) -> EdgeDecision:
+    """What one registration says on its own: failed, or an edge (certain or robust) unless ICP's
+    fitness falls short of the overlap the pose predicts or a paper filter rejects it."""
     consecutive = j == i + 1
-    kind = "odometry" if consecutive else "loop"
+    kind = kind or ("odometry" if consecutive else "loop")
     if not r.success:
         return EdgeDecision(i, j, kind, False, False, Rule.REGISTRATION_FAILED, f"registration failed: {r.reason}")
     t = r.translation
     if consecutive:
         if t > conf.odometry_uncertain_above:
             # Paper: long consecutive edges are not trusted blindly.
-            return EdgeDecision(i, j, kind, True, False, Rule.ODOMETRY_UNCERTAIN,
-                                f"odometry > {conf.odometry_uncertain_above} m: uncertain")
+            message = f"odometry > {conf.odometry_uncertain_above} m: uncertain"
+            return EdgeDecision(i, j, kind, True, False, Rule.ODOMETRY_UNCERTAIN, message)
         return EdgeDecision(i, j, kind, True, True, Rule.ODOMETRY, "odometry")
-    if conf.min_loop_fitness > 0 and r.icp_fitness < conf.min_loop_fitness:
-        return EdgeDecision(i, j, kind, False, False, Rule.ICP_FITNESS,
-                            f"ICP fitness: {r.icp_fitness:.2f} < {conf.min_loop_fitness}")
-    if expected is not None and conf.chain_check:
-        dt, dr = chain_disagreement(r.T_ij, expected)
-        max_t = conf.chain_base_m + conf.chain_drift * path_m
-        max_r = conf.chain_base_deg + conf.chain_drift * turn_deg
-        if dt > max_t or dr > max_r:
-            return EdgeDecision(i, j, kind, False, False, Rule.CHAIN_CONSISTENCY,
-                                f"odometry consistency: {dt:.2f} m / {dr:.0f} deg off the chain "
-                                f"(allowed {max_t:.2f} m / {max_r:.0f} deg)")
+    # At low overlap a right pose has a low fitness too: only a fitness well under what the pose
+    # itself predicts shows a wrong one.
+    if conf.min_fitness_ratio > 0 and r.icp_fitness < conf.min_fitness_ratio * r.overlap:
+        ratio, overlap = conf.min_fitness_ratio, r.overlap
+        message = f"ICP fitness {r.icp_fitness:.2f} < {ratio} x the {overlap:.2f} overlap the pose predicts"
+        return EdgeDecision(i, j, kind, False, False, Rule.ICP_OVERLAP, message)
     if conf.loop_filters and r.used_objects:
         why = object_filter(r, conf)
         if why:
@@ -98,9 +97,46 @@ def decide(i: int, j: int, r: PairResult, conf: GraphConfig, expected: np.ndarra
         near = (j - i) <= conf.loop_near_frames
         limit = conf.loop_near_max_translation if near else conf.loop_far_max_translation
         if t > limit:
-            return EdgeDecision(i, j, kind, False, False, Rule.TRANSLATION_FILTER,
-                                f"translation filter: {t:.2f} m > {limit} m ({'near' if near else 'far'})")
+            message = f"translation filter: {t:.2f} m > {limit} m ({'near' if near else 'far'})"
+            return EdgeDecision(i, j, kind, False, False, Rule.TRANSLATION_FILTER, message)
     if t < conf.loop_certain_below:
-        return EdgeDecision(i, j, kind, True, True, Rule.LOOP_CERTAIN,
-                            f"loop closure < {conf.loop_certain_below} m: certain")
+        message = f"loop closure < {conf.loop_certain_below} m: certain"
+        return EdgeDecision(i, j, kind, True, True, Rule.LOOP_CERTAIN, message)
     return EdgeDecision(i, j, kind, True, False, Rule.LOOP_ROBUST, "loop closure (robust)")
+
+
+def drift_allowance(conf: GraphConfig, path_m: float, turn_deg: float) -> tuple[float, float]:
+    """How far (m, deg) a chain of registered edges may have drifted over this travel."""
+    return conf.chain_base_m + conf.chain_drift * path_m, conf.chain_base_deg + conf.chain_drift * turn_deg
+
+
+def check_chain(
+    d: EdgeDecision, r: PairResult, expected: np.ndarray, path_m: float, turn_deg: float, conf: GraphConfig
+) -> EdgeDecision:
+    """A loop closure inside a verified chain must agree with the chain's relative pose ``expected``
+    up to the drift of its travel ``path_m``/``turn_deg`` between the two frames."""
+    if not d.accepted or not conf.chain_check:
+        return d
+    dt, dr = chain_disagreement(r.T_ij, expected)
+    max_t, max_r = drift_allowance(conf, path_m, turn_deg)
+    if dt <= max_t and dr <= max_r:
+        return d
+    message = f"chain consistency: {dt:.2f} m / {dr:.0f} deg off the chain (allowed {max_t:.2f} m / {max_r:.0f} deg)"
+    return replace(d, accepted=False, certain=False, rule=Rule.CHAIN_CONSISTENCY, message=message)
+
+
+def decide(
+    i: int,
+    j: int,
+    r: PairResult,
+    conf: GraphConfig,
+    expected: np.ndarray | None = None,
+    path_m: float = 0.0,
+    turn_deg: float = 0.0,
+) -> EdgeDecision:
+    """``gate``, then for a loop closure with the chain's relative pose ``expected`` (and its travel
+    between i and j) the chain check."""
+    d = gate(i, j, r, conf)
+    if expected is None or j == i + 1:
+        return d
+    return check_chain(d, r, expected, path_m, turn_deg, conf)

@@ -21,5 +21,3 @@ def edge_information(info_left: np.ndarray, T_ij: np.ndarray, sigma_t: float) ->
         return np.diag([1 / 0.05**2] * 3 + [1 / sigma_t**2] * 3)
     info = info * (3.0 / (sigma_t**2 * tt))
     return info + 1e-6 * np.eye(6)
-
-

@@ -16,8 +16,9 @@ def odometry_pairs(n: int) -> list[tuple[int, int]]:
     return [(k, k + 1) for k in range(n - 1)]
 
 
-def bag_of_words(descriptors: list[np.ndarray], words: int = 64, seed: int = 0,
-                 sample_per_frame: int = 200) -> np.ndarray:
+def bag_of_words(
+    descriptors: list[np.ndarray], words: int = 64, seed: int = 0, sample_per_frame: int = 200
+) -> np.ndarray:
     """tf-idf histograms [N x words] (L2-normalized) over a vocabulary learnt from these frames."""
     rng = np.random.default_rng(seed)
     sample = [d[rng.choice(len(d), min(len(d), sample_per_frame), replace=False)] for d in descriptors if len(d)]
@@ -37,9 +38,17 @@ def bag_of_words(descriptors: list[np.ndarray], words: int = 64, seed: int = 0,
     return tfidf / np.maximum(np.linalg.norm(tfidf, axis=1, keepdims=True), 1e-12)
 
 
-def loop_candidates(n: int, descriptors: list[np.ndarray], positions: np.ndarray | None,
-                    max_all_pairs: int, per_frame: int, seed: int = 0) -> list[tuple[int, int]]:
-    """Non-consecutive pairs (i < j - 1) to try as loop closures."""
+def loop_candidates(
+    n: int,
+    descriptors: list[np.ndarray],
+    positions: np.ndarray | None,
+    max_all_pairs: int,
+    per_frame: int,
+    seed: int = 0,
+    chains: np.ndarray | None = None,
+) -> list[tuple[int, int]]:
+    """Non-consecutive pairs (i < j - 1) to try as loop closures. ``positions`` are comparable only
+    between frames of one chain (``chains`` [N] labels): across chains only appearance ranks."""
     all_pairs = [(i, j) for j in range(n) for i in range(j - 1)]
     if len(all_pairs) <= max_all_pairs:
         return all_pairs
@@ -52,7 +61,30 @@ def loop_candidates(n: int, descriptors: list[np.ndarray], positions: np.ndarray
         by_look = earlier[np.argsort(-sim[j, earlier], kind="stable")][:half]
         chosen.update((int(i), j) for i in by_look)
         if positions is not None:
-            dist = np.linalg.norm(positions[earlier] - positions[j], axis=1)
-            near = [int(i) for i in earlier[np.argsort(dist, kind="stable")] if (int(i), j) not in chosen]
+            same = earlier if chains is None else earlier[chains[earlier] == chains[j]]
+            dist = np.linalg.norm(positions[same] - positions[j], axis=1)
+            near = [int(i) for i in same[np.argsort(dist, kind="stable")] if (int(i), j) not in chosen]
             chosen.update((i, j) for i in near[: per_frame - half])
     return sorted(chosen, key=lambda p: (p[1], p[0]))
+
+
+def relocalization_candidates(
+    unregistered: list[int],
+    registered: list[int],
+    descriptors: list[np.ndarray],
+    tried: set,
+    per_frame: int,
+    seed: int = 0,
+) -> list[tuple[int, int]]:
+    """For each keyframe outside the registered ones, the ``per_frame`` registered keyframes it has
+    not been tried with, most similar in appearance first."""
+    if not unregistered or not registered or per_frame == 0:
+        return []
+    bow = bag_of_words(descriptors, seed=seed)
+    out: set[tuple[int, int]] = set()
+    reg = np.array(registered)
+    for u in unregistered:
+        order = reg[np.argsort(-(bow[reg] @ bow[u]), kind="stable")]
+        fresh = [int(k) for k in order if (min(u, int(k)), max(u, int(k))) not in tried]
+        out.update((min(u, k), max(u, k)) for k in fresh[:per_frame])
+    return sorted(out, key=lambda p: (p[1], p[0]))

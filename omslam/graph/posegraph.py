@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-
 from ..config import GraphConfig
 
 PRIOR_SIGMA = 1e-4
@@ -25,70 +24,64 @@ class Edge:
 
 @dataclass
 class GraphResult:
-    poses: np.ndarray  # [N x 4 x 4] camera-to-world, first keyframe at the identity
+    poses: np.ndarray  # [M x 4 x 4] camera-to-world of ``frames``, the first at the identity
+    frames: list[int] = field(default_factory=list)  # the keyframes optimized (``poses`` rows), in order
     weights: dict = field(default_factory=dict)  # (i, j) -> GNC weight of uncertain edges
     iterations: int = 0
-    graph: object = None
-    values: object = None
-
-
-def chain_poses(n: int, edges: list[Edge]) -> np.ndarray:
-    """Initial estimate: compose edges along the keyframe order (first edge reaching each frame)."""
-    poses = [None] * n
-    poses[0] = np.eye(4)
-    by_target = {}
-    for e in sorted(edges, key=lambda e: (e.j - e.i, e.i)):
-        by_target.setdefault(e.j, e)
-    for k in range(1, n):
-        e = by_target.get(k)
-        if e is not None and poses[e.i] is not None:
-            poses[k] = poses[e.i] @ e.T_ij
-        else:
-            poses[k] = poses[k - 1].copy()
-    return np.stack(poses)
+    graph: gtsam.NonlinearFactorGraph | None = None
+    values: gtsam.Values | None = None
 
 
 def robust_kernel(conf: GraphConfig):
     m = gtsam.noiseModel.mEstimator
-    return {"cauchy": lambda: m.Cauchy.Create(conf.cauchy_k), "huber": lambda: m.Huber.Create(conf.huber_k),
-            "dcs": lambda: m.DCS.Create(conf.dcs_phi)}[conf.robust]()
+    return {
+        "cauchy": lambda: m.Cauchy.Create(conf.cauchy_k),
+        "huber": lambda: m.Huber.Create(conf.huber_k),
+        "dcs": lambda: m.DCS.Create(conf.dcs_phi),
+    }[conf.robust]()
 
 
-def optimize(n: int, edges: list[Edge], conf: GraphConfig, initial: np.ndarray | None = None) -> GraphResult:
-    """Optimize keyframe poses; certain edges are Gaussian (GNC known inliers), uncertain ones robust
-    (``conf.robust``)."""
+def optimize(frames: list[int], edges: list[Edge], conf: GraphConfig, initial: np.ndarray | None = None) -> GraphResult:
+    """Optimize the poses of ``frames`` (keyframe indices, the first fixed at the identity) over
+    ``edges`` between them; certain edges are Gaussian (GNC known inliers), uncertain ones robust
+    (``conf.robust``). ``initial`` [N x 4 x 4] is indexed by keyframe (default: the edges'
+    spanning tree)."""
     robust = conf.robust
+    if initial is None:
+        from .consensus import build_chains
+
+        initial = build_chains(max(frames) + 1, {(e.i, e.j): e.T_ij for e in edges}).poses
     graph = gtsam.NonlinearFactorGraph()
-    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA)))
-    known, uncertain_idx = [0], {}
+    graph.add(gtsam.PriorFactorPose3(frames[0], gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA)))
+    known: list[int] = [0]
+    uncertain_idx: dict[int, tuple[int, int]] = {}
     for e in edges:
-        noise = gtsam.noiseModel.Gaussian.Information(e.information)
+        noise: gtsam.noiseModel.Base = gtsam.noiseModel.Gaussian.Information(e.information)
         if not e.certain and robust in ("cauchy", "huber", "dcs"):
             noise = gtsam.noiseModel.Robust.Create(robust_kernel(conf), noise)
         idx = graph.size()
         graph.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(e.T_ij), noise))
         (known.append(idx) if e.certain else uncertain_idx.__setitem__(idx, (e.i, e.j)))
-    init_poses = chain_poses(n, edges) if initial is None else initial
     values = gtsam.Values()
-    for k in range(n):
-        values.insert(k, gtsam.Pose3(init_poses[k]))
+    for k in frames:
+        values.insert(k, gtsam.Pose3(initial[k]))
     weights = {}
     if robust == "gnc" and uncertain_idx:
         params = gtsam.GncLMParams()
         params.setLossType(gtsam.GncLossType.TLS)
         params.setKnownInliers(known)
-        opt = gtsam.GncLMOptimizer(graph, values, params)
-        result = opt.optimize()
-        w = opt.getWeights()
+        gnc = gtsam.GncLMOptimizer(graph, values, params)
+        result = gnc.optimize()
+        w = gnc.getWeights()
         weights = {pair: float(w[idx]) for idx, pair in uncertain_idx.items()}
         iterations = 0
     else:
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams())
-        result = opt.optimize()
-        iterations = opt.iterations()
+        lm = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams())
+        result = lm.optimize()
+        iterations = lm.iterations()
         weights = {pair: 1.0 for pair in uncertain_idx.values()}
-    poses = np.stack([result.atPose3(k).matrix() for k in range(n)])
-    return GraphResult(poses, weights, iterations, gaussian_graph(graph), result)
+    poses = np.stack([result.atPose3(k).matrix() for k in frames])
+    return GraphResult(poses, list(frames), weights, iterations, gaussian_graph(graph), result)
 
 
 def gaussian_graph(graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
@@ -96,7 +89,7 @@ def gaussian_graph(graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGr
     plain = gtsam.NonlinearFactorGraph()
     for k in range(graph.size()):
         f = graph.at(k)
-        model = f.noiseModel()
+        model = f.noiseModel()  # type: ignore[attr-defined]
         if isinstance(model, gtsam.noiseModel.Robust):
             model = model.noise()
         if isinstance(f, gtsam.BetweenFactorPose3):
@@ -110,4 +103,5 @@ def write_g2o(path, result: GraphResult) -> None:
     from ..io import atomic_path
 
     with atomic_path(path) as tmp:
+        assert result.graph is not None and result.values is not None
         gtsam.writeG2o(result.graph, result.values, str(tmp))

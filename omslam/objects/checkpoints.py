@@ -31,8 +31,10 @@ from ..io import atomic_path
 
 FORMAT = "omslam-checkpoint"
 VERSION = 1
-GET_WEIGHTS = ("get the authors' release (ObjectMatch on GitHub: model_sym.pth and the all_5/ folder) or train "
-               "your own with `omslam train noc` / `omslam train objectid`")
+GET_WEIGHTS = (
+    "get the authors' release (ObjectMatch on GitHub: model_sym.pth and the all_5/ folder) or train "
+    "your own with `omslam train noc` / `omslam train objectid`"
+)
 
 
 @dataclass
@@ -56,12 +58,15 @@ class LoadReport:
         return out
 
     def summary(self) -> str:
-        return (f"{len(self.missing)} missing, {len(self.unexpected)} unexpected, {len(self.mismatched)} mis-shaped"
-                + (f" (first: {(self.missing + self.unexpected + [m[0] for m in self.mismatched])[0]})"
-                   if not self.complete else ""))
+        return f"{len(self.missing)} missing, {len(self.unexpected)} unexpected, {len(self.mismatched)} mis-shaped" + (
+            f" (first: {(self.missing + self.unexpected + [m[0] for m in self.mismatched])[0]})"
+            if not self.complete
+            else ""
+        )
 
 
 # ---------------------------------------------------------------------------------------------- reading
+
 
 def read(path: str | Path, trust: bool = False) -> dict:
     """The checkpoint's top-level dict, loaded without running code unless ``trust``."""
@@ -75,9 +80,14 @@ def read(path: str | Path, trust: bool = False) -> dict:
     except Exception as e:  # noqa: BLE001 - torch raises several types for bad pickles
         text = str(e)
         if not trust and ("weights_only" in text or "Unsupported global" in text or "Unpickl" in type(e).__name__):
-            raise OmslamError(path, "needs arbitrary code to unpickle (it holds more than tensors); refused. "
-                                    "Pass --trust-checkpoint only if you trust where it came from") from None
-        raise OmslamError(path, f"not a readable torch checkpoint ({text.splitlines()[0][:120] if text else type(e).__name__})") from None
+            raise OmslamError(
+                path,
+                "needs arbitrary code to unpickle (it holds more than tensors); refused. "
+                "Pass --trust-checkpoint only if you trust where it came from",
+            ) from None
+        raise OmslamError(
+            path, f"not a readable torch checkpoint ({text.splitlines()[0][:120] if text else type(e).__name__})"
+        ) from None
     if isinstance(obj, dict) and all(isinstance(v, Tensor) for v in obj.values()) and obj:
         obj = {"model": obj}
     if not isinstance(obj, dict) or not isinstance(obj.get("model"), dict):
@@ -147,7 +157,7 @@ def detectron2_name(key: str) -> str | None:
         return f"roi_heads.mask_head.{int(k) - 1}.0.{leaf}"
     for old, new in _DIRECT.items():
         if key.startswith(old):
-            return new + key[len(old):]
+            return new + key[len(old) :]
     return None
 
 
@@ -164,7 +174,9 @@ def _with_background_rows(t: Tensor, rows: int) -> Tensor:
 
 def detectron2_to_omslam(state: dict[str, Tensor]) -> tuple[dict[str, Tensor], list[str], list[str]]:
     """Returns (mapped state dict, Detectron2 keys with no rule, omslam keys filled with added rows)."""
-    out, unknown, filled = {}, [], []
+    out: dict[str, Tensor] = {}
+    unknown: list[str] = []
+    filled: list[str] = []
     for key, t in state.items():
         if key.startswith("roi_heads.box_predictor.cls_score."):
             out["roi_heads.box_predictor.cls_score." + key.rsplit(".", 1)[1]] = _background_first(t)
@@ -176,8 +188,8 @@ def detectron2_to_omslam(state: dict[str, Tensor]) -> tuple[dict[str, Tensor], l
             name = "roi_heads.mask_predictor.mask_fcn_logits." + key.rsplit(".", 1)[1]
             out[name] = _with_background_rows(t, 1)
             filled.append(name)
-        elif (name := detectron2_name(key)) is not None:
-            out[name] = t
+        elif (mapped := detectron2_name(key)) is not None:
+            out[mapped] = t
         else:
             unknown.append(key)
     return out, unknown, filled
@@ -185,8 +197,15 @@ def detectron2_to_omslam(state: dict[str, Tensor]) -> tuple[dict[str, Tensor], l
 
 # ---------------------------------------------------------------------------------------------- loading
 
-def load_state(model: nn.Module, state: dict[str, Tensor], unknown: list[str] | None = None,
-               filled: list[str] | None = None, partial: bool = False, source: str | Path = "checkpoint") -> LoadReport:
+
+def load_state(
+    model: nn.Module,
+    state: dict[str, Tensor],
+    unknown: list[str] | None = None,
+    filled: list[str] | None = None,
+    partial: bool = False,
+    source: str | Path = "checkpoint",
+) -> LoadReport:
     """Load ``state`` into ``model``, reporting every difference; raises unless complete or ``partial``."""
     own = model.state_dict()
     rep = LoadReport(unexpected=sorted(unknown or []), filled=sorted(filled or []))
@@ -201,8 +220,11 @@ def load_state(model: nn.Module, state: dict[str, Tensor], unknown: list[str] | 
     rep.missing = sorted(k for k in own if k not in state)
     rep.unexpected.sort()
     if not rep.complete and not partial:
-        raise OmslamError(source, f"does not fit the network: {rep.summary()}; "
-                                  "run `omslam checkpoints check` for the full list, or pass --partial-load")
+        raise OmslamError(
+            source,
+            f"does not fit the network: {rep.summary()}; "
+            "run `omslam checkpoints check` for the full list, or pass --partial-load",
+        )
     model.load_state_dict(take, strict=False)
     rep.loaded = len(take)
     return rep
@@ -239,8 +261,12 @@ def load_noc(path: str | Path, trust: bool = False, partial: bool = False, ckpt:
 
 
 # Options of the release's objectid config.yaml this implementation cannot honour.
-_UNSUPPORTED = {("INPUT", "NORMAL"): True, ("MODEL", "LARGE_FC"): True, ("DATA", "KEEP_RATIO"): True,
-                ("MODEL", "NORMALIZE_EMBED"): True}
+_UNSUPPORTED = {
+    ("INPUT", "NORMAL"): True,
+    ("MODEL", "LARGE_FC"): True,
+    ("DATA", "KEEP_RATIO"): True,
+    ("MODEL", "NORMALIZE_EMBED"): True,
+}
 
 
 def id_config_from_release(cfg: dict, source: Path):
@@ -253,18 +279,23 @@ def id_config_from_release(cfg: dict, source: Path):
             raise OmslamError(source, f"{sec}.{key}: {bad} is not supported by omslam's identification network")
     inp, data, mdl = cfg.get("INPUT") or {}, cfg.get("DATA") or {}, cfg.get("MODEL") or {}
     return IDNetConfig(
-        trunk=f"resnet{int(mdl.get('DEPTH', 18))}", norm="frozen" if mdl.get("FREEZE_BN", True) else "batch",
-        background=bool(inp.get("BG_INPUT", True)), depth=bool(inp.get("DEPTH", True)),
-        embedding_dim=int(mdl.get("EMBED_DIM", 1024)), box_scale=float(data.get("BOX_SCALE", 5.0)),
+        trunk=f"resnet{int(mdl.get('DEPTH', 18))}",
+        norm="frozen" if mdl.get("FREEZE_BN", True) else "batch",
+        background=bool(inp.get("BG_INPUT", True)),
+        depth=bool(inp.get("DEPTH", True)),
+        embedding_dim=int(mdl.get("EMBED_DIM", 1024)),
+        box_scale=float(data.get("BOX_SCALE", 5.0)),
         normalized_depth=bool(data.get("NORMALIZED_DEPTH", True)),
-        global_pool=str(mdl.get("GLOBAL_POOL_TYPE", "max")).lower())
+        global_pool=str(mdl.get("GLOBAL_POOL_TYPE", "max")).lower(),
+    )
 
 
 def id_config_for(state: dict[str, Tensor]):
     from .idnet import IDNetConfig
 
-    return IDNetConfig(background=any(k.startswith("bg_net.") for k in state),
-                       depth=any(k.startswith("fg_net_depth.") for k in state))
+    return IDNetConfig(
+        background=any(k.startswith("bg_net.") for k in state), depth=any(k.startswith("fg_net_depth.") for k in state)
+    )
 
 
 def load_id(path: str | Path, trust: bool = False, partial: bool = False, ckpt: dict | None = None):
@@ -300,12 +331,26 @@ def load_id(path: str | Path, trust: bool = False, partial: bool = False, ckpt: 
 
 # ---------------------------------------------------------------------------------------------- writing
 
-def save(path: str | Path, kind: str, config: dict, model: nn.Module, step: int = 0, optimizer=None,
-         history: list | None = None) -> None:
+
+def save(
+    path: str | Path,
+    kind: str,
+    config: dict,
+    model: nn.Module,
+    step: int = 0,
+    optimizer=None,
+    history: list | None = None,
+) -> None:
     """omslam's own checkpoint, written atomically (loads with weights_only=True)."""
-    payload = {"format": FORMAT, "version": VERSION, "kind": kind, "config": config,
-               "model": {k: v.detach().cpu() for k, v in model.state_dict().items()}, "step": int(step),
-               "history": history or []}
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "kind": kind,
+        "config": config,
+        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "step": int(step),
+        "history": history or [],
+    }
     if optimizer is not None:
         payload["optimizer"] = optimizer.state_dict()
     with atomic_path(Path(path)) as tmp:
@@ -321,9 +366,14 @@ def describe(path: str | Path, trust: bool = False) -> dict:
         ckpt = read(path, trust)
         kind = kind_of(ckpt)
     tensors = ckpt["model"]
-    info = {"path": str(path), "kind": kind, "tensors": len(tensors),
-            "values": int(sum(t.numel() for t in tensors.values() if isinstance(t, Tensor))),
-            "prefixes": sorted({k.split(".")[0] for k in tensors}), "extra_entries": sorted(k for k in ckpt if k != "model")}
+    info = {
+        "path": str(path),
+        "kind": kind,
+        "tensors": len(tensors),
+        "values": int(sum(t.numel() for t in tensors.values() if isinstance(t, Tensor))),
+        "prefixes": sorted({k.split(".")[0] for k in tensors}),
+        "extra_entries": sorted(k for k in ckpt if k != "model"),
+    }
     if ckpt.get("format") == FORMAT:
         info["config"], info["step"] = ckpt.get("config"), ckpt.get("step")
     loader = load_noc if kind in ("noc", "noc-detectron2") else load_id if kind.startswith("objectid") else None

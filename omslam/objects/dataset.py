@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from .sources import Scan2CADTruth, SynthTruth
 class Dataset:
     """Frames with object truth: (sequence, truth source) pairs and the frame indices to use."""
 
-    sequences: list[tuple[Sequence, object]]
+    sequences: list[tuple[Sequence, Callable]]  # (sequence, truth source: (frame, name) -> observations)
     items: list[tuple[int, int]] = field(default_factory=list)  # (sequence index, frame index)
 
     def __len__(self) -> int:
@@ -23,7 +24,7 @@ class Dataset:
 
 
 def open_dataset(roots: list[Path], scan2cad: Path | None = None) -> Dataset:
-    seqs = []
+    seqs: list[tuple[Sequence, Callable]] = []
     for root in roots:
         seq = open_sequence(root)
         src = Scan2CADTruth(scan2cad, Path(seq.root).stem) if scan2cad else SynthTruth(seq.root)

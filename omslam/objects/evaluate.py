@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .losses import rotation_y, symmetry_angles
 from .dataset import frame_truth
+from .losses import rotation_y, symmetry_angles
 from .observation import mask_box
 
 
@@ -114,12 +114,16 @@ def evaluate_noc(model, ds, frames: int = 16) -> dict:
     if was_training:
         model.train()
     finite = [e for e in noc_errs if np.isfinite(e)]
-    return {"frames": len(_pick(ds, frames)), "objects": int(sum(n_gt.values())),
-            "ap50": float(np.mean(list(aps.values()))) if aps else float("nan"),
-            "ap50_per_class": {str(k): v for k, v in sorted(aps.items())},
-            "true_positives": len(noc_errs), "noc_error": float(np.mean(finite)) if finite else float("nan"),
-            "scale_error": float(np.mean(scale_errs)) if scale_errs else float("nan"),
-            "symmetry_accuracy": float(np.mean(sym_ok)) if sym_ok else float("nan")}
+    return {
+        "frames": len(_pick(ds, frames)),
+        "objects": int(sum(n_gt.values())),
+        "ap50": float(np.mean(list(aps.values()))) if aps else float("nan"),
+        "ap50_per_class": {str(k): v for k, v in sorted(aps.items())},
+        "true_positives": len(noc_errs),
+        "noc_error": float(np.mean(finite)) if finite else float("nan"),
+        "scale_error": float(np.mean(scale_errs)) if scale_errs else float("nan"),
+        "symmetry_accuracy": float(np.mean(sym_ok)) if sym_ok else float("nan"),
+    }
 
 
 @torch.no_grad()
@@ -147,10 +151,16 @@ def evaluate_id(model, ds, pairs: int = 16, min_gap: int = 10, min_pixels: int =
     for s, k in ds.items:
         by_seq.setdefault(s, []).append(k)
     candidates = [(s, a, b) for s, ks in by_seq.items() for a in ks for b in ks if b - a >= min_gap]
-    stats = {"same_class": [0, 0, []], "all": [0, 0, []]}
-    true_d, false_d = [], []
-    chosen = [candidates[i] for i in rng.choice(len(candidates), size=min(pairs, len(candidates)), replace=False)] \
-        if candidates else []
+    hits = {"same_class": 0, "all": 0}
+    queries = {"same_class": 0, "all": 0}
+    chances: dict[str, list[float]] = {"same_class": [], "all": []}
+    true_d: list[float] = []
+    false_d: list[float] = []
+    chosen = (
+        [candidates[i] for i in rng.choice(len(candidates), size=min(pairs, len(candidates)), replace=False)]
+        if candidates
+        else []
+    )
     for s, a, b in chosen:
         fa, oa = frame_truth(ds, (s, a))
         fb, ob = frame_truth(ds, (s, b))
@@ -160,22 +170,23 @@ def evaluate_id(model, ds, pairs: int = 16, min_gap: int = 10, min_pixels: int =
         for i, o in enumerate(oa):
             for j, p in enumerate(ob):
                 (true_d if p.instance == o.instance else false_d).append(float(np.mean((ea[i] - eb[j]) ** 2)))
-            for name, pool in (("same_class", [j for j, p in enumerate(ob) if p.class_id == o.class_id]),
-                               ("all", list(range(len(ob))))):
+            for name, pool in (
+                ("same_class", [j for j, p in enumerate(ob) if p.class_id == o.class_id]),
+                ("all", list(range(len(ob)))),
+            ):
                 if not any(ob[j].instance == o.instance for j in pool):
                     continue
                 d = [float(np.mean((ea[i] - eb[j]) ** 2)) for j in pool]
-                st = stats[name]
-                st[0] += int(ob[pool[int(np.argmin(d))]].instance == o.instance)
-                st[1] += 1
-                st[2].append(1.0 / len(pool))
+                hits[name] += int(ob[pool[int(np.argmin(d))]].instance == o.instance)
+                queries[name] += 1
+                chances[name].append(1.0 / len(pool))
     if was_training:
         model.train()
-    out = {"pairs": len(chosen)}
-    for name, (hit, n, chance) in stats.items():
+    out: dict[str, float] = {"pairs": len(chosen)}
+    for name, n in queries.items():
         out[f"queries_{name}"] = n
-        out[f"top1_{name}"] = hit / n if n else float("nan")
-        out[f"chance_{name}"] = float(np.mean(chance)) if chance else float("nan")
+        out[f"top1_{name}"] = hits[name] / n if n else float("nan")
+        out[f"chance_{name}"] = float(np.mean(chances[name])) if chances[name] else float("nan")
     out["median_distance_true"] = float(np.median(true_d)) if true_d else float("nan")
     out["median_distance_false"] = float(np.median(false_d)) if false_d else float("nan")
     return out

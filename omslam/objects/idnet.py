@@ -41,7 +41,7 @@ class IDNetConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "IDNetConfig":
+    def from_dict(cls, d: dict) -> IDNetConfig:
         return cls(**d)
 
 
@@ -76,8 +76,14 @@ class IDNet(nn.Module):
                 self.bg_net_depth = _trunk(conf)
         pool = nn.AdaptiveMaxPool2d(1) if conf.global_pool == "max" else nn.AdaptiveAvgPool2d(1)
         branches = 2 if conf.background else 1
-        self.output = nn.Sequential(nn.MaxPool2d(2), nn.Conv2d(width * branches, width * 4, 2), pool, nn.ReLU(True),
-                                    nn.Flatten(), nn.Linear(width * 4, conf.embedding_dim))
+        self.output = nn.Sequential(
+            nn.MaxPool2d(2),
+            nn.Conv2d(width * branches, width * 4, 2),
+            pool,
+            nn.ReLU(True),
+            nn.Flatten(),
+            nn.Linear(width * 4, conf.embedding_dim),
+        )
 
     def forward(self, rgb: Tensor, depth: Tensor, mask: Tensor) -> Tensor:
         """rgb, depth [B x 3 x S x S] in [0, 1]; mask [B x 1 x S x S] bool -> embeddings [B x D]."""

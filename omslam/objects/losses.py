@@ -52,7 +52,7 @@ def _gather_grid(boxes: Tensor, image: Tensor, size: int) -> Tensor:
 def roi_targets(roi_boxes: list[Tensor], roi_matched: list[Tensor], targets: list[dict], size: int) -> dict:
     """NOC, validity and (when present) depth points of every positive ROI, plus its matched target's
     class, scale, symmetry and pose."""
-    out = {"noc": [], "valid": [], "points": [], "classes": [], "scales": [], "symmetry": [], "poses": []}
+    out: dict[str, list] = {k: [] for k in ("noc", "valid", "points", "classes", "scales", "symmetry", "poses")}
     for boxes, matched, t in zip(roi_boxes, roi_matched, targets):
         inst = _gather_grid(boxes, t["instance_map"][None].float(), size)[:, 0].long()
         noc = _gather_grid(boxes, t["noc"], size)
@@ -114,8 +114,16 @@ def procrustes_losses(pred_noc: Tensor, t: dict) -> tuple[Tensor, Tensor]:
     return (torch.stack(rot).mean() if rot else zero), (torch.stack(trans).mean() if trans else zero)
 
 
-def noc_losses(conf, sym_ce, noc: Tensor, scales: Tensor, syms: Tensor, roi_boxes: list[Tensor],
-               roi_matched: list[Tensor], targets: list[dict]) -> dict[str, Tensor]:
+def noc_losses(
+    conf,
+    sym_ce,
+    noc: Tensor,
+    scales: Tensor,
+    syms: Tensor,
+    roi_boxes: list[Tensor],
+    roi_matched: list[Tensor],
+    targets: list[dict],
+) -> dict[str, Tensor]:
     zero = noc.sum() * 0 + scales.sum() * 0 + syms.sum() * 0
     if noc.shape[0] == 0:
         return {k: zero for k in ("loss_noc", "loss_scale", "loss_sym", "loss_proc_rot", "loss_proc_trans")}

@@ -9,6 +9,7 @@ from scipy.optimize import linear_sum_assignment
 
 from .observation import ObjectObservation
 
+
 @dataclass
 class ObjectMatch:
     a: int  # index into frame i's observations
@@ -33,8 +34,14 @@ def admissible(oa: ObjectObservation, ob: ObjectObservation, max_scale_ratio: fl
     return bool(ratio < max_scale_ratio)
 
 
-def match_objects(obs_i: list[ObjectObservation], obs_j: list[ObjectObservation], threshold: float,
-                  max_scale_ratio: float = 1.5, use_symmetric: bool = False, top_k: int = 1) -> list[ObjectMatch]:
+def match_objects(
+    obs_i: list[ObjectObservation],
+    obs_j: list[ObjectObservation],
+    threshold: float,
+    max_scale_ratio: float = 1.5,
+    use_symmetric: bool = False,
+    top_k: int = 1,
+) -> list[ObjectMatch]:
     """Hungarian assignment on the distances of admissible pairs; the ``top_k`` matches under
     ``threshold`` with the most NOC points (top-1 beats top-2 at low overlap in the paper)."""
     ia = [k for k, o in enumerate(obs_i) if use_symmetric or o.symmetry == "none"]
@@ -48,7 +55,10 @@ def match_objects(obs_i: list[ObjectObservation], obs_j: list[ObjectObservation]
             if admissible(obs_i[a], obs_j[b], max_scale_ratio):
                 cost[r, c] = distance(obs_i[a], obs_j[b])
     rows, cols = linear_sum_assignment(cost)
-    found = [ObjectMatch(ia[r], ib[c], float(cost[r, c]), min(obs_i[ia[r]].n_points, obs_j[ib[c]].n_points))
-             for r, c in zip(rows, cols) if cost[r, c] < threshold]
+    found = [
+        ObjectMatch(ia[r], ib[c], float(cost[r, c]), min(obs_i[ia[r]].n_points, obs_j[ib[c]].n_points))
+        for r, c in zip(rows, cols)
+        if cost[r, c] < threshold
+    ]
     found.sort(key=lambda m: (-m.points, m.distance))
     return found[:top_k]

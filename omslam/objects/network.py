@@ -23,8 +23,8 @@ import torch
 from ..data.frame import Frame
 from ..errors import ConfigError, OmslamError
 from ..io import atomic_path
-from .classes import CLASSES, SYMMETRIES
 from .checkpoints import GET_WEIGHTS, load_id, load_noc
+from .classes import CLASSES, SYMMETRIES
 from .idnet import crops
 from .observation import ObjectObservation
 from .preprocess import noc_inputs, resize_frame
@@ -51,8 +51,16 @@ def file_digest(path: Path) -> str:
 class NetworkObjects:
     is_network = True  # the pipeline predicts every keyframe in batches before registration
 
-    def __init__(self, noc_weights: str | Path | None, id_weights: str | Path | None, cache: str | Path | None = None,
-                 device: str = "auto", trust: bool = False, partial: bool = False, batch: int = 4):
+    def __init__(
+        self,
+        noc_weights: str | Path | None,
+        id_weights: str | Path | None,
+        cache: str | Path | None = None,
+        device: str = "auto",
+        trust: bool = False,
+        partial: bool = False,
+        batch: int = 4,
+    ):
         if not noc_weights or not id_weights:
             missing = "objects.noc_weights" if not noc_weights else "objects.id_weights"
             raise ConfigError(missing, f"the network object source needs both networks' weights; {GET_WEIGHTS}")
@@ -66,8 +74,15 @@ class NetworkObjects:
         self.noc_net.to(self.device)
         self.id_net.to(self.device)
         self.batch = batch
-        key = json.dumps({"noc": file_digest(self.noc_path), "id": file_digest(self.id_path),
-                          "noc_conf": self.noc_net.conf.to_dict(), "id_conf": self.id_net.conf.to_dict()}, sort_keys=True)
+        key = json.dumps(
+            {
+                "noc": file_digest(self.noc_path),
+                "id": file_digest(self.id_path),
+                "noc_conf": self.noc_net.conf.to_dict(),
+                "id_conf": self.id_net.conf.to_dict(),
+            },
+            sort_keys=True,
+        )
         self.key = hashlib.sha1(key.encode()).hexdigest()[:12]
         self.cache = None if cache is None else Path(cache) / self.key
 
@@ -76,19 +91,29 @@ class NetworkObjects:
     def predict(self, frames: list[Frame]) -> list[dict]:
         """Raw predictions (numpy arrays, see the module docstring) of a batch of frames."""
         scale = self.noc_net.conf.input_scale
-        inputs = [{m: t.to(self.device) for m, t in noc_inputs(*resize_frame(f.color, f.depth, scale)).items()}
-                  for f in frames]
+        inputs = [
+            {m: t.to(self.device) for m, t in noc_inputs(*resize_frame(f.color, f.depth, scale)).items()}
+            for f in frames
+        ]
         dets = self.noc_net(inputs, full_sizes=[f.depth.shape for f in frames])
         out = []
         for f, d in zip(frames, dets):
             n = len(d["boxes"])
-            rec = {"classes": d["classes"].cpu().numpy().astype(np.int64), "scores": d["scores"].cpu().numpy(),
-                   "boxes": d["boxes"].cpu().numpy(), "masks": d["masks"].cpu().numpy(),
-                   "noc": d["noc"].permute(0, 2, 3, 1).cpu().numpy(), "uv": d["pixel_grid"].permute(0, 2, 3, 1).cpu().numpy(),
-                   "scales": d["scales"].cpu().numpy(), "symmetry": d["symmetry"].cpu().numpy().astype(np.int64)}
+            rec = {
+                "classes": d["classes"].cpu().numpy().astype(np.int64),
+                "scores": d["scores"].cpu().numpy(),
+                "boxes": d["boxes"].cpu().numpy(),
+                "masks": d["masks"].cpu().numpy(),
+                "noc": d["noc"].permute(0, 2, 3, 1).cpu().numpy(),
+                "uv": d["pixel_grid"].permute(0, 2, 3, 1).cpu().numpy(),
+                "scales": d["scales"].cpu().numpy(),
+                "symmetry": d["symmetry"].cpu().numpy().astype(np.int64),
+            }
             if n:
                 rgb, dep, msk = crops(self.id_net.conf, f.color, f.depth, rec["boxes"], rec["masks"])
-                rec["embeddings"] = self.id_net(rgb.to(self.device), dep.to(self.device), msk.to(self.device)).cpu().numpy()
+                rec["embeddings"] = (
+                    self.id_net(rgb.to(self.device), dep.to(self.device), msk.to(self.device)).cpu().numpy()
+                )
             else:
                 rec["embeddings"] = np.zeros((0, self.id_net.conf.embedding_dim), np.float32)
             out.append(rec)
@@ -108,7 +133,9 @@ class NetworkObjects:
         with np.load(p) as z:
             rec = {k: z[k] for k in z.files}
         shape = tuple(rec.pop("mask_shape"))
-        rec["masks"] = np.unpackbits(rec["masks"], count=int(np.prod(shape)) if shape[0] else 0).reshape(shape).astype(bool)
+        rec["masks"] = (
+            np.unpackbits(rec["masks"], count=int(np.prod(shape)) if shape[0] else 0).reshape(shape).astype(bool)
+        )
         return rec
 
     def store(self, name: str, rec: dict) -> None:
@@ -126,11 +153,11 @@ class NetworkObjects:
         recs = [self.cached(n) for n in names]
         todo = [i for i, r in enumerate(recs) if r is None]
         for start in range(0, len(todo), self.batch):
-            chunk = todo[start: start + self.batch]
+            chunk = todo[start : start + self.batch]
             for i, rec in zip(chunk, self.predict([frames[i] for i in chunk])):
                 self.store(names[i], rec)
                 recs[i] = rec
-        return recs
+        return [r for r in recs if r is not None]  # every frame has a record now
 
     def __call__(self, frame: Frame, name: str) -> list[ObjectObservation]:
         return observations(self.records([frame], [name])[0])
@@ -140,11 +167,20 @@ def observations(rec: dict) -> list[ObjectObservation]:
     out = []
     for k in range(len(rec["classes"])):
         c = int(rec["classes"][k])
-        out.append(ObjectObservation(
-            CLASSES[c], c, rec["masks"][k], None, np.abs(rec["scales"][k].astype(np.float64)),
-            SYMMETRIES[int(rec["symmetry"][k])], embedding=rec["embeddings"][k].astype(np.float64),
-            score=float(rec["scores"][k]), grid_uv=rec["uv"][k].reshape(-1, 2).astype(np.float64),
-            grid_noc=rec["noc"][k].reshape(-1, 3).astype(np.float64)))
+        out.append(
+            ObjectObservation(
+                CLASSES[c],
+                c,
+                rec["masks"][k],
+                None,
+                np.abs(rec["scales"][k].astype(np.float64)),
+                SYMMETRIES[int(rec["symmetry"][k])],
+                embedding=rec["embeddings"][k].astype(np.float64),
+                score=float(rec["scores"][k]),
+                grid_uv=rec["uv"][k].reshape(-1, 2).astype(np.float64),
+                grid_noc=rec["noc"][k].reshape(-1, 3).astype(np.float64),
+            )
+        )
     return out
 
 
@@ -153,8 +189,20 @@ def visualize(color: np.ndarray, rec: dict) -> np.ndarray:
     import cv2
 
     img = color.astype(np.float32).copy()
-    palette = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48],
-                        [145, 30, 180], [70, 240, 240], [240, 50, 230], [210, 245, 60]], np.float32)
+    palette = np.array(
+        [
+            [230, 25, 75],
+            [60, 180, 75],
+            [255, 225, 25],
+            [0, 130, 200],
+            [245, 130, 48],
+            [145, 30, 180],
+            [70, 240, 240],
+            [240, 50, 230],
+            [210, 245, 60],
+        ],
+        np.float32,
+    )
     for k in range(len(rec["classes"])):
         m = rec["masks"][k]
         img[m] = 0.5 * img[m] + 0.5 * palette[int(rec["classes"][k]) % len(palette)]

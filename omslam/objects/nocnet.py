@@ -24,8 +24,13 @@ from torchvision.models.detection.backbone_utils import BackboneWithFPN
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
-from torchvision.models.detection.roi_heads import (RoIHeads, fastrcnn_loss, maskrcnn_inference, maskrcnn_loss,
-                                                    paste_masks_in_image)
+from torchvision.models.detection.roi_heads import (
+    RoIHeads,
+    fastrcnn_loss,
+    maskrcnn_inference,
+    maskrcnn_loss,
+    paste_masks_in_image,
+)
 from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
 from torchvision.ops import FrozenBatchNorm2d, roi_align
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
@@ -72,7 +77,7 @@ class NOCNetConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "NOCNetConfig":
+    def from_dict(cls, d: dict) -> NOCNetConfig:
         d = dict(d)
         for k in ("modalities", "rpn_pre_nms", "rpn_post_nms"):
             if k in d:
@@ -82,9 +87,18 @@ class NOCNetConfig:
 
 NOC_PRESETS = {
     "release": NOCNetConfig(),
-    "cpu_small": NOCNetConfig(backbone="resnet18", norm="group", fpn_channels=64, box_fc=256, head_channels=64,
-                              mlp_hidden=256, input_scale=0.5, rpn_pre_nms=(600, 300), rpn_post_nms=(300, 100),
-                              roi_batch_per_image=128),
+    "cpu_small": NOCNetConfig(
+        backbone="resnet18",
+        norm="group",
+        fpn_channels=64,
+        box_fc=256,
+        head_channels=64,
+        mlp_hidden=256,
+        input_scale=0.5,
+        rpn_pre_nms=(600, 300),
+        rpn_post_nms=(300, 100),
+        roi_batch_per_image=128,
+    ),
 }
 
 
@@ -108,18 +122,26 @@ def resnet_fpn(conf: NOCNetConfig) -> BackboneWithFPN:
         for layer in (net.layer2, net.layer3, net.layer4):
             layer[0].conv1.stride, layer[0].conv2.stride = (2, 2), (1, 1)
     widths = [256, 512, 1024, 2048] if conf.backbone == "resnet50" else [64, 128, 256, 512]
-    fpn = BackboneWithFPN(net, {"layer1": "0", "layer2": "1", "layer3": "2", "layer4": "3"}, widths,
-                          conf.fpn_channels, extra_blocks=LastLevelMaxPool())
+    fpn = BackboneWithFPN(
+        net,
+        {"layer1": "0", "layer2": "1", "layer3": "2", "layer4": "3"},
+        widths,
+        conf.fpn_channels,
+        extra_blocks=LastLevelMaxPool(),
+    )
     # Detectron2 freezes the stem and res2 (FREEZE_AT 2).
     for m in (net.conv1, net.bn1, net.layer1):
         m.requires_grad_(False)
     return fpn
 
 
+CPU = torch.device("cpu")
+
+
 class UnroundedAnchors(AnchorGenerator):
     """Detectron2's anchors: same order and centres as torchvision's, without rounding the sizes."""
 
-    def generate_anchors(self, scales, aspect_ratios, dtype=torch.float32, device=torch.device("cpu")):
+    def generate_anchors(self, scales, aspect_ratios, dtype=torch.float32, device=CPU):
         scales = torch.as_tensor(scales, dtype=dtype, device=device)
         ratios = torch.as_tensor(aspect_ratios, dtype=dtype, device=device)
         h = (torch.sqrt(ratios)[:, None] * scales[None, :]).view(-1)
@@ -146,16 +168,29 @@ class LevelROIAlign(nn.Module):
         for li, (name, stride) in enumerate(zip(self.levels, self.strides)):
             idx = torch.nonzero(level == li).squeeze(1)
             if idx.numel():
-                out[idx] = roi_align(features[name], rois[idx], self.output_size, spatial_scale=1.0 / stride,
-                                     sampling_ratio=0, aligned=True)
+                out[idx] = roi_align(
+                    features[name],
+                    rois[idx],
+                    self.output_size,
+                    spatial_scale=1.0 / stride,
+                    sampling_ratio=0,
+                    aligned=True,
+                )
         return out
 
 
 def _mlp_head(channels: int, pooled: int, hidden: int, outputs: int) -> nn.Sequential:
     """conv5x5/2 (+ReLU, applied in NOCHead.forward) -> flatten -> fc -> fc -> outputs; the
     parameters sit at indices 0, 2, 4, 6 as in the release."""
-    return nn.Sequential(nn.Conv2d(channels, channels, 5, stride=2, padding=2), nn.Flatten(), nn.Linear(channels * (pooled // 2) ** 2, hidden), nn.ReLU(True),
-                         nn.Linear(hidden, hidden), nn.ReLU(True), nn.Linear(hidden, outputs))
+    return nn.Sequential(
+        nn.Conv2d(channels, channels, 5, stride=2, padding=2),
+        nn.Flatten(),
+        nn.Linear(channels * (pooled // 2) ** 2, hidden),
+        nn.ReLU(True),
+        nn.Linear(hidden, hidden),
+        nn.ReLU(True),
+        nn.Linear(hidden, outputs),
+    )
 
 
 class NOCHead(nn.Module):
@@ -226,11 +261,13 @@ class NOCRoIHeads(RoIHeads):
                     losses[k] = zero
                 return [], losses
             mask_logits = self.mask_predictor(self.mask_head(pooled))
-            losses["loss_mask"] = maskrcnn_loss(mask_logits, roi_boxes, [t["masks"] for t in targets],
-                                                [t["labels"] for t in targets], roi_matched)
+            losses["loss_mask"] = maskrcnn_loss(
+                mask_logits, roi_boxes, [t["masks"] for t in targets], [t["labels"] for t in targets], roi_matched
+            )
             noc, scales, syms = self.noc_head(pooled)
-            losses.update(noc_losses(self.conf, self.noc_head.sym_loss, noc, scales, syms, roi_boxes, roi_matched,
-                                     targets))
+            losses.update(
+                noc_losses(self.conf, self.noc_head.sym_loss, noc, scales, syms, roi_boxes, roi_matched, targets)
+            )
             return [], losses
         boxes, scores, labels = self.postprocess_detections(class_logits, box_regression, proposals, image_shapes)
         pooled = self.mask_roi_pool(features, boxes, image_shapes)
@@ -242,8 +279,17 @@ class NOCRoIHeads(RoIHeads):
             sl = slice(start, start + n)
             rows = torch.arange(n, device=b.device)
             cls = lab - 1
-            out.append({"boxes": b, "scores": s, "classes": cls, "mask_probs": probs[:, 0],
-                        "noc": noc[sl], "scales": scales[sl][rows, cls], "symmetry": syms[sl][rows, cls].argmax(-1)})
+            out.append(
+                {
+                    "boxes": b,
+                    "scores": s,
+                    "classes": cls,
+                    "mask_probs": probs[:, 0],
+                    "noc": noc[sl],
+                    "scales": scales[sl][rows, cls],
+                    "symmetry": syms[sl][rows, cls].argmax(-1),
+                }
+            )
             start += n
         return out, {}
 
@@ -266,19 +312,35 @@ class NOCNet(nn.Module):
         c = conf.fpn_channels
         anchors = UnroundedAnchors(((32,), (64,), (128,), (256,), (512,)), ((0.5, 1.0, 2.0),) * 5)
         self.rpn = RegionProposalNetwork(
-            anchors, RPNHead(c, 3), 0.7, 0.3, 256, 0.5,
+            anchors,
+            RPNHead(c, 3),
+            0.7,
+            0.3,
+            256,
+            0.5,
             {"training": conf.rpn_pre_nms[0], "testing": conf.rpn_pre_nms[1]},
-            {"training": conf.rpn_post_nms[0], "testing": conf.rpn_post_nms[1]}, 0.7)
+            {"training": conf.rpn_post_nms[0], "testing": conf.rpn_post_nms[1]},
+            0.7,
+        )
         n = conf.num_classes + 1
         self.roi_heads = NOCRoIHeads(
-            conf, NOCHead(c, conf.head_channels, conf.mlp_hidden, conf.num_classes),
-            box_roi_pool=LevelROIAlign(7), box_head=TwoMLPHead(c * 49, conf.box_fc),
-            box_predictor=FastRCNNPredictor(conf.box_fc, n), fg_iou_thresh=0.5, bg_iou_thresh=0.5,
-            batch_size_per_image=conf.roi_batch_per_image, positive_fraction=0.25, bbox_reg_weights=None,
-            score_thresh=conf.score_threshold, nms_thresh=conf.nms_threshold,
-            detections_per_img=conf.detections_per_image, mask_roi_pool=LevelROIAlign(16),
+            conf,
+            NOCHead(c, conf.head_channels, conf.mlp_hidden, conf.num_classes),
+            box_roi_pool=LevelROIAlign(7),
+            box_head=TwoMLPHead(c * 49, conf.box_fc),
+            box_predictor=FastRCNNPredictor(conf.box_fc, n),
+            fg_iou_thresh=0.5,
+            bg_iou_thresh=0.5,
+            batch_size_per_image=conf.roi_batch_per_image,
+            positive_fraction=0.25,
+            bbox_reg_weights=None,
+            score_thresh=conf.score_threshold,
+            nms_thresh=conf.nms_threshold,
+            detections_per_img=conf.detections_per_image,
+            mask_roi_pool=LevelROIAlign(16),
             mask_head=MaskRCNNHeads(c, [conf.head_channels] * 4, 1),
-            mask_predictor=MaskRCNNPredictor(conf.head_channels, conf.head_channels, n))
+            mask_predictor=MaskRCNNPredictor(conf.head_channels, conf.head_channels, n),
+        )
 
     def features(self, batch: dict[str, Tensor]) -> OrderedDict:
         """Average of the modalities' FPN features; the half-resolution normal features are
@@ -295,8 +357,12 @@ class NOCNet(nn.Module):
             count += 1
         return OrderedDict((k, v / count) for k, v in feats.items())
 
-    def forward(self, inputs: list[dict[str, Tensor]], targets: list[dict] | None = None,
-                full_sizes: list[tuple[int, int]] | None = None):
+    def forward(
+        self,
+        inputs: list[dict[str, Tensor]],
+        targets: list[dict] | None = None,
+        full_sizes: list[tuple[int, int]] | None = None,
+    ):
         """Training: a dict of losses. Inference: per image a dict with boxes [N x 4], scores [N],
         classes [N] (0..8), mask_probs [N x 32 x 32], masks [N x H x W] bool, noc [N x 3 x 32 x 32]
         (zero where the mask probability <= noc_mask_threshold), pixel_grid [N x 2 x 32 x 32],
@@ -313,9 +379,13 @@ class NOCNet(nn.Module):
         if self.training:
             return {**rpn_losses, **roi_losses}
         for d, size, full in zip(dets, sizes, full_sizes or sizes):
-            f = torch.tensor([full[1] / size[1], full[0] / size[0]] * 2, dtype=d["boxes"].dtype, device=d["boxes"].device)
+            f = torch.tensor(
+                [full[1] / size[1], full[0] / size[0]] * 2, dtype=d["boxes"].dtype, device=d["boxes"].device
+            )
             d["boxes"] = d["boxes"] * f
-            d["masks"] = paste_masks_in_image(d["mask_probs"][:, None], d["boxes"], full)[:, 0] > self.conf.mask_threshold
+            d["masks"] = (
+                paste_masks_in_image(d["mask_probs"][:, None], d["boxes"], full)[:, 0] > self.conf.mask_threshold
+            )
             d["pixel_grid"] = pixel_grid(d["boxes"], d["noc"].shape[-1])
             d["noc"] = d["noc"] * (d["mask_probs"] > self.conf.noc_mask_threshold)[:, None]
         return dets
@@ -326,9 +396,8 @@ def _centre_crop(x: Tensor, shape) -> Tensor:
     if x.shape[-2] < h or x.shape[-1] < w:
         x = F.pad(x, (0, max(0, w - x.shape[-1]), 0, max(0, h - x.shape[-2])))
     top, left = (x.shape[-2] - h) // 2, (x.shape[-1] - w) // 2
-    return x[..., top: top + h, left: left + w]
+    return x[..., top : top + h, left : left + w]
 
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
-

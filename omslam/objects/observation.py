@@ -69,6 +69,7 @@ def grid_sample(obs: ObjectObservation, depth: np.ndarray, K: np.ndarray, grid: 
     vv, uu = np.meshgrid(vs, us, indexing="ij")
     uu, vv = uu.ravel(), vv.ravel()
     z = depth[vv, uu].astype(np.float64)
+    assert obs.noc is not None  # an observation has a NOC image or a NOC grid
     noc = obs.noc[vv, uu].astype(np.float64)
     ok = obs.mask[vv, uu] & (z > 0) & np.any(noc != 0, axis=1)
     pts = backproject(uu[ok].astype(float), vv[ok].astype(float), z[ok], K)
@@ -78,6 +79,7 @@ def grid_sample(obs: ObjectObservation, depth: np.ndarray, K: np.ndarray, grid: 
 def _predicted_grid(obs: ObjectObservation, depth: np.ndarray, K: np.ndarray):
     """A network's lattice: depth at the nearest integer pixel of each cell centre."""
     h, w = depth.shape
+    assert obs.grid_uv is not None and obs.grid_noc is not None
     uu = np.clip(np.floor(obs.grid_uv[:, 0]).astype(int), 0, w - 1)
     vv = np.clip(np.floor(obs.grid_uv[:, 1]).astype(int), 0, h - 1)
     z = depth[vv, uu].astype(np.float64)
@@ -86,8 +88,9 @@ def _predicted_grid(obs: ObjectObservation, depth: np.ndarray, K: np.ndarray):
     return noc[ok], backproject(uu[ok].astype(float), vv[ok].astype(float), z[ok], K)
 
 
-def procrustes_filter(noc: np.ndarray, pts: np.ndarray, scale: np.ndarray, threshold: float = 0.20,
-                      min_points: int = 15):
+def procrustes_filter(
+    noc: np.ndarray, pts: np.ndarray, scale: np.ndarray, threshold: float = 0.20, min_points: int = 15
+):
     """Fit NOC * scale -> depth points rigidly, dropping points with error > threshold until stable.
     Returns (keep mask, object->camera pose) or (None, None) if fewer than ``min_points`` survive."""
     if len(noc) < min_points:
@@ -99,8 +102,9 @@ def procrustes_filter(noc: np.ndarray, pts: np.ndarray, scale: np.ndarray, thres
     return res.inliers, kabsch(obj[res.inliers], pts[res.inliers])
 
 
-def sample(obs: ObjectObservation, depth: np.ndarray, K: np.ndarray, threshold: float = 0.20,
-           min_points: int = 15) -> bool:
+def sample(
+    obs: ObjectObservation, depth: np.ndarray, K: np.ndarray, threshold: float = 0.20, min_points: int = 15
+) -> bool:
     """Grid-sample and Procrustes-filter ``obs`` in place; False when the instance is dropped."""
     noc, pts = grid_sample(obs, depth, K)
     keep, pose = procrustes_filter(noc, pts, obs.scale, threshold, min_points)

@@ -74,8 +74,10 @@ def resize_frame(color: np.ndarray, depth: np.ndarray, scale: float) -> tuple[np
         return color, depth
     h, w = depth.shape
     size = (int(round(w * scale)), int(round(h * scale)))
-    return (cv2.resize(color, size, interpolation=cv2.INTER_AREA),
-            cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST))
+    return (
+        cv2.resize(color, size, interpolation=cv2.INTER_AREA),
+        cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST),
+    )
 
 
 def pixel_grid(boxes: torch.Tensor, size: int = 32) -> torch.Tensor:

@@ -22,12 +22,24 @@ from ..geometry import depth_to_points, invert
 from .classes import CLASSES
 from .observation import ObjectObservation
 
-SYMMETRY_FROM_SCAN2CAD = {"__SYM_NONE": "none", "__SYM_ROTATE_UP_2": "2-fold", "__SYM_ROTATE_UP_4": "4-fold",
-                          "__SYM_ROTATE_UP_INF": "infinite"}
+SYMMETRY_FROM_SCAN2CAD = {
+    "__SYM_NONE": "none",
+    "__SYM_ROTATE_UP_2": "2-fold",
+    "__SYM_ROTATE_UP_4": "4-fold",
+    "__SYM_ROTATE_UP_INF": "infinite",
+}
 # ShapeNet synsets of ObjectMatch's 9 classes.
-SHAPENET_CLASSES = {"02808440": "bathtub", "02818832": "bed", "02747177": "bin", "02871439": "bookcase",
-                    "02933112": "cabinet", "03001627": "chair", "03211117": "display", "04256520": "sofa",
-                    "04379243": "table"}
+SHAPENET_CLASSES = {
+    "02808440": "bathtub",
+    "02818832": "bed",
+    "02747177": "bin",
+    "02871439": "bookcase",
+    "02933112": "cabinet",
+    "03001627": "chair",
+    "03211117": "display",
+    "04256520": "sofa",
+    "04379243": "table",
+}
 
 
 class SynthTruth:
@@ -35,7 +47,9 @@ class SynthTruth:
         self.root = Path(root)
         meta = self.root / "objects.json"
         if not meta.is_file() or not (self.root / "instance").is_dir():
-            raise OmslamError(self.root, "no object ground truth here (objects.json, instance/, noc/ from omslam synth)")
+            raise OmslamError(
+                self.root, "no object ground truth here (objects.json, instance/, noc/ from omslam synth)"
+            )
         self.objects = {o["id"]: o for o in json.loads(meta.read_text())["objects"]}
 
     def __call__(self, frame: Frame, name: str) -> list[ObjectObservation]:
@@ -50,8 +64,17 @@ class SynthTruth:
             if oid == 0 or int(oid) not in self.objects:
                 continue
             o = self.objects[int(oid)]
-            out.append(ObjectObservation(o["class"], int(o["class_id"]), inst == oid, noc, np.array(o["extent"]),
-                                         o["symmetry"], instance=int(oid)))
+            out.append(
+                ObjectObservation(
+                    o["class"],
+                    int(o["class_id"]),
+                    inst == oid,
+                    noc,
+                    np.array(o["extent"]),
+                    o["symmetry"],
+                    instance=int(oid),
+                )
+            )
         return out
 
 
@@ -93,9 +116,18 @@ class Scan2CADTruth:
             half = np.array(m["bbox"], float)
             centre = np.array(m.get("center", [0, 0, 0]), float)
             extent = 2 * half * np.abs(np.array(m["trs"]["scale"], float))
-            self.models.append({"id": k, "class": cls, "cad_to_scan": cad_to_scan, "half": half * (1 + margin),
-                                "centre": centre, "box": 2 * half, "extent": extent,
-                                "symmetry": SYMMETRY_FROM_SCAN2CAD.get(m.get("sym", "__SYM_NONE"), "none")})
+            self.models.append(
+                {
+                    "id": k,
+                    "class": cls,
+                    "cad_to_scan": cad_to_scan,
+                    "half": half * (1 + margin),
+                    "centre": centre,
+                    "box": 2 * half,
+                    "extent": extent,
+                    "symmetry": SYMMETRY_FROM_SCAN2CAD.get(m.get("sym", "__SYM_NONE"), "none"),
+                }
+            )
 
     def __call__(self, frame: Frame, name: str) -> list[ObjectObservation]:
         if frame.pose is None:
@@ -118,8 +150,11 @@ class Scan2CADTruth:
             mask[v[ok][inside], u[ok][inside]] = True
             noc = np.zeros((h, w, 3))
             noc[v[ok][inside], u[ok][inside]] = (p_cad[inside] - m["centre"]) / m["box"]
-            out.append(ObjectObservation(m["class"], CLASSES.index(m["class"]), mask, noc, m["extent"],
-                                         m["symmetry"], instance=m["id"]))
+            out.append(
+                ObjectObservation(
+                    m["class"], CLASSES.index(m["class"]), mask, noc, m["extent"], m["symmetry"], instance=m["id"]
+                )
+            )
         return out
 
 
@@ -128,10 +163,16 @@ class Perturbed:
     a rate of wrong identities (the instance id is swapped for another id of the same class or a
     fresh one), deterministic per frame name and seed."""
 
-    def __init__(self, base, noc_noise: float = 0.0, scale_error: float = 0.0, wrong_id_rate: float = 0.0,
-                 seed: int = 0):
-        self.base, self.noc_noise, self.scale_error, self.wrong_id_rate, self.seed = \
-            base, noc_noise, scale_error, wrong_id_rate, seed
+    def __init__(
+        self, base, noc_noise: float = 0.0, scale_error: float = 0.0, wrong_id_rate: float = 0.0, seed: int = 0
+    ):
+        self.base, self.noc_noise, self.scale_error, self.wrong_id_rate, self.seed = (
+            base,
+            noc_noise,
+            scale_error,
+            wrong_id_rate,
+            seed,
+        )
 
     def __call__(self, frame: Frame, name: str) -> list[ObjectObservation]:
         import zlib
@@ -160,10 +201,14 @@ def source_for(conf, seq: Sequence, cache: Path | None = None):
     if conf.source == "network":
         from .network import NetworkObjects
 
-        return NetworkObjects(conf.noc_weights, conf.id_weights, cache, conf.device, conf.trust_checkpoint,
-                              conf.partial_load)
+        return NetworkObjects(
+            conf.noc_weights, conf.id_weights, cache, conf.device, conf.trust_checkpoint, conf.partial_load
+        )
     if conf.source != "gt":
-        raise ConfigError("objects.source", f"object source {conf.source!r} is not available; choose {', '.join(OBJECT_SOURCES)}")
+        raise ConfigError(
+            "objects.source", f"object source {conf.source!r} is not available; choose {', '.join(OBJECT_SOURCES)}"
+        )
+    src: Scan2CADTruth | SynthTruth | Perturbed
     if conf.scan2cad is not None:
         src = Scan2CADTruth(conf.scan2cad, Path(seq.root).stem)
     else:

@@ -20,15 +20,14 @@ import numpy as np
 import torch
 import yaml
 
-from ..data.frame import Sequence
 from ..errors import ConfigError, OmslamError
 from ..geometry import backproject
 from ..io import write_json, write_text
 from . import checkpoints
-from .observation import ObjectObservation, mask_box, sample
-from .preprocess import noc_inputs, resize_frame
 from .classes import SYMMETRIES
 from .dataset import Dataset, frame_truth
+from .observation import ObjectObservation, mask_box, sample
+from .preprocess import noc_inputs, resize_frame
 
 
 @dataclass
@@ -56,12 +55,30 @@ class TrainConfig:
 
 TRAIN_PRESETS = {
     "noc-cpu": TrainConfig(),
-    "noc-paper": TrainConfig(preset="release", iterations=120_000, batch=4, optimizer="sgd", lr=0.005, warmup=1000,
-                             save_every=5000, val_every=5000),
+    "noc-paper": TrainConfig(
+        preset="release",
+        iterations=120_000,
+        batch=4,
+        optimizer="sgd",
+        lr=0.005,
+        warmup=1000,
+        save_every=5000,
+        val_every=5000,
+    ),
     # AdamW 1e-3 let the unnormalized embeddings blow up (BENCHMARKS.md); 1e-4 trains.
     "objectid-cpu": TrainConfig(network="objectid", lr=1e-4, batch=8),
-    "objectid-paper": TrainConfig(network="objectid", preset="release", iterations=50_000, batch=8,
-                                  optimizer="sgd", lr=1e-4, warmup=0, min_gap=100, save_every=5000, val_every=5000),
+    "objectid-paper": TrainConfig(
+        network="objectid",
+        preset="release",
+        iterations=50_000,
+        batch=8,
+        optimizer="sgd",
+        lr=1e-4,
+        warmup=0,
+        min_gap=100,
+        save_every=5000,
+        val_every=5000,
+    ),
 }
 
 
@@ -79,7 +96,8 @@ def noc_example(frame, obs: list[ObjectObservation], scale: float) -> tuple[dict
     size = (w, h)
     noc_img = np.zeros((h, w, 3), np.float32)
     inst = np.zeros((h, w), np.int64)
-    boxes, labels, masks, scales, syms, poses = [], [], [], [], [], []
+    boxes: list[np.ndarray] = []
+    labels, masks, scales, syms, poses = [], [], [], [], []
     for o in obs:
         m = cv2.resize(o.mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool)
         if m.sum() < MIN_MASK_PIXELS:
@@ -97,15 +115,17 @@ def noc_example(frame, obs: list[ObjectObservation], scale: float) -> tuple[dict
         syms.append(SYMMETRIES.index(o.symmetry))
         poses.append(pose if pose is not None else np.full((4, 4), np.nan))
     pts = camera_points(depth, K)
-    t = {"boxes": torch.tensor(np.array(boxes, np.float32).reshape(-1, 4)),
-         "labels": torch.tensor(labels, dtype=torch.int64),
-         "masks": torch.from_numpy(np.array(masks, np.uint8).reshape(-1, h, w)),
-         "noc": torch.from_numpy(noc_img).permute(2, 0, 1).contiguous(),
-         "instance_map": torch.from_numpy(inst),
-         "scales": torch.tensor(np.array(scales, np.float32).reshape(-1, 3)),
-         "symmetry": torch.tensor(syms, dtype=torch.int64),
-         "points": torch.from_numpy(pts.astype(np.float32)).permute(2, 0, 1).contiguous(),
-         "poses": torch.tensor(np.array(poses, np.float32).reshape(-1, 4, 4))}
+    t = {
+        "boxes": torch.tensor(np.array(boxes, np.float32).reshape(-1, 4)),
+        "labels": torch.tensor(labels, dtype=torch.int64),
+        "masks": torch.from_numpy(np.array(masks, np.uint8).reshape(-1, h, w)),
+        "noc": torch.from_numpy(noc_img).permute(2, 0, 1).contiguous(),
+        "instance_map": torch.from_numpy(inst),
+        "scales": torch.tensor(np.array(scales, np.float32).reshape(-1, 3)),
+        "symmetry": torch.tensor(syms, dtype=torch.int64),
+        "points": torch.from_numpy(pts.astype(np.float32)).permute(2, 0, 1).contiguous(),
+        "poses": torch.tensor(np.array(poses, np.float32).reshape(-1, 4, 4)),
+    }
     return noc_inputs(color, depth), t
 
 
@@ -113,10 +133,13 @@ def camera_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Back-projected depth per pixel [H x W x 3] (zeros where depth is invalid), integer pixels."""
     h, w = depth.shape
     v, u = np.mgrid[0:h, 0:w]
-    return backproject(u.ravel().astype(float), v.ravel().astype(float), depth.ravel().astype(float), K).reshape(h, w, 3)
+    return backproject(u.ravel().astype(float), v.ravel().astype(float), depth.ravel().astype(float), K).reshape(
+        h, w, 3
+    )
 
 
 # ------------------------------------------------------------------------------------------- training
+
 
 def _optimizer(conf: TrainConfig, params):
     params = [p for p in params if p.requires_grad]
@@ -163,7 +186,9 @@ def build_network(conf: TrainConfig):
         from .idnet import ID_PRESETS, IDNet
 
         if conf.preset not in ID_PRESETS:
-            raise ConfigError("network_preset", f"unknown identification preset {conf.preset!r}; choose {', '.join(ID_PRESETS)}")
+            raise ConfigError(
+                "network_preset", f"unknown identification preset {conf.preset!r}; choose {', '.join(ID_PRESETS)}"
+            )
         return _construct(IDNet, _override(ID_PRESETS[conf.preset], conf.network_overrides))
     raise OmslamError("network", f"unknown network {conf.network!r}; choose noc or objectid")
 
@@ -178,7 +203,7 @@ def noc_step_losses(model, ds: Dataset, batch: list[tuple[int, int]]) -> dict[st
     return model(inputs, targets)
 
 
-def id_step_losses(model, ds: Dataset, index: "InstanceIndex", rng: np.random.Generator, batch: int):
+def id_step_losses(model, ds: Dataset, index: InstanceIndex, rng: np.random.Generator, batch: int):
     from .losses import triplet_loss
 
     triplets = [index.triplet(rng) for _ in range(batch)]
@@ -221,9 +246,11 @@ class InstanceIndex:
             same = [a]
         far = [e for e in same if abs(self.entries[e][1] - k) >= self.min_gap]
         p = int(rng.choice(far)) if far else max(same, key=lambda e: abs(self.entries[e][1] - k))
-        pools = ([e for e, x in enumerate(self.entries) if x[0] == s and x[4] == cls and x[3] != inst],
-                 [e for e, x in enumerate(self.entries) if x[0] == s and x[3] != inst],
-                 [e for e, x in enumerate(self.entries) if (x[0], x[3]) != (s, inst)])
+        pools = (
+            [e for e, x in enumerate(self.entries) if x[0] == s and x[4] == cls and x[3] != inst],
+            [e for e, x in enumerate(self.entries) if x[0] == s and x[3] != inst],
+            [e for e, x in enumerate(self.entries) if (x[0], x[3]) != (s, inst)],
+        )
         pool = next((q for q in pools if q), [a])
         return a, p, int(rng.choice(pool))
 
@@ -237,8 +264,9 @@ class InstanceIndex:
         return crops(conf, frame.color, frame.depth, mask_box(o.mask)[None], o.mask[None])
 
 
-def train(conf: TrainConfig, data: Dataset, out: Path, val: Dataset | None = None, resume: bool = False,
-          progress=None) -> dict:
+def train(
+    conf: TrainConfig, data: Dataset, out: Path, val: Dataset | None = None, resume: bool = False, progress=None
+) -> dict:
     """Train, checkpointing every ``save_every`` steps; ``resume`` continues from ``out/last.pth``."""
     out.mkdir(parents=True, exist_ok=True)
     if conf.threads:
@@ -258,8 +286,10 @@ def train(conf: TrainConfig, data: Dataset, out: Path, val: Dataset | None = Non
         if "optimizer" in ck:
             opt.load_state_dict(ck["optimizer"])
         step, history = int(ck["step"]), list(ck.get("history", []))
-    write_text(out / "train_config.yaml", yaml.safe_dump({"train": conf.to_dict(), "network": model.conf.to_dict()},
-                                                          sort_keys=False))
+    write_text(
+        out / "train_config.yaml",
+        yaml.safe_dump({"train": conf.to_dict(), "network": model.conf.to_dict()}, sort_keys=False),
+    )
     index = InstanceIndex(data, conf.min_gap) if conf.network == "objectid" else None
     model.train()
     task = progress.add_task(f"train {conf.network}", total=conf.iterations, completed=step) if progress else None
@@ -273,8 +303,9 @@ def train(conf: TrainConfig, data: Dataset, out: Path, val: Dataset | None = Non
             batch = [data.items[int(i)] for i in rng.integers(len(data.items), size=conf.batch)]
             losses = noc_step_losses(model, data, batch)
         else:
+            assert index is not None
             losses = id_step_losses(model, data, index, rng, conf.batch)
-        total = sum(losses.values())
+        total = sum(losses.values(), torch.zeros(()))
         if not torch.isfinite(total):
             raise OmslamError(out, f"loss became {float(total)} at step {step}; lower --lr")
         opt.zero_grad()
@@ -282,7 +313,9 @@ def train(conf: TrainConfig, data: Dataset, out: Path, val: Dataset | None = Non
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
         opt.step()
         step += 1
-        history.append({"step": step, "loss": float(total.detach()), **{k: float(v.detach()) for k, v in losses.items()}})
+        history.append(
+            {"step": step, "loss": float(total.detach()), **{k: float(v.detach()) for k, v in losses.items()}}
+        )
         if val is not None and (step % conf.val_every == 0 or step == conf.iterations):
             from .evaluate import evaluate_id, evaluate_noc
 
@@ -338,4 +371,3 @@ def plot_losses(history: list[dict], path: Path) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100, format="png")
     plt.close(fig)
-

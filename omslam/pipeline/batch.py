@@ -26,10 +26,26 @@ import yaml
 from ..errors import ConfigError, OmslamError
 from ..io import write_text
 
-SUMMARY_COLUMNS = ["name", "status", "ate_rmse_m", "frames", "loop_closures", "seconds", "error", "data", "stride",
-                   "options", "setting"]
-GRID_OPTIONS = {"matcher": "--matcher", "max_keypoints": "--max-keypoints", "robust": "--robust",
-                "preset": "--preset", "objects": "--objects"}
+SUMMARY_COLUMNS = [
+    "name",
+    "status",
+    "ate_rmse_m",
+    "frames",
+    "loop_closures",
+    "seconds",
+    "error",
+    "data",
+    "stride",
+    "options",
+    "setting",
+]
+GRID_OPTIONS = {
+    "matcher": "--matcher",
+    "max_keypoints": "--max-keypoints",
+    "robust": "--robust",
+    "preset": "--preset",
+    "objects": "--objects",
+}
 
 
 @dataclass
@@ -126,7 +142,7 @@ def shard_from_env(shard: str | None, shards: int | None) -> tuple[int, int]:
         i = int(os.environ["SLURM_ARRAY_TASK_ID"]) - int(os.environ.get("SLURM_ARRAY_TASK_MIN", 0))
         n = int(os.environ.get("SLURM_ARRAY_TASK_COUNT", shards or 0))
     elif "JOB_COMPLETION_INDEX" in os.environ or "AWS_BATCH_JOB_ARRAY_INDEX" in os.environ:
-        i = int(os.environ.get("JOB_COMPLETION_INDEX", os.environ.get("AWS_BATCH_JOB_ARRAY_INDEX")))
+        i = int(os.environ.get("JOB_COMPLETION_INDEX") or os.environ["AWS_BATCH_JOB_ARRAY_INDEX"])
         n = shards or 0
     else:
         return 0, 1
@@ -160,9 +176,19 @@ class JobResult:
 def _from_report(job: Job, out: Path, status: str, seconds: float) -> JobResult:
     rep = json.loads((out / "report.json").read_text())
     s = rep.get("summary", {})
-    return JobResult(job.name, status, s.get("ate_rmse_m"), s.get("frames"), s.get("loops_kept"),
-                     seconds if status == "ok" else float(s.get("timings", {}).get("total", 0.0)), "",
-                     job.data, job.stride, job.options, job.setting)
+    return JobResult(
+        job.name,
+        status,
+        s.get("ate_rmse_m"),
+        s.get("frames"),
+        s.get("loops_kept"),
+        seconds if status == "ok" else float(s.get("timings", {}).get("total", 0.0)),
+        "",
+        job.data,
+        job.stride,
+        job.options,
+        job.setting,
+    )
 
 
 def complete(out: Path) -> bool:
@@ -182,8 +208,19 @@ def run_job(job: Job, root: Path) -> JobResult:
         return _from_report(job, out, "ok", seconds)
     lines = [l.strip() for l in (out / "omslam.log").read_text(errors="replace").splitlines() if l.strip()]
     err = next((l for l in reversed(lines) if l.startswith("error:")), lines[-1] if lines else f"exit {cp.returncode}")
-    return JobResult(job.name, "failed", None, None, None, seconds, err.removeprefix("error:").strip(),
-                     job.data, job.stride, job.options, job.setting)
+    return JobResult(
+        job.name,
+        "failed",
+        None,
+        None,
+        None,
+        seconds,
+        err.removeprefix("error:").strip(),
+        job.data,
+        job.stride,
+        job.options,
+        job.setting,
+    )
 
 
 def run_batch(jobs: list[Job], root: Path, workers: int = 1, on_done=None) -> list[JobResult]:
@@ -212,29 +249,56 @@ def summary_csv(results: list[JobResult]) -> str:
 def read_summary(path: Path) -> list[JobResult]:
     out = []
     for r in csv.DictReader(path.open()):
-        out.append(JobResult(r["name"], r["status"], float(r["ate_rmse_m"]) if r["ate_rmse_m"] else None,
-                             int(r["frames"]) if r["frames"] else None,
-                             int(r["loop_closures"]) if r["loop_closures"] else None, float(r["seconds"] or 0),
-                             r["error"], r["data"], int(r["stride"]) if r["stride"] else None, r["options"], r["setting"]))
+        out.append(
+            JobResult(
+                r["name"],
+                r["status"],
+                float(r["ate_rmse_m"]) if r["ate_rmse_m"] else None,
+                int(r["frames"]) if r["frames"] else None,
+                int(r["loop_closures"]) if r["loop_closures"] else None,
+                float(r["seconds"] or 0),
+                r["error"],
+                r["data"],
+                int(r["stride"]) if r["stride"] else None,
+                r["options"],
+                r["setting"],
+            )
+        )
     return out
 
 
 def summary_markdown(results: list[JobResult]) -> str:
-    lines = ["# omslam batch summary", "", "| job | status | ATE rmse (cm) | frames | loop closures | time (s) | error |",
-             "| --- | --- | ---: | ---: | ---: | ---: | --- |"]
+    lines = [
+        "# omslam batch summary",
+        "",
+        "| job | status | ATE rmse (cm) | frames | loop closures | time (s) | error |",
+        "| --- | --- | ---: | ---: | ---: | ---: | --- |",
+    ]
     for r in results:
         ate = "" if r.ate_rmse_m is None else f"{r.ate_rmse_m * 100:.2f}"
-        lines.append(f"| {r.name} | {r.status} | {ate} | {r.frames or ''} | {r.loop_closures if r.loop_closures is not None else ''} "
-                     f"| {r.seconds:.1f} | {r.error} |")
+        lines.append(
+            f"| {r.name} | {r.status} | {ate} | {r.frames or ''} "
+            f"| {r.loop_closures if r.loop_closures is not None else ''} "
+            f"| {r.seconds:.1f} | {r.error} |"
+        )
     settings = sorted({r.setting for r in results if r.setting})
     if settings:
         datas = sorted({Path(r.data).name for r in results if r.setting})
-        lines += ["", "## ATE rmse (cm) per setting", "", "| setting | " + " | ".join(datas) + " | mean |",
-                  "| --- | " + " | ".join("---:" for _ in datas) + " | ---: |"]
+        lines += [
+            "",
+            "## ATE rmse (cm) per setting",
+            "",
+            "| setting | " + " | ".join(datas) + " | mean |",
+            "| --- | " + " | ".join("---:" for _ in datas) + " | ---: |",
+        ]
         for s in settings:
             cells, vals = [], []
             for d in datas:
-                v = [r.ate_rmse_m for r in results if r.setting == s and Path(r.data).name == d and r.ate_rmse_m is not None]
+                v = [
+                    r.ate_rmse_m
+                    for r in results
+                    if r.setting == s and Path(r.data).name == d and r.ate_rmse_m is not None
+                ]
                 cells.append(f"{v[0] * 100:.2f}" if v else "failed")
                 vals += v
             mean = f"{100 * sum(vals) / len(vals):.2f}" if vals and len(vals) == len(datas) else "n/a"

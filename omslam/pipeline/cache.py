@@ -11,9 +11,9 @@ from __future__ import annotations
 import hashlib
 import json
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -23,12 +23,19 @@ from ..features import Features, extract, feature_key, matcher_settings
 from ..io import atomic_path, write_json
 from ..registration.pairwise import FrameData, PairResult, prepare_frame, register_pair
 
+# Bumped whenever what a cached PairResult holds changes (2: the overlap the pose predicts), so a
+# cache written by an older omslam is never read as if it held the new fields.
+PAIR_FORMAT = 2
+
 
 def registration_key(feat: FeatureConfig, reg: RegistrationConfig, extra: str = "") -> str:
     """What a pair result depends on: the features, the matcher's settings, every registration
-    setting and the object source (``extra``)."""
-    blob = json.dumps({"f": feature_key(feat), "m": matcher_settings(feat), "r": asdict(reg), "x": extra},
-                      sort_keys=True, default=str).encode()
+    setting, the object source (``extra``) and the pair format."""
+    blob = json.dumps(
+        {"f": feature_key(feat), "m": matcher_settings(feat), "r": asdict(reg), "x": extra, "v": PAIR_FORMAT},
+        sort_keys=True,
+        default=str,
+    ).encode()
     return hashlib.sha1(blob).hexdigest()[:12]
 
 
@@ -50,7 +57,7 @@ def predict_objects(objects, seq, progress=None, batch: int | None = None) -> No
     if progress is not None:
         progress.advance(task, len(seq) - len(todo))
     for start in range(0, len(todo), batch):
-        ks = todo[start: start + batch]
+        ks = todo[start : start + batch]
         objects.records([seq[k] for k in ks], [seq.records[k].name for k in ks])
         if progress is not None:
             progress.advance(task, len(ks))
@@ -105,8 +112,9 @@ class FrameProvider:
     """Frames of a sequence with their features and ICP clouds, decoded on demand and kept in a
     bounded LRU so memory stays flat over long sequences."""
 
-    def __init__(self, seq: Sequence, features: FeatureStore, reg: RegistrationConfig, capacity: int = 48,
-                 objects=None):
+    def __init__(
+        self, seq: Sequence, features: FeatureStore, reg: RegistrationConfig, capacity: int = 48, objects=None
+    ):
         self.seq, self.features, self.reg, self.capacity = seq, features, reg, capacity
         self.objects = objects  # an object source (omslam.objects.sources) or None
         self._lru: OrderedDict[int, FrameData] = OrderedDict()
@@ -136,8 +144,9 @@ class FrameProvider:
         return fd
 
 
-def registered(frames: FrameProvider, pairs: PairStore, i: int, j: int, context: str, feat: FeatureConfig,
-               reg: RegistrationConfig) -> tuple[PairResult, bool]:
+def registered(
+    frames: FrameProvider, pairs: PairStore, i: int, j: int, context: str, feat: FeatureConfig, reg: RegistrationConfig
+) -> tuple[PairResult, bool]:
     """The pair result for keyframes (i, j), from the cache when present. Returns (result, was_cached)."""
     a, b = frames.name(i), frames.name(j)
     cached = pairs.get(a, b, context)

@@ -9,8 +9,7 @@ from ..config import RunConfig, apply_overrides, load_config_file, preset
 from ..data.open import detect_layout
 
 
-def build_config(data: Path, preset_name: str | None = None, config: Path | None = None,
-                 **settings: Any) -> RunConfig:
+def build_config(data: Path, preset_name: str | None = None, config: Path | None = None, **settings: Any) -> RunConfig:
     """The preset (chosen from the data's layout unless named), then the YAML ``config`` file, then
     ``settings`` (dotted configuration fields -> values; None means not given), validated once."""
     if preset_name is None:

@@ -14,13 +14,12 @@ from ..data import open_sequence
 from ..data.frame import Sequence, groundtruth
 from ..errors import ConfigError, OmslamError
 from ..evaluation.alignment import umeyama_poses
-from ..trajectory import associate_tum
 from ..fusion.accuracy import compare_points
 from ..fusion.interpolate import interpolate_poses
 from ..fusion.picture import mesh_picture
 from ..fusion.tsdf import FuseConfig, Integrator
 from ..io import atomic_path, ensure_writable_dir, write_json
-from ..trajectory import Trajectory, read_tum
+from ..trajectory import Trajectory, associate_tum, read_tum
 
 
 def fuse(seq: Sequence, traj: Trajectory, conf: FuseConfig, progress=None, where: str = "--trajectory"):
@@ -28,8 +27,11 @@ def fuse(seq: Sequence, traj: Trajectory, conf: FuseConfig, progress=None, where
     poses, ok = interpolate_poses(traj, seq.timestamps, conf.max_gap)
     idx = np.flatnonzero(ok)[:: max(conf.every, 1)]
     if len(idx) == 0:
-        raise OmslamError(where, f"no frame of {seq.root} lies within the trajectory's stamps "
-                          f"({traj.stamps[0]:.3f}..{traj.stamps[-1]:.3f} s): a trajectory of another sequence?")
+        raise OmslamError(
+            where,
+            f"no frame of {seq.root} lies within the trajectory's stamps "
+            f"({traj.stamps[0]:.3f}..{traj.stamps[-1]:.3f} s): a trajectory of another sequence?",
+        )
     first = seq[int(idx[0])]
     integ = Integrator(conf, seq.K, first.depth.shape[1], first.depth.shape[0])
     task = progress.add_task("fusing frames", total=len(idx)) if progress is not None else None
@@ -69,8 +71,17 @@ def aligned(mesh, est: Trajectory, gt: Trajectory):
     return out, al
 
 
-def fuse_to_files(seq: Sequence, traj: Trajectory, out_mesh: Path, conf: FuseConfig, compare: Path | None = None,
-                  compare_gt: bool = False, picture: bool = True, progress=None, where: str = "--trajectory") -> dict:
+def fuse_to_files(
+    seq: Sequence,
+    traj: Trajectory,
+    out_mesh: Path,
+    conf: FuseConfig,
+    compare: Path | None = None,
+    compare_gt: bool = False,
+    picture: bool = True,
+    progress=None,
+    where: str = "--trajectory",
+) -> dict:
     """Fuse ``seq`` along ``traj`` into ``out_mesh`` (PLY), its picture and ``*_report.json``;
     optionally compare with a reference mesh or with the mesh fused along the ground truth."""
     t0 = time.perf_counter()
@@ -79,8 +90,14 @@ def fuse_to_files(seq: Sequence, traj: Trajectory, out_mesh: Path, conf: FuseCon
     ensure_writable_dir(out_mesh.parent)
     mesh, used = fuse(seq, traj, conf, progress, where)
     write_mesh(out_mesh, mesh)
-    report = {"mesh": str(out_mesh), "frames_fused": int(len(used)), "frames_in_sequence": len(seq),
-              "vertices": len(mesh.vertices), "triangles": len(mesh.triangles), "config": conf.__dict__}
+    report: dict = {
+        "mesh": str(out_mesh),
+        "frames_fused": int(len(used)),
+        "frames_in_sequence": len(seq),
+        "vertices": len(mesh.vertices),
+        "triangles": len(mesh.triangles),
+        "config": conf.__dict__,
+    }
     if picture:
         write_picture(out_mesh.with_suffix(".png"), mesh, used)
         report["picture"] = str(out_mesh.with_suffix(".png"))
@@ -107,11 +124,29 @@ def fuse_to_files(seq: Sequence, traj: Trajectory, out_mesh: Path, conf: FuseCon
     return report
 
 
-def main(data: Path, traj_path: Path, out_mesh: Path, conf: FuseConfig, K=None, compare: Path | None = None,
-         compare_gt: bool = False, picture: bool = True, progress=None) -> dict:
+def main(
+    data: Path,
+    traj_path: Path,
+    out_mesh: Path,
+    conf: FuseConfig,
+    K=None,
+    compare: Path | None = None,
+    compare_gt: bool = False,
+    picture: bool = True,
+    progress=None,
+) -> dict:
     """``omslam fuse``: the same, from a sequence path and a TUM trajectory file."""
-    return fuse_to_files(open_sequence(data, K), read_tum(traj_path), out_mesh, conf, compare, compare_gt, picture,
-                         progress, str(traj_path))
+    return fuse_to_files(
+        open_sequence(data, K),
+        read_tum(traj_path),
+        out_mesh,
+        conf,
+        compare,
+        compare_gt,
+        picture,
+        progress,
+        str(traj_path),
+    )
 
 
 def run_folder_inputs(run_dir: Path) -> tuple[Path, np.ndarray | None]:

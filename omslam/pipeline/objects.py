@@ -24,26 +24,32 @@ class ObjectsRun:
     reports: dict[str, list[str]] = field(default_factory=dict)
 
 
-def main(conf: ObjectSourceConfig, seq: Sequence, out: Path, vis: bool = False, batch: int = 4,
-         progress=None) -> ObjectsRun:
+def main(
+    conf: ObjectSourceConfig, seq: Sequence, out: Path, vis: bool = False, batch: int = 4, progress=None
+) -> ObjectsRun:
     """Predict every frame of ``seq`` (cached under ``out/objects/<key>/``); ``vis`` writes
     ``out/objects/vis/<frame>.png``; ``out/objects/summary.json`` lists the detections per frame."""
     from ..objects.network import NetworkObjects, visualize
 
     out = ensure_writable_dir(out)
-    net = NetworkObjects(conf.noc_weights, conf.id_weights, out / "objects", conf.device, conf.trust_checkpoint,
-                         conf.partial_load, batch)
+    net = NetworkObjects(
+        conf.noc_weights, conf.id_weights, out / "objects", conf.device, conf.trust_checkpoint, conf.partial_load, batch
+    )
     predict_objects(net, seq, progress)
-    res = ObjectsRun(out, len(seq), cache=str(net.cache),
-                     reports={"noc": net.noc_report.lines(), "id": net.id_report.lines()})
+    res = ObjectsRun(
+        out, len(seq), cache=str(net.cache), reports={"noc": net.noc_report.lines(), "id": net.id_report.lines()}
+    )
     frames = {}
     task = progress.add_task("summary" + (" + vis" if vis else ""), total=len(seq)) if progress else None
     for k in range(len(seq)):
         name = seq.records[k].name
         rec = net.cached(name)
+        assert rec is not None  # predict_objects filled the cache
         classes = [CLASSES[int(c)] for c in rec["classes"]]
-        frames[name] = [{"class": c, "score": round(float(s), 4), "box": [round(float(x), 1) for x in b],
-                         "symmetry": int(y)} for c, s, b, y in zip(classes, rec["scores"], rec["boxes"], rec["symmetry"])]
+        frames[name] = [
+            {"class": c, "score": round(float(s), 4), "box": [round(float(x), 1) for x in b], "symmetry": int(y)}
+            for c, s, b, y in zip(classes, rec["scores"], rec["boxes"], rec["symmetry"])
+        ]
         res.detections += len(classes)
         for c in classes:
             res.per_class[c] = res.per_class.get(c, 0) + 1
@@ -55,6 +61,14 @@ def main(conf: ObjectSourceConfig, seq: Sequence, out: Path, vis: bool = False, 
                 cv2.imwrite(str(tmp), img[..., ::-1])
         if progress:
             progress.advance(task)
-    write_json(out / "objects" / "summary.json", {"cache": res.cache, "frames": frames, "reports": res.reports,
-                                                  "detections": res.detections, "per_class": res.per_class})
+    write_json(
+        out / "objects" / "summary.json",
+        {
+            "cache": res.cache,
+            "frames": frames,
+            "reports": res.reports,
+            "detections": res.detections,
+            "per_class": res.per_class,
+        },
+    )
     return res

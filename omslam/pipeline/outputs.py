@@ -8,9 +8,9 @@ from __future__ import annotations
 import csv
 import io
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -23,9 +23,30 @@ from ..trajectory import Trajectory, write_tum
 from .progress import NO_PROGRESS, ProgressLike
 from .run import RunResult, RunSummary
 
-EDGE_COLUMNS = ["i", "j", "frame_i", "frame_j", "kind", "context", "success", "reason", "matches", "inliers",
-                "object_points", "used_objects", "icp_fitness", "icp_rmse", "icp_used", "translation_m", "accepted",
-                "certain", "decided_by", "gnc_weight"]
+EDGE_COLUMNS = [
+    "i",
+    "j",
+    "frame_i",
+    "frame_j",
+    "kind",
+    "context",
+    "success",
+    "reason",
+    "matches",
+    "inliers",
+    "object_points",
+    "used_objects",
+    "icp_fitness",
+    "icp_rmse",
+    "icp_used",
+    "overlap",
+    "translation_m",
+    "accepted",
+    "certain",
+    "rule",
+    "decided_by",
+    "gnc_weight",
+]
 
 
 def edges_csv(seq: Sequence, result: RunResult) -> str:
@@ -36,12 +57,32 @@ def edges_csv(seq: Sequence, result: RunResult) -> str:
     weights = result.graph.weights
     for (i, j), r in sorted(result.results.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         d = result.decisions.get((i, j))
-        w.writerow([i, j, seq.records[i].name, seq.records[j].name, d.kind if d else "", r.context, int(r.success),
-                    r.reason, r.n_matches, r.inliers.get("keypoints", 0), r.inliers.get("objects", 0),
-                    int(r.used_objects), f"{r.icp_fitness:.4f}",
-                    "" if not np.isfinite(r.icp_rmse) else f"{r.icp_rmse:.5f}", int(r.icp_used),
-                    f"{r.translation:.4f}", int(bool(d and d.accepted)), int(bool(d and d.certain)),
-                    d.message if d else "", "" if (i, j) not in weights else f"{weights[(i, j)]:.3f}"])
+        w.writerow(
+            [
+                i,
+                j,
+                seq.records[i].name,
+                seq.records[j].name,
+                d.kind if d else "",
+                r.context,
+                int(r.success),
+                r.reason,
+                r.n_matches,
+                r.inliers.get("keypoints", 0),
+                r.inliers.get("objects", 0),
+                int(r.used_objects),
+                f"{r.icp_fitness:.4f}",
+                "" if not np.isfinite(r.icp_rmse) else f"{r.icp_rmse:.5f}",
+                int(r.icp_used),
+                f"{r.overlap:.3f}",
+                f"{r.translation:.4f}",
+                int(bool(d and d.accepted)),
+                int(bool(d and d.certain)),
+                d.rule.value if d else "",
+                d.message if d else "",
+                "" if (i, j) not in weights else f"{weights[(i, j)]:.3f}",
+            ]
+        )
     return buf.getvalue()
 
 
@@ -73,8 +114,14 @@ def fuse_result(result: RunResult, out: Path, progress: ProgressLike = NO_PROGRE
     from .fuse import fuse_to_files
 
     conf = FuseConfig(depth_max=result.conf.mesh_depth_max)
-    return fuse_to_files(result.full_sequence, result.trajectory, out / "mesh.ply", conf, progress=progress,
-                         where=str(out / "trajectory.txt"))
+    return fuse_to_files(
+        result.full_sequence,
+        result.trajectory,
+        out / "mesh.ply",
+        conf,
+        progress=progress,
+        where=str(out / "trajectory.txt"),
+    )
 
 
 def write_reports(result: RunResult, evaluation: RunEvaluation | None, out: Path) -> dict:
@@ -95,8 +142,12 @@ def write_reports(result: RunResult, evaluation: RunEvaluation | None, out: Path
     return report
 
 
-def write_run_folder(result: RunResult, out: Path, progress: ProgressLike = NO_PROGRESS,
-                     warn: Callable[[str], None] = lambda message: None) -> RunSummary:
+def write_run_folder(
+    result: RunResult,
+    out: Path,
+    progress: ProgressLike = NO_PROGRESS,
+    warn: Callable[[str], None] = lambda message: None,
+) -> RunSummary:
     """Every output of ``omslam run`` into ``out``; a missing ATE (e.g. no matching stamps) is a
     warning, not a failure."""
     t0 = time.perf_counter()
@@ -125,15 +176,25 @@ def summary_markdown(s: RunSummary) -> str:
     return "## Run summary\n\n| | |\n| --- | --- |\n" + "\n".join(f"| {k} | {v} |" for k, v in rows) + "\n"
 
 
+def ate_text(s: RunSummary) -> str:
+    if s.ate_rmse_m is None:
+        return "n/a (no ground truth)"
+    coverage = "" if s.registered == s.frames else f", the {s.registered} registered of {s.frames} keyframes"
+    return f"{s.ate_rmse_m * 100:.2f} cm over {s.ate_count} poses{coverage} (se3 alignment)"
+
+
 def summary_rows(s: RunSummary) -> list[tuple[str, str]]:
     rej = ", ".join(f"{k}: {v}" for k, v in sorted(s.loops_rejected.items())) or "none"
-    rows = [("frames", str(s.frames)),
-            ("pairs registered", f"{s.pairs_tried} ({s.pairs_cached} from cache)"),
-            ("odometry failed", f"{s.odometry_failed} (bridged {s.bridged}, constant-velocity {s.constant_velocity})"),
-            ("loop candidates", str(s.loop_candidates)),
-            ("loop closures kept", str(s.loops_kept)),
-            ("loop closures rejected", rej),
-            ("ATE rmse", "n/a (no ground truth)" if s.ate_rmse_m is None else
-             f"{s.ate_rmse_m * 100:.2f} cm over {s.ate_count} poses (se3 alignment)")]
+    unregistered = f" (unregistered: {', '.join(s.unregistered)})" if s.unregistered else ""
+    rows = [
+        ("frames", str(s.frames)),
+        ("registered keyframes", f"{s.registered} of {s.frames}{unregistered}"),
+        ("pairs registered", f"{s.pairs_tried} ({s.pairs_cached} from cache)"),
+        ("odometry failed", f"{s.odometry_failed} (bridged {s.bridged})"),
+        ("loop candidates", str(s.loop_candidates)),
+        ("loop closures kept", str(s.loops_kept)),
+        ("loop closures rejected", rej),
+        ("ATE rmse", ate_text(s)),
+    ]
     rows += [(f"time {k}", f"{v:.1f} s") for k, v in s.timings.items()]
     return rows

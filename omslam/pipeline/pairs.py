@@ -19,7 +19,8 @@ from ..data import open_sequence
 from ..data.frame import Sequence
 from ..errors import OmslamError
 from ..geometry import pose_error, relative
-from ..synth.overlap import BINS as OVERLAP_BINS, bin_of
+from ..synth.overlap import BINS as OVERLAP_BINS
+from ..synth.overlap import bin_of
 from .cache import FeatureStore, FrameProvider, PairStore, registered, registration_key
 
 THRESHOLDS = ((5.0, 10.0), (10.0, 20.0), (15.0, 30.0))  # (deg, cm)
@@ -48,7 +49,9 @@ def parse_pairs(text: str, path: str | Path) -> list[PairSpec]:
             else:
                 if len(parts) not in (3, 4):
                     raise ValueError
-                out.append(PairSpec(parts[0], int(parts[1]), int(parts[2]), float(parts[3]) if len(parts) == 4 else None))
+                out.append(
+                    PairSpec(parts[0], int(parts[1]), int(parts[2]), float(parts[3]) if len(parts) == 4 else None)
+                )
         except ValueError:
             raise OmslamError(path, f"line {lineno}: expected 'i j [overlap]' or 'scene id0 id1 [overlap]'") from None
     if not out:
@@ -62,6 +65,7 @@ def overlap_bin(overlap: float | None) -> str | None:
 
 def recall(records: list[dict]) -> dict:
     """Fraction of pairs (failures count as misses) under each (deg, cm) threshold, overall and by bin."""
+
     def table(rs):
         res = {"pairs": len(rs)}
         for deg, cm in THRESHOLDS:
@@ -95,8 +99,15 @@ def _index_of(seq: Sequence, frame_id: int, by_number: bool, where: str) -> int:
     return frame_id
 
 
-def run_pairs(conf: RunConfig, data: Path, specs: list[PairSpec], cache: Path | None, K=None,
-              progress=None, pairs_path: str = "--pairs") -> PairsRun:
+def run_pairs(
+    conf: RunConfig,
+    data: Path,
+    specs: list[PairSpec],
+    cache: Path | None,
+    K=None,
+    progress=None,
+    pairs_path: str = "--pairs",
+) -> PairsRun:
     t0 = time.perf_counter()
     seqs: dict[str | None, tuple[Sequence, FrameProvider, PairStore]] = {}
 
@@ -109,9 +120,11 @@ def run_pairs(conf: RunConfig, data: Path, specs: list[PairSpec], cache: Path | 
             root = None if cache is None else Path(cache) / (name or "")
             feats = FeatureStore(root, conf.features)
             objects = source_for(conf.objects, seq, None if root is None else root / "objects")
-            seqs[name] = (seq, FrameProvider(seq, feats, conf.registration, capacity=16, objects=objects),
-                          PairStore(root, registration_key(conf.features, conf.registration,
-                                                           object_source_key(conf, objects))))
+            seqs[name] = (
+                seq,
+                FrameProvider(seq, feats, conf.registration, capacity=16, objects=objects),
+                PairStore(root, registration_key(conf.features, conf.registration, object_source_key(conf, objects))),
+            )
         return seqs[name]
 
     out = PairsRun()
@@ -122,10 +135,22 @@ def run_pairs(conf: RunConfig, data: Path, specs: list[PairSpec], cache: Path | 
         ib = _index_of(seq, spec.b, spec.scene is not None, pairs_path)
         r, _ = registered(frames, store, ia, ib, "pair", conf.features, conf.registration)
         Pa, Pb = seq.records[ia].pose, seq.records[ib].pose
-        rec = {"scene": spec.scene, "i": spec.a, "j": spec.b, "overlap": spec.overlap,
-               "overlap_bin": overlap_bin(spec.overlap), "success": bool(r.success), "reason": r.reason,
-               "inliers": r.inliers, "matches": r.n_matches, "icp_fitness": r.icp_fitness,
-               "used_objects": r.used_objects, "objects": r.objects, "timings": r.timings, "T_ij": r.T_ij.tolist()}
+        rec = {
+            "scene": spec.scene,
+            "i": spec.a,
+            "j": spec.b,
+            "overlap": spec.overlap,
+            "overlap_bin": overlap_bin(spec.overlap),
+            "success": bool(r.success),
+            "reason": r.reason,
+            "inliers": r.inliers,
+            "matches": r.n_matches,
+            "icp_fitness": r.icp_fitness,
+            "used_objects": r.used_objects,
+            "objects": r.objects,
+            "timings": r.timings,
+            "T_ij": r.T_ij.tolist(),
+        }
         if Pa is None or Pb is None:
             rec.update(trans_err_cm=None, rot_err_deg=None, success=False, reason=r.reason or "no ground truth")
         else:
@@ -156,5 +181,8 @@ def json_ready(res: PairsRun) -> dict:
     def clean(v):
         return None if isinstance(v, float) and not np.isfinite(v) else v
 
-    return {"pairs": [{k: clean(v) for k, v in r.items()} for r in res.records], "recall": res.recall,
-            "seconds": res.seconds}
+    return {
+        "pairs": [{k: clean(v) for k, v in r.items()} for r in res.records],
+        "recall": res.recall,
+        "seconds": res.seconds,
+    }

@@ -6,7 +6,9 @@ from typing import Any, Protocol
 
 
 class ProgressLike(Protocol):
-    def add_task(self, description: str, total: float | None = ..., **fields: Any) -> Any: ...
+    """What the pipeline calls: rich's Progress has this shape."""
+
+    def add_task(self, description: str, *args: Any, **kwargs: Any) -> Any: ...
 
     def advance(self, task_id: Any, advance: float = 1) -> None: ...
 
@@ -14,7 +16,7 @@ class ProgressLike(Protocol):
 class NoProgress:
     """Reports nothing (library use, tests, benchmarks)."""
 
-    def add_task(self, description: str, total: float | None = None, **fields: Any) -> int:
+    def add_task(self, description: str, *args: Any, **kwargs: Any) -> int:
         return 0
 
     def advance(self, task_id: Any, advance: float = 1) -> None:

@@ -1,8 +1,10 @@
 """``omslam run``: register a sequence at a low frame rate and optimize a pose graph.
 
 Each stage is a function from its config and inputs to a result, in the order ``run()`` wires them:
-``extract_features`` -> ``register_odometry`` -> ``register_bridges`` -> ``decide_chain`` ->
-``connect`` -> ``select_loop_candidates`` -> ``register_loops`` -> ``optimize_graph``.
+``extract_features`` -> ``register_odometry`` -> ``register_bridges`` -> ``select_loop_candidates``
+-> ``register_loops`` -> ``decide_edges`` (gates, verified chains and joins: ``graph.consensus``)
+-> ``relocalize`` (keyframes nothing verified reaches) -> ``optimize_graph``. No keyframe is placed
+by a motion model: one that no verified edge reaches is reported as unregistered.
 ``run()`` returns a ``RunResult``; writing the run folder, evaluation and fusion take that result
 (``pipeline.outputs``).
 """
@@ -11,7 +13,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -19,16 +21,23 @@ import numpy as np
 from ..config import FeatureConfig, GraphConfig, RegistrationConfig, RunConfig, dump_config
 from ..data.frame import Sequence
 from ..errors import ConfigError, InputError
-from ..geometry import relative, rotation_angle_deg
-from ..graph.filters import EdgeDecision, Rule, decide, rejected_by_gnc
+from ..graph.consensus import CHAIN_KINDS, Chains, Resolution, build_chains, resolve
+from ..graph.filters import EdgeDecision, Rule, gate, rejected_by_gnc
 from ..graph.information import edge_information
-from ..graph.pairs import loop_candidates, odometry_pairs
-from ..graph.posegraph import Edge, GraphResult, chain_poses, optimize
+from ..graph.pairs import loop_candidates, odometry_pairs, relocalization_candidates
+from ..graph.posegraph import Edge, GraphResult, optimize
 from ..io import ensure_writable_dir, write_json, write_text
 from ..registration.pairwise import PairResult
 from ..trajectory import Trajectory
-from .cache import (FeatureStore, FrameProvider, PairStore, object_source_key, predict_objects, registered,
-                    registration_key)
+from .cache import (
+    FeatureStore,
+    FrameProvider,
+    PairStore,
+    object_source_key,
+    predict_objects,
+    registered,
+    registration_key,
+)
 from .progress import NO_PROGRESS, ProgressLike
 
 Pair = tuple[int, int]
@@ -44,7 +53,9 @@ class RunSummary:
     pairs_cached: int = 0
     odometry_failed: int = 0
     bridged: int = 0
-    constant_velocity: int = 0
+    registered: int = 0  # keyframes in the trajectory
+    unregistered: list = field(default_factory=list)  # names of the keyframes no verified edge reaches
+    relocalization_pairs: int = 0
     loop_candidates: int = 0
     loops_kept: int = 0
     loops_rejected: dict = field(default_factory=dict)
@@ -66,7 +77,7 @@ class RunResult:
     conf: RunConfig
     sequence: Sequence  # the keyframes (the subsampled sequence)
     full_sequence: Sequence
-    trajectory: Trajectory
+    trajectory: Trajectory  # the registered keyframes only
     results: dict[Pair, PairResult]
     decisions: dict[Pair, EdgeDecision]
     graph: GraphResult
@@ -85,8 +96,10 @@ def select_keyframes(seq: Sequence, conf: RunConfig) -> Sequence:
         raise InputError(seq.root, "sequence has no frames")
     sub = seq.subsample(conf.stride, conf.start, conf.end, conf.max_frames)
     if len(sub) < 2:
-        raise InputError(seq.root, f"stride {conf.stride} (start {conf.start}) leaves {len(sub)} of {len(seq)} "
-                         "frames; at least 2 are needed")
+        raise InputError(
+            seq.root,
+            f"stride {conf.stride} (start {conf.start}) leaves {len(sub)} of {len(seq)} frames; at least 2 are needed",
+        )
     return sub
 
 
@@ -138,16 +151,29 @@ def register_odometry(reg: PairRegistrar, n: int, progress: ProgressLike) -> lis
 
 def bridge_pairs(failed: list[int], n: int, gap: int) -> list[Pair]:
     """Pairs that jump over each failed odometry pair (i, i + 1), up to ``gap`` frames either side."""
-    return sorted({(a, b) for i in failed for a in range(max(0, i - gap + 1), i + 1)
-                   for b in range(i + 1, min(n, i + gap + 1)) if b - a >= 2})
+    return sorted(
+        {
+            (a, b)
+            for i in failed
+            for a in range(max(0, i - gap + 1), i + 1)
+            for b in range(i + 1, min(n, i + gap + 1))
+            if b - a >= 2
+        }
+    )
 
 
-def register_bridges(reg: PairRegistrar, failed: list[int], n: int, conf: GraphConfig,
-                     progress: ProgressLike) -> list[Pair]:
+def register_bridges(
+    reg: PairRegistrar, failed: list[int], n: int, conf: GraphConfig, progress: ProgressLike
+) -> list[Pair]:
     bridges = bridge_pairs(failed, n, conf.bridge_gap)
     if bridges:
         reg.all(bridges, "odometry", progress, "bridging failed pairs")
     return bridges
+
+
+def register_loops(reg: PairRegistrar, candidates: list[Pair], progress: ProgressLike) -> None:
+    if candidates:
+        reg.all(candidates, "loop", progress, "loop-closure pairs")
 
 
 def edge_of(d: EdgeDecision, r: PairResult, conf: GraphConfig) -> Edge:
@@ -156,90 +182,83 @@ def edge_of(d: EdgeDecision, r: PairResult, conf: GraphConfig) -> Edge:
     return Edge(d.i, d.j, r.T_ij, info, d.certain, d.kind)
 
 
-def decide_chain(results: dict[Pair, PairResult], n: int, bridges: list[Pair],
-                 conf: GraphConfig) -> tuple[dict[Pair, EdgeDecision], list[Edge]]:
-    """Decisions and edges of the odometry pairs and of the bridges."""
-    decisions: dict[Pair, EdgeDecision] = {}
-    edges: list[Edge] = []
-    for (i, j), kind in [(p, None) for p in odometry_pairs(n)] + [(p, "bridge") for p in bridges]:
-        d = decide(i, j, results[(i, j)], conf)
-        if kind:
-            d = replace(d, kind=kind)
-        decisions[(i, j)] = d
-        if d.accepted:
-            edges.append(edge_of(d, results[(i, j)], conf))
-    return decisions, edges
+def gate_all(results: dict[Pair, PairResult], kinds: dict[Pair, str], conf: GraphConfig) -> dict[Pair, EdgeDecision]:
+    """Each registration on its own (``graph.filters.gate``); ``kinds`` names bridges and relocalizations."""
+    return {p: gate(p[0], p[1], r, conf, kinds.get(p)) for p, r in results.items()}
 
 
-@dataclass
-class Connectivity:
-    edges: list[Edge]  # the weak edges added
-    decisions: dict[Pair, EdgeDecision]  # the odometry decisions those edges annotate
-    initial: np.ndarray  # [N x 4 x 4] chained initial poses
-    travel: np.ndarray  # [N x 2] cumulative path (m) and turn (deg) along the chain
+def chains_of(n: int, decisions: dict[Pair, EdgeDecision], results: dict[Pair, PairResult]) -> Chains:
+    """The verified chains so far: keyframes joined by accepted odometry and bridge edges."""
+    chain = {p: results[p].T_ij for p, d in decisions.items() if d.accepted and d.kind in CHAIN_KINDS}
+    return build_chains(n, chain)
 
 
-def connect(n: int, edges: list[Edge], decisions: dict[Pair, EdgeDecision], conf: GraphConfig) -> Connectivity:
-    """A frame no edge reaches gets a weak constant-velocity edge, so the graph stays connected;
-    then the chained initial poses and the travel along them."""
-    reached = {e.j for e in edges if e.i < e.j}
-    weak: list[Edge] = []
-    notes: dict[Pair, EdgeDecision] = {}
-    sr, st = np.radians(conf.constant_velocity_sigma_deg), conf.constant_velocity_sigma_m
-    info = np.diag([1 / sr**2] * 3 + [1 / st**2] * 3)
-    for k in range(1, n):
-        if k in reached:
-            continue
-        prev = next((e.T_ij for e in edges + weak if e.j == k - 1 and e.i == k - 2), np.eye(4))
-        weak.append(Edge(k - 1, k, prev, info, True, "constant-velocity"))
-        d = decisions[(k - 1, k)]
-        notes[(k - 1, k)] = replace(d, message=d.message + "; frame bridged by a weak constant-velocity edge")
-    initial = chain_poses(n, edges + weak)
-    return Connectivity(weak, notes, initial, chain_travel(initial))
-
-
-def chain_travel(chain: np.ndarray) -> np.ndarray:
-    """[N x 2] cumulative path length (m) and turn (deg) along the chain, so the travel between any
-    two keyframes is one subtraction (loop candidates ask for it thousands of times)."""
-    steps = [relative(chain[k], chain[k + 1]) for k in range(len(chain) - 1)]
-    per_step = np.array([[np.linalg.norm(T[:3, 3]), rotation_angle_deg(T[:3, :3])] for T in steps]).reshape(-1, 2)
-    return np.vstack([np.zeros((1, 2)), np.cumsum(per_step, axis=0)])
-
-
-def select_loop_candidates(descriptors: list[np.ndarray], initial: np.ndarray, tried: dict[Pair, PairResult],
-                           conf: GraphConfig) -> list[Pair]:
+def select_loop_candidates(
+    descriptors: list[np.ndarray], chains: Chains, tried: dict[Pair, PairResult], conf: GraphConfig
+) -> list[Pair]:
     n = len(descriptors)
-    return [p for p in loop_candidates(n, descriptors, initial[:, :3, 3], conf.max_all_pairs,
-                                       conf.candidates_per_frame) if p not in tried]
+    pairs = loop_candidates(
+        n, descriptors, chains.poses[:, :3, 3], conf.max_all_pairs, conf.candidates_per_frame, chains=chains.label
+    )
+    return [p for p in pairs if p not in tried]
 
 
-def register_loops(reg: PairRegistrar, candidates: list[Pair], chain: Connectivity, conf: GraphConfig,
-                   progress: ProgressLike) -> tuple[dict[Pair, EdgeDecision], list[Edge]]:
-    """Registers each candidate and decides it against the odometry chain's travel between the two."""
-    decisions: dict[Pair, EdgeDecision] = {}
-    edges: list[Edge] = []
-    task = progress.add_task("loop-closure pairs", total=len(candidates))
-    for i, j in candidates:
-        r = reg(i, j, "loop")
-        path_m, turn_deg = chain.travel[j] - chain.travel[i]
-        d = decide(i, j, r, conf, relative(chain.initial[i], chain.initial[j]), float(path_m), float(turn_deg))
-        decisions[(i, j)] = d
-        if d.accepted:
-            edges.append(edge_of(d, r, conf))
-        progress.advance(task)
-    return decisions, edges
+def decide_edges(n: int, reg: PairRegistrar, kinds: dict[Pair, str], conf: GraphConfig) -> Resolution:
+    return resolve(n, reg.results, gate_all(reg.results, kinds, conf), conf)
 
 
-def optimize_graph(n: int, edges: list[Edge], initial: np.ndarray, decisions: dict[Pair, EdgeDecision],
-                   conf: GraphConfig) -> tuple[GraphResult, dict[Pair, EdgeDecision]]:
-    """GTSAM on all edges; returns the graph and the decisions that GNC overturned."""
-    graph = optimize(n, edges, conf, initial)
-    overturned = {p: rejected_by_gnc(decisions[p], w) for p, w in graph.weights.items()
-                  if p in decisions and w < conf.gnc_min_weight}
+def relocalize(
+    reg: PairRegistrar, resolution: Resolution, descriptors: list[np.ndarray], conf: GraphConfig, progress: ProgressLike
+) -> list[Pair]:
+    """Tries each keyframe outside the registered ones against registered keyframes it has not met."""
+    inside = set(resolution.registered)
+    outside = [k for k in range(len(descriptors)) if k not in inside]
+    pairs = relocalization_candidates(
+        outside, resolution.registered, descriptors, set(reg.results), conf.relocalization_pairs
+    )
+    if pairs:
+        reg.all(pairs, "loop", progress, "relocalizing keyframes")
+    return pairs
+
+
+def optimize_graph(
+    resolution: Resolution, results: dict[Pair, PairResult], conf: GraphConfig
+) -> tuple[GraphResult, dict[Pair, EdgeDecision]]:
+    """GTSAM over the accepted edges of the registered keyframes; returns the graph and the
+    decisions GNC overturned."""
+    decisions = resolution.decisions
+    edges = [
+        edge_of(d, results[p], conf)
+        for p, d in sorted(decisions.items(), key=lambda kv: (kv[0][1], kv[0][0]))
+        if d.accepted
+    ]
+    graph = optimize(resolution.registered, edges, conf, resolution.initial)
+    overturned = {
+        p: rejected_by_gnc(decisions[p], w)
+        for p, w in graph.weights.items()
+        if p in decisions and w < conf.gnc_min_weight
+    }
     return graph, overturned
 
 
 # ----------------------------------------------------------------------------------------------- wiring
+
+
+def count(
+    summary: RunSummary, seq: Sequence, reg: PairRegistrar, decisions: dict[Pair, EdgeDecision], registered: list[int]
+) -> None:
+    """The run's counts of pairs, decisions and registered keyframes into ``summary``."""
+    summary.pairs_tried, summary.pairs_cached = len(reg.results), reg.cached
+    summary.bridged = sum(1 for d in decisions.values() if d.kind == "bridge" and d.accepted)
+    summary.registered = len(registered)
+    inside = set(registered)
+    summary.unregistered = [r.name for k, r in enumerate(seq.records) if k not in inside]
+    for d in decisions.values():
+        if d.kind in ("loop", "relocalization"):
+            if d.accepted:
+                summary.loops_kept += 1
+            else:
+                summary.loops_rejected[d.rule.value] = summary.loops_rejected.get(d.rule.value, 0) + 1
 
 
 @contextmanager
@@ -252,13 +271,16 @@ def _timed(timings: dict, name: str):
 def prepare_run_folder(conf: RunConfig, seq: Sequence, out: Path, K: np.ndarray | None) -> Path:
     out = ensure_writable_dir(out)
     write_text(out / "config.yaml", dump_config(conf))
-    write_json(out / "run.json", {"data": str(Path(seq.root).resolve()),
-                                  "intrinsics": None if K is None else np.asarray(K).tolist()})
+    write_json(
+        out / "run.json",
+        {"data": str(Path(seq.root).resolve()), "intrinsics": None if K is None else np.asarray(K).tolist()},
+    )
     return out
 
 
-def run(conf: RunConfig, sequence: Sequence, out: Path, K: np.ndarray | None = None,
-        progress: ProgressLike = NO_PROGRESS) -> RunResult:
+def run(
+    conf: RunConfig, sequence: Sequence, out: Path, K: np.ndarray | None = None, progress: ProgressLike = NO_PROGRESS
+) -> RunResult:
     """Registers the keyframes of ``sequence`` (the full sequence; ``conf`` picks the keyframes)
     and optimizes their pose graph. ``out`` holds the caches, config.yaml and run.json."""
     t_start = time.perf_counter()
@@ -283,31 +305,26 @@ def run(conf: RunConfig, sequence: Sequence, out: Path, K: np.ndarray | None = N
     with _timed(timings, "odometry"):
         failed = register_odometry(reg, n, progress)
         bridges = register_bridges(reg, failed, n, conf.graph, progress)
-    decisions, edges = decide_chain(reg.results, n, bridges, conf.graph)
-    chain = connect(n, edges, decisions, conf.graph)
-    decisions.update(chain.decisions)
-    edges += chain.edges
+    kinds: dict[Pair, str] = {p: "bridge" for p in bridges}
     with _timed(timings, "loops"):
-        candidates = select_loop_candidates(descriptors, chain.initial, reg.results, conf.graph)
-        loop_decisions, loop_edges = register_loops(reg, candidates, chain, conf.graph, progress)
-    decisions.update(loop_decisions)
-    edges += loop_edges
+        chains = chains_of(n, gate_all(reg.results, kinds, conf.graph), reg.results)
+        candidates = select_loop_candidates(descriptors, chains, reg.results, conf.graph)
+        register_loops(reg, candidates, progress)
+    with _timed(timings, "decisions"):
+        resolution = decide_edges(n, reg, kinds, conf.graph)
+    if len(resolution.registered) < n:
+        with _timed(timings, "relocalization"):
+            relocalized = relocalize(reg, resolution, descriptors, conf.graph, progress)
+            kinds.update({p: "relocalization" for p in relocalized})
+            if relocalized:
+                resolution = decide_edges(n, reg, kinds, conf.graph)
+        summary.relocalization_pairs = len(relocalized)
     with _timed(timings, "graph"):
-        graph, overturned = optimize_graph(n, edges, chain.initial, decisions, conf.graph)
-    decisions.update(overturned)
-
-    summary.pairs_tried, summary.pairs_cached = len(reg.results), reg.cached
-    summary.odometry_failed = len(failed)
-    summary.bridged = sum(1 for d in decisions.values() if d.kind == "bridge" and d.accepted)
-    summary.constant_velocity = len(chain.edges)
-    summary.loop_candidates = len(candidates)
-    for d in decisions.values():
-        if d.kind == "loop":
-            if d.accepted:
-                summary.loops_kept += 1
-            else:
-                summary.loops_rejected[d.rule.value] = summary.loops_rejected.get(d.rule.value, 0) + 1
-    trajectory = Trajectory.from_poses(seq.timestamps, graph.poses)
+        graph, overturned = optimize_graph(resolution, reg.results, conf.graph)
+    decisions = {**resolution.decisions, **overturned}
+    count(summary, seq, reg, decisions, graph.frames)
+    summary.odometry_failed, summary.loop_candidates = len(failed), len(candidates)
+    trajectory = Trajectory.from_poses(seq.timestamps[graph.frames], graph.poses)
     return RunResult(conf, seq, sequence, trajectory, reg.results, decisions, graph, summary, t_start)
 
 

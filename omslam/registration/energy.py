@@ -20,8 +20,7 @@ DTYPE = torch.float64
 
 def _skew(w: torch.Tensor) -> torch.Tensor:
     z = torch.zeros((), dtype=w.dtype)
-    return torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]),
-                        torch.stack([-w[1], w[0], z])])
+    return torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]), torch.stack([-w[1], w[0], z])])
 
 
 def so3_exp(w: torch.Tensor) -> torch.Tensor:
@@ -39,12 +38,27 @@ def euler_xyz(angles: torch.Tensor) -> torch.Tensor:
     """R = Rx(a) Ry(b) Rz(c), the ObjectMatch parametrization."""
     a, b, c = angles[0], angles[1], angles[2]
     one, zero = torch.ones((), dtype=angles.dtype), torch.zeros((), dtype=angles.dtype)
-    Rx = torch.stack([torch.stack([one, zero, zero]), torch.stack([zero, torch.cos(a), -torch.sin(a)]),
-                      torch.stack([zero, torch.sin(a), torch.cos(a)])])
-    Ry = torch.stack([torch.stack([torch.cos(b), zero, torch.sin(b)]), torch.stack([zero, one, zero]),
-                      torch.stack([-torch.sin(b), zero, torch.cos(b)])])
-    Rz = torch.stack([torch.stack([torch.cos(c), -torch.sin(c), zero]),
-                      torch.stack([torch.sin(c), torch.cos(c), zero]), torch.stack([zero, zero, one])])
+    Rx = torch.stack(
+        [
+            torch.stack([one, zero, zero]),
+            torch.stack([zero, torch.cos(a), -torch.sin(a)]),
+            torch.stack([zero, torch.sin(a), torch.cos(a)]),
+        ]
+    )
+    Ry = torch.stack(
+        [
+            torch.stack([torch.cos(b), zero, torch.sin(b)]),
+            torch.stack([zero, one, zero]),
+            torch.stack([-torch.sin(b), zero, torch.cos(b)]),
+        ]
+    )
+    Rz = torch.stack(
+        [
+            torch.stack([torch.cos(c), -torch.sin(c), zero]),
+            torch.stack([torch.sin(c), torch.cos(c), zero]),
+            torch.stack([zero, zero, one]),
+        ]
+    )
     return Rx @ Ry @ Rz
 
 
@@ -75,12 +89,12 @@ class PoseVariable:
         return euler_xyz(self.angles + d[:3]), self.t + d[3:]
 
     def update(self, d: np.ndarray) -> None:
-        d = torch.as_tensor(d, dtype=DTYPE)
+        step = torch.as_tensor(d, dtype=DTYPE)
         if self.rotation == "lie":
-            self.R, self.t = self.at(d)
+            self.R, self.t = self.at(step)
         else:
-            self.angles = self.angles + d[:3]
-            self.R, self.t = euler_xyz(self.angles), self.t + d[3:]
+            self.angles = self.angles + step[:3]
+            self.R, self.t = euler_xyz(self.angles), self.t + step[3:]
 
     def state(self):
         return (self.R.clone(), self.t.clone(), self.angles.clone())
@@ -143,7 +157,7 @@ class ObjectBlock:
         self.x = torch.tensor(np.concatenate([noc_i, noc_j]), dtype=DTYPE)
         self.d = torch.tensor(np.concatenate([d_i, d_j]), dtype=DTYPE)
         self.in_j = torch.zeros(len(self.x), dtype=torch.bool)
-        self.in_j[len(noc_i):] = True
+        self.in_j[len(noc_i) :] = True
         self.active = torch.ones(len(self.x), dtype=torch.bool)
         self.weight, self.variable, self.camera = weight, variable, camera
 
@@ -215,7 +229,7 @@ class Problem:
     """Variables and residual blocks; ``solve`` runs LM with Marquardt damping."""
 
     def __init__(self):
-        self.variables: dict[str, PoseVariable] = {}
+        self.variables: dict[str, PoseVariable | ObjectVariable] = {}
         self.blocks: list = []
 
     def add_variable(self, name: str, var) -> None:
@@ -256,7 +270,7 @@ class Problem:
         cost0 = cost = float((r * r).sum())
         converged = False
         it = 0
-        for it in range(1, iterations + 1):
+        for it in range(1, iterations + 1):  # noqa: B007 (it is reported after the loop)
             J = jacfwd(lambda d: self.residual_vector(d, slices))(zero)
             JtJ = J.T @ J
             g = J.T @ r

@@ -10,8 +10,15 @@ import open3d as o3d
 from ..geometry import depth_to_points
 
 
-def frame_cloud(depth: np.ndarray, K: np.ndarray, voxel: float, normal_radius: float, normal_nn: int,
-                max_depth: float = 4.0, pixel_stride: int = 2) -> o3d.geometry.PointCloud:
+def frame_cloud(
+    depth: np.ndarray,
+    K: np.ndarray,
+    voxel: float,
+    normal_radius: float,
+    normal_nn: int,
+    max_depth: float = 4.0,
+    pixel_stride: int = 2,
+) -> o3d.geometry.PointCloud:
     """Voxel-downsampled cloud with normals of one depth image (built once per frame)."""
     d = np.where(depth < max_depth, depth, 0)
     pts = depth_to_points(d, K, stride=pixel_stride)
@@ -33,15 +40,25 @@ class IcpResult:
     n_correspondences: int
 
 
-def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
-        max_correspondence: float, iterations: int = 30) -> IcpResult:
+def icp(
+    source: o3d.geometry.PointCloud,
+    target: o3d.geometry.PointCloud,
+    init: np.ndarray,
+    max_correspondence: float,
+    iterations: int = 30,
+) -> IcpResult:
     if len(source.points) < 10 or len(target.points) < 10:
         return IcpResult(init, 0.0, float("inf"), np.zeros((6, 6)), 0)
     reg = o3d.pipelines.registration.registration_icp(
-        source, target, max_correspondence, init,
+        source,
+        target,
+        max_correspondence,
+        init,
         o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations))
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations),
+    )
     T = np.asarray(reg.transformation).copy()
-    info = np.asarray(o3d.pipelines.registration.get_information_matrix_from_point_clouds(
-        source, target, max_correspondence, T)).copy()
+    info = np.asarray(
+        o3d.pipelines.registration.get_information_matrix_from_point_clouds(source, target, max_correspondence, T)
+    ).copy()
     return IcpResult(T, float(reg.fitness), float(reg.inlier_rmse), info, len(reg.correspondence_set))

@@ -15,9 +15,12 @@ def point_information(points: np.ndarray) -> np.ndarray:
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     zero, one = np.zeros_like(x), np.ones_like(x)
     # J rows for each point: [-[p]x | I]
-    J = np.stack([
-        np.stack([zero, z, -y, one, zero, zero], 1),
-        np.stack([-z, zero, x, zero, one, zero], 1),
-        np.stack([y, -x, zero, zero, zero, one], 1),
-    ], 1).reshape(-1, 6)
+    J = np.stack(
+        [
+            np.stack([zero, z, -y, one, zero, zero], 1),
+            np.stack([-z, zero, x, zero, one, zero], 1),
+            np.stack([y, -x, zero, zero, zero, one], 1),
+        ],
+        1,
+    ).reshape(-1, 6)
     return J.T @ J

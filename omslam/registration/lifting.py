@@ -22,8 +22,9 @@ def depth_at(depth: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return z
 
 
-def lift_matches(kp_i: np.ndarray, kp_j: np.ndarray, matches: np.ndarray, depth_i: np.ndarray,
-                 depth_j: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def lift_matches(
+    kp_i: np.ndarray, kp_j: np.ndarray, matches: np.ndarray, depth_i: np.ndarray, depth_j: np.ndarray, K: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """3D points (p_i [M x 3], p_j [M x 3]) of matches with valid depth on both sides, and which matches."""
     a, b = kp_i[matches[:, 0]], kp_j[matches[:, 1]]
     za, zb = depth_at(depth_i, a), depth_at(depth_j, b)

@@ -11,12 +11,12 @@ from ..config import FeatureConfig, RegistrationConfig
 from ..data.frame import Frame
 from ..features import Features, match
 from ..geometry import pose_error
-from .information import point_information
+from ..geometry.kabsch import kabsch_filter
 from .energy import KeypointBlock, ObjectBlock, ObjectVariable, PoseVariable, Problem
 from .icp import frame_cloud, icp
-from ..geometry.kabsch import kabsch_filter
-from .verify import free_space_violation
+from .information import point_information
 from .lifting import lift_matches
+from .verify import check_pose
 
 CONTEXTS = ("pair", "odometry", "loop")
 
@@ -33,12 +33,15 @@ class FrameData:
 
 
 def prepare_frame(frame: Frame, features: Features, conf: RegistrationConfig, objects: list | None = None) -> FrameData:
-    cloud = frame_cloud(frame.depth, frame.K, conf.icp_voxel, conf.icp_normal_radius, conf.icp_normal_nn,
-                        conf.max_depth)
+    cloud = frame_cloud(
+        frame.depth, frame.K, conf.icp_voxel, conf.icp_normal_radius, conf.icp_normal_nn, conf.max_depth
+    )
     if objects is not None:
         from ..objects.observation import sample
 
-        objects = [o for o in objects if sample(o, frame.depth, frame.K, conf.object_procrustes, conf.object_min_points)]
+        objects = [
+            o for o in objects if sample(o, frame.depth, frame.K, conf.object_procrustes, conf.object_min_points)
+        ]
     return FrameData(frame, features, cloud, objects)
 
 
@@ -61,6 +64,7 @@ class PairResult:
     information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
     used_objects: bool = False
     free_space: float = 0.0  # fraction of points violating the other frame's free space
+    overlap: float = 0.0  # fraction of points the pose puts on the other frame's observed depth
     objects: list = field(default_factory=list)  # per matched object: class, extent, depth in each frame
     timings: dict = field(default_factory=dict)
 
@@ -76,7 +80,7 @@ class PairResult:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PairResult":
+    def from_dict(cls, d: dict) -> PairResult:
         d = dict(d)
         d["T_ij"] = np.array(d["T_ij"])
         d["information"] = np.array(d["information"])
@@ -92,8 +96,9 @@ def _fail(i, j, reason, context, timings, **kw) -> PairResult:
     return PairResult(i, j, np.eye(4), False, reason, context, timings=timings, **kw)
 
 
-def _keypoints(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: RegistrationConfig, context: str,
-               timings: dict):
+def _keypoints(
+    a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: RegistrationConfig, context: str, timings: dict
+):
     """Matched, lifted and Kabsch-filtered keypoints: (p_i, p_j, KabschResult or None, n_matches, n_valid, reason)."""
     if not conf.use_keypoints:
         return None, None, None, 0, 0, "keypoints disabled"
@@ -109,8 +114,9 @@ def _keypoints(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: Regis
     da = np.where(a.frame.depth < conf.max_depth, a.frame.depth, 0)
     db = np.where(b.frame.depth < conf.max_depth, b.frame.depth, 0)
     p_i, p_j, _ = lift_matches(a.features.keypoints, b.features.keypoints, matches, da, db, a.frame.K)
-    kab = kabsch_filter(p_j, p_i, kabsch_threshold(conf, context), conf.min_inliers, conf.degenerate_ratio,
-                        conf.min_spread)
+    kab = kabsch_filter(
+        p_j, p_i, kabsch_threshold(conf, context), conf.min_inliers, conf.degenerate_ratio, conf.min_spread
+    )
     timings["filter"] = time.perf_counter() - t0
     if not kab.success:
         reason = "no valid depth at the matches" if len(p_i) == 0 else f"Kabsch filter: {kab.reason}"
@@ -127,19 +133,27 @@ def _object_matches(a: FrameData, b: FrameData, conf: RegistrationConfig, contex
     base = conf.object_threshold_loop if context == "loop" else conf.object_threshold_pair
     steps = [base] if keypoints_ok else [base] + [w for w in conf.object_threshold_widening if w > base]
     for thr in steps:
-        found = match_objects(a.objects, b.objects, thr, conf.object_max_scale_ratio, conf.object_use_symmetric,
-                              conf.object_top_k)
+        found = match_objects(
+            a.objects, b.objects, thr, conf.object_max_scale_ratio, conf.object_use_symmetric, conf.object_top_k
+        )
         if found:
             return found
     return []
 
 
-def register_pair(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: RegistrationConfig,
-                  context: str = "pair", i: int | None = None, j: int | None = None) -> PairResult:
+def register_pair(
+    a: FrameData,
+    b: FrameData,
+    feat_conf: FeatureConfig,
+    conf: RegistrationConfig,
+    context: str = "pair",
+    i: int | None = None,
+    j: int | None = None,
+) -> PairResult:
     """Relative pose of frame b (j) in frame a (i). Never raises on bad images: failures carry a reason."""
     i = a.frame.index if i is None else i
     j = b.frame.index if j is None else j
-    timings = {}
+    timings: dict[str, float] = {}
     p_i, p_j, kab, n_matches, n_valid, kp_reason = _keypoints(a, b, feat_conf, conf, context, timings)
     kp_ok = kab is not None and kab.success
     t0 = time.perf_counter()
@@ -149,13 +163,15 @@ def register_pair(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: Re
     n_kp = 0 if kab is None else kab.n_inliers
     if not kp_ok and not obj_matches:
         reason = kp_reason + ("; no object match" if a.objects is not None else "")
-        return _fail(i, j, reason, context, timings, n_matches=n_matches, n_valid_depth=n_valid,
-                     inliers={"keypoints": n_kp})
+        return _fail(
+            i, j, reason, context, timings, n_matches=n_matches, n_valid_depth=n_valid, inliers={"keypoints": n_kp}
+        )
     t0 = time.perf_counter()
     if kp_ok:
         T0 = kab.T
     else:
         m = obj_matches[0]
+        assert a.objects is not None and b.objects is not None  # matches exist only between observed objects
         T0 = a.objects[m.a].pose @ np.linalg.inv(b.objects[m.b].pose)
     problem = Problem()
     problem.add_variable("camera", PoseVariable(T0, conf.gn_rotation))
@@ -165,6 +181,7 @@ def register_pair(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: Re
         problem.add_block(kp)
     obj_blocks = []
     for k, m in enumerate(obj_matches):
+        assert a.objects is not None and b.objects is not None
         oa, ob = a.objects[m.a], b.objects[m.b]
         name = f"object{k}"
         if conf.object_init == "zero":
@@ -181,16 +198,40 @@ def register_pair(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: Re
     obj_blocks = [(blk, oa) for blk, oa in obj_blocks if blk.n_active > 0]  # dropped: contradicted by the rest
     if obj_blocks:
         inliers["objects"] = sum(blk.n_active for blk, _ in obj_blocks)
-    info_points = kp.p_i[kp.active].numpy() if kp else np.concatenate(
-        [blk.d[~blk.in_j & blk.active].numpy() for blk, _ in obj_blocks])
-    result = PairResult(i, j, T, True, "", context, n_matches, n_valid, inliers, timings=timings,
-                        information=point_information(info_points), used_objects=bool(obj_blocks))
+    info_points = (
+        kp.p_i[kp.active].numpy()
+        if kp
+        else np.concatenate([blk.d[~blk.in_j & blk.active].numpy() for blk, _ in obj_blocks])
+    )
+    result = PairResult(
+        i,
+        j,
+        T,
+        True,
+        "",
+        context,
+        n_matches,
+        n_valid,
+        inliers,
+        timings=timings,
+        information=point_information(info_points),
+        used_objects=bool(obj_blocks),
+    )
     for blk, oa in obj_blocks:
         var = problem.variables[blk.variable]
+        assert isinstance(var, ObjectVariable)
         t_o = var.matrix[:3, 3]
         t_in_j = np.linalg.inv(T)[:3, :3] @ t_o + np.linalg.inv(T)[:3, 3]
-        result.objects.append({"class": oa.cls, "instance": oa.instance, "extent": np.abs(var.scale).tolist(),
-                               "z_i": float(t_o[2]), "z_j": float(t_in_j[2]), "points": blk.n_active})
+        result.objects.append(
+            {
+                "class": oa.cls,
+                "instance": oa.instance,
+                "extent": np.abs(var.scale).tolist(),
+                "z_i": float(t_o[2]),
+                "z_j": float(t_in_j[2]),
+                "points": blk.n_active,
+            }
+        )
     if conf.icp:
         t0 = time.perf_counter()
         r = icp(b.cloud, a.cloud, T, conf.icp_max_correspondence)
@@ -201,32 +242,41 @@ def register_pair(a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: Re
         # ICP must not contradict the keypoints: trusted blindly it moved TUM fr1 pairs by 1 cm on
         # average away from ground truth (BENCHMARKS.md). Its pose is kept only inside the keypoint
         # pose's 95 % confidence region, so it refines pairs with few or noisy keypoints.
-        agrees = kp is None or _within_confidence(kp.p_j[kp.active].numpy(), kp.p_i[kp.active].numpy(), T, r.T,
-                                                  conf.icp_keypoint_noise)
-        if (r.fitness >= conf.icp_min_fitness and dt_cm <= conf.icp_max_shift_m * 100
-                and dr <= conf.icp_max_shift_deg and agrees):
+        agrees = kp is None or _within_confidence(
+            kp.p_j[kp.active].numpy(), kp.p_i[kp.active].numpy(), T, r.T, conf.icp_keypoint_noise
+        )
+        if (
+            r.fitness >= conf.icp_min_fitness
+            and dt_cm <= conf.icp_max_shift_m * 100
+            and dr <= conf.icp_max_shift_deg
+            and agrees
+        ):
             result.T_ij, result.icp_used = r.T, True
         timings["icp"] = time.perf_counter() - t0
-    if conf.max_free_space_violation < 1.0:
-        t0 = time.perf_counter()
-        result.free_space = free_space_violation(result.T_ij, a.frame.depth, b.frame.depth, a.frame.K, conf.max_depth)
-        timings["verify"] = time.perf_counter() - t0
-        if result.free_space > conf.max_free_space_violation:
-            result.success = False
-            result.reason = (f"geometric check: {100 * result.free_space:.0f} % of the points lie in space the "
-                             f"other frame saw empty (> {100 * conf.max_free_space_violation:.0f} %)")
+    t0 = time.perf_counter()
+    check = check_pose(result.T_ij, a.frame.depth, b.frame.depth, a.frame.K, conf.max_depth)
+    result.free_space, result.overlap = check.violating, check.overlap
+    timings["verify"] = time.perf_counter() - t0
+    if result.free_space > conf.max_free_space_violation:
+        result.success = False
+        result.reason = (
+            f"geometric check: {100 * result.free_space:.0f} % of the points lie in space the "
+            f"other frame saw empty (> {100 * conf.max_free_space_violation:.0f} %)"
+        )
     return result
 
 
 CHI2_6DOF_95 = 12.59
 
 
-def _within_confidence(src: np.ndarray, dst: np.ndarray, T_best: np.ndarray, T_other: np.ndarray,
-                       min_sigma: float) -> bool:
+def _within_confidence(
+    src: np.ndarray, dst: np.ndarray, T_best: np.ndarray, T_other: np.ndarray, min_sigma: float
+) -> bool:
     """Is T_other inside the 95 % confidence region of the least-squares pose T_best?
 
     Gauss-Newton model: SSE(T) - SSE(T_best) ~ sigma^2 chi^2(6), sigma^2 = SSE(T_best) / (3N - 6).
     """
+
     def sse(T: np.ndarray) -> float:
         return float(np.sum((src @ T[:3, :3].T + T[:3, 3] - dst) ** 2))
 

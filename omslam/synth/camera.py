@@ -7,10 +7,14 @@ import numpy as np
 from ..geometry import make_pose
 from .scene import Room
 
-PATHS = ("walk", "orbit", "look")
+PATHS = ("walk", "orbit", "look", "sweep")
+SWEEP_PERIOD_S = 2.5  # a hand-held look left and right, and back
 
 
-def look_at(position: np.ndarray, target: np.ndarray, up=np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+Z_UP = (0.0, 0.0, 1.0)
+
+
+def look_at(position: np.ndarray, target: np.ndarray, up=Z_UP) -> np.ndarray:
     """Camera-to-world pose at ``position`` looking at ``target`` (x right, y down, z forward)."""
     z = target - position
     z = z / np.linalg.norm(z)
@@ -30,9 +34,17 @@ def _wobble(t: np.ndarray, rng: np.random.Generator, amplitude: float, n: int = 
     return out
 
 
-def trajectory(room: Room, kind: str, frames: int, fps: float, speed: float, rng: np.random.Generator,
-               target_object: int | None = None) -> np.ndarray:
-    """[frames x 4 x 4] poses. ``speed``: m/s along the path (walk, orbit) or rad/s of turning (look)."""
+def trajectory(
+    room: Room,
+    kind: str,
+    frames: int,
+    fps: float,
+    speed: float,
+    rng: np.random.Generator,
+    target_object: int | None = None,
+) -> np.ndarray:
+    """[frames x 4 x 4] poses. ``speed``: m/s along the path (walk, orbit), rad/s of turning (look) or
+    the peak turning rate of a sweep (look left and right every ``SWEEP_PERIOD_S``, standing)."""
     t = np.arange(frames) / fps
     X, Y, H = room.size
     eye_h = rng.uniform(1.3, 1.6)
@@ -50,14 +62,20 @@ def trajectory(room: Room, kind: str, frames: int, fps: float, speed: float, rng
         centre = o.translation.copy() if o is not None else np.zeros(3)
         radius = (o.footprint_radius() if o is not None else 0.5) + rng.uniform(1.0, 1.5)
         phase = rng.uniform(0, 2 * np.pi) + speed * t / radius
-        pos = np.stack([centre[0] + radius * np.cos(phase), centre[1] + radius * np.sin(phase),
-                        np.full_like(t, eye_h)], 1)
+        pos = np.stack(
+            [centre[0] + radius * np.cos(phase), centre[1] + radius * np.sin(phase), np.full_like(t, eye_h)], 1
+        )
         pos[:, :2] = np.clip(pos[:, :2], -np.array([X, Y]) / 2 + 0.3, np.array([X, Y]) / 2 - 0.3)
         targets = np.tile(centre, (frames, 1))
     elif kind == "look":
         yaw = rng.uniform(0, 2 * np.pi) + speed * t
         pos = np.tile([0.0, 0.0, eye_h], (frames, 1))
         targets = pos + np.stack([np.cos(yaw), np.sin(yaw), -0.3 + 0.15 * np.sin(0.5 * t)], 1)
+    elif kind == "sweep":
+        w = 2 * np.pi / SWEEP_PERIOD_S
+        yaw = rng.uniform(0, 2 * np.pi) + speed / w * np.sin(w * t)
+        pos = np.tile([rng.uniform(-0.1, 0.1) * X, rng.uniform(-0.1, 0.1) * Y, eye_h], (frames, 1))
+        targets = pos + np.stack([np.cos(yaw), np.sin(yaw), np.full_like(t, -0.3)], 1)
     else:
         raise ValueError(kind)
     pos = pos + _wobble(t, rng, 0.03)

@@ -63,8 +63,12 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 def frame_paths(out: Path, layout: str, k: int, stamp: float) -> dict[str, Path]:
     stem = f"{stamp:.6f}" if layout == "tum" else str(k)
     color_dir = "rgb" if layout == "tum" else "color"
-    return {"color": out / color_dir / f"{stem}.png", "depth": out / "depth" / f"{stem}.png",
-            "instance": out / "instance" / f"{stem}.png", "noc": out / "noc" / f"{stem}.png"}
+    return {
+        "color": out / color_dir / f"{stem}.png",
+        "depth": out / "depth" / f"{stem}.png",
+        "instance": out / "instance" / f"{stem}.png",
+        "noc": out / "noc" / f"{stem}.png",
+    }
 
 
 def encode_noc(noc: np.ndarray, instance: np.ndarray) -> np.ndarray:
@@ -85,16 +89,20 @@ def generate(conf: SynthConfig, out: Path, progress=None) -> dict:
     room = make_room(conf.scene_seed)
     poses = trajectory(room, conf.path, conf.frames, conf.fps, conf.speed, np.random.default_rng(conf.scene_seed + 1))
     sensor = SensorModel.clean() if conf.clean else SensorModel()
-    gains = np.exp(np.cumsum(rng.normal(scale=sensor.exposure, size=conf.frames))) if sensor.exposure else \
-        np.ones(conf.frames)
+    gains = (
+        np.exp(np.cumsum(rng.normal(scale=sensor.exposure, size=conf.frames)))
+        if sensor.exposure
+        else np.ones(conf.frames)
+    )
     renderer = Renderer(room, conf.K, conf.width, conf.height, conf.scene_seed)
     depth_scale = 5000.0 if conf.layout == "tum" else 1000.0
     stamps = np.arange(conf.frames) / conf.fps
-    clean_depths = []
+    clean_depths: list[np.ndarray] = []
     task = progress.add_task("rendering", total=conf.frames) if progress is not None else None
     for k in range(conf.frames):
         r = renderer.render(poses[k])
-        clean_depths.append(r.depth[::2, ::2].copy() if conf.pairs else None)
+        if conf.pairs:
+            clean_depths.append(r.depth[::2, ::2].copy())
         frng = np.random.default_rng([conf.scene_seed, k])
         depth = apply_depth(r.depth, r.normal_dot, sensor, frng)
         color = apply_color(r.color, gains[k], sensor, frng)
@@ -110,30 +118,42 @@ def generate(conf: SynthConfig, out: Path, progress=None) -> dict:
     K = conf.K
     if conf.layout == "tum":
         names = [frame_paths(out, "tum", k, s) for k, s in enumerate(stamps)]
-        write_text(out / "rgb.txt", "# timestamp filename\n" + "".join(
-            f"{s:.6f} rgb/{p['color'].name}\n" for s, p in zip(stamps, names)))
-        write_text(out / "depth.txt", "# timestamp filename\n" + "".join(
-            f"{s:.6f} depth/{p['depth'].name}\n" for s, p in zip(stamps, names)))
+        write_text(
+            out / "rgb.txt",
+            "# timestamp filename\n" + "".join(f"{s:.6f} rgb/{p['color'].name}\n" for s, p in zip(stamps, names)),
+        )
+        write_text(
+            out / "depth.txt",
+            "# timestamp filename\n" + "".join(f"{s:.6f} depth/{p['depth'].name}\n" for s, p in zip(stamps, names)),
+        )
         write_text(out / "groundtruth.txt", format_tum(Trajectory.from_poses(stamps, poses)))
         write_text(out / "intrinsics.txt", f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
     else:
         M = np.eye(4)
         M[:3, :3] = K
         for k in range(conf.frames):
-            write_text(out / "pose" / f"{k}.txt", "\n".join(" ".join(f"{v:.9f}" for v in row) for row in poses[k]) + "\n")
+            write_text(
+                out / "pose" / f"{k}.txt", "\n".join(" ".join(f"{v:.9f}" for v in row) for row in poses[k]) + "\n"
+            )
         for name in ("intrinsic_depth.txt", "intrinsic_color.txt"):
             write_text(out / "intrinsic" / name, "\n".join(" ".join(f"{v:.6f}" for v in row) for row in M) + "\n")
         for name in ("extrinsic_depth.txt", "extrinsic_color.txt"):
-            write_text(out / "intrinsic" / name, "\n".join(" ".join(f"{v:.6f}" for v in row) for row in np.eye(4)) + "\n")
-    write_json(out / "objects.json", {"objects": [o.as_json() for o in room.objects],
-                                      "room": {"size": room.size.tolist()}})
+            write_text(
+                out / "intrinsic" / name, "\n".join(" ".join(f"{v:.6f}" for v in row) for row in np.eye(4)) + "\n"
+            )
+    write_json(
+        out / "objects.json", {"objects": [o.as_json() for o in room.objects], "room": {"size": room.size.tolist()}}
+    )
     info = {"config": asdict(conf), "intrinsics": K.tolist(), "objects": len(room.objects)}
     if conf.pairs:
         K2 = K.copy()
         K2[:2] /= 2.0
         pairs = sample_pairs(clean_depths, poses, K2, conf.pairs, np.random.default_rng(conf.scene_seed + 2))
-        write_text(out / "pairs.txt", "# frame_i frame_j overlap (indices in the order of the frame list)\n"
-                   + "".join(f"{i} {j} {o:.4f}\n" for i, j, o in pairs))
+        write_text(
+            out / "pairs.txt",
+            "# frame_i frame_j overlap (indices in the order of the frame list)\n"
+            + "".join(f"{i} {j} {o:.4f}\n" for i, j, o in pairs),
+        )
         info["pairs"] = len(pairs)
     write_json(out / "synth.json", info)
     return info

@@ -9,8 +9,15 @@ from ..geometry import backproject, invert
 BINS = (("<=10%", 0.0, 0.10), ("10-30%", 0.10, 0.30), (">=30%", 0.30, 1.0 + 1e-9))
 
 
-def visible_fraction(depth_i: np.ndarray, P_i: np.ndarray, depth_j: np.ndarray, P_j: np.ndarray, K: np.ndarray,
-                     stride: int = 4, tolerance: float = 0.05) -> float:
+def visible_fraction(
+    depth_i: np.ndarray,
+    P_i: np.ndarray,
+    depth_j: np.ndarray,
+    P_j: np.ndarray,
+    K: np.ndarray,
+    stride: int = 4,
+    tolerance: float = 0.05,
+) -> float:
     """Fraction of frame i's valid pixels whose surface point is seen by frame j (inside its image, in
     front, and not hidden: |z - depth_j| < tolerance * z)."""
     h, w = depth_i.shape
@@ -37,8 +44,10 @@ def visible_fraction(depth_i: np.ndarray, P_i: np.ndarray, depth_j: np.ndarray, 
 
 def overlap(depth_i, P_i, depth_j, P_j, K, stride: int = 4) -> float:
     """Symmetric overlap: the mean of the two directions' visible fractions."""
-    return 0.5 * (visible_fraction(depth_i, P_i, depth_j, P_j, K, stride)
-                  + visible_fraction(depth_j, P_j, depth_i, P_i, K, stride))
+    return 0.5 * (
+        visible_fraction(depth_i, P_i, depth_j, P_j, K, stride)
+        + visible_fraction(depth_j, P_j, depth_i, P_i, K, stride)
+    )
 
 
 def bin_of(value: float) -> str:
@@ -48,8 +57,15 @@ def bin_of(value: float) -> str:
     return BINS[-1][0]
 
 
-def sample_pairs(depths: list[np.ndarray], poses: np.ndarray, K: np.ndarray, per_bin: int, rng: np.random.Generator,
-                 max_tries: int | None = None, min_gap: int = 1) -> list[tuple[int, int, float]]:
+def sample_pairs(
+    depths: list[np.ndarray],
+    poses: np.ndarray,
+    K: np.ndarray,
+    per_bin: int,
+    rng: np.random.Generator,
+    max_tries: int | None = None,
+    min_gap: int = 1,
+) -> list[tuple[int, int, float]]:
     """Up to ``per_bin`` pairs (i < j) in each overlap bin; pairs with no overlap at all are not
     used (they cannot be registered by anything)."""
     n = len(depths)

@@ -13,7 +13,6 @@ import open3d as o3d
 
 from ..objects.classes import CLASSES
 
-
 # object (y up) -> world (z up)
 Y_UP_TO_Z_UP = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
 
@@ -62,9 +61,15 @@ class SceneObject:
         return 0.5 * float(np.hypot(self.extent[0], self.extent[2]))
 
     def as_json(self) -> dict:
-        return {"id": self.id, "class": self.cls, "class_id": self.class_id, "symmetry": self.symmetry,
-                "rotation": self.rotation.tolist(), "translation": self.translation.tolist(),
-                "extent": self.extent.tolist()}
+        return {
+            "id": self.id,
+            "class": self.cls,
+            "class_id": self.class_id,
+            "symmetry": self.symmetry,
+            "rotation": self.rotation.tolist(),
+            "translation": self.translation.tolist(),
+            "extent": self.extent.tolist(),
+        }
 
 
 def _box(sx, sy, sz, cx=0.0, cy=0.0, cz=0.0) -> Part:
@@ -95,49 +100,79 @@ def build_object(cls: str, rng: np.random.Generator) -> tuple[list[Part], str]:
         shape = rng.choice(["round", "square", "rect"])
         if shape == "round":
             r = u(0.4, 0.6)
-            return [Part("cyl", np.array([r, top, 0]), np.array([0, h - top / 2, 0])),
-                    Part("cyl", np.array([0.05, h - top, 0]), np.array([0, (h - top) / 2, 0])),
-                    Part("cyl", np.array([0.3, 0.03, 0]), np.array([0, 0.015, 0]))], "infinite"
+            return [
+                Part("cyl", np.array([r, top, 0]), np.array([0, h - top / 2, 0])),
+                Part("cyl", np.array([0.05, h - top, 0]), np.array([0, (h - top) / 2, 0])),
+                Part("cyl", np.array([0.3, 0.03, 0]), np.array([0, 0.015, 0])),
+            ], "infinite"
         w = u(0.8, 1.2)
         d = w if shape == "square" else w * u(0.5, 0.75)
-        legs = [_box(0.06, h - top, 0.06, sx * (w / 2 - 0.05), (h - top) / 2, sz * (d / 2 - 0.05))
-                for sx in (-1, 1) for sz in (-1, 1)]
+        legs = [
+            _box(0.06, h - top, 0.06, sx * (w / 2 - 0.05), (h - top) / 2, sz * (d / 2 - 0.05))
+            for sx in (-1, 1)
+            for sz in (-1, 1)
+        ]
         return [_box(w, top, d, 0, h - top / 2, 0), *legs], ("4-fold" if shape == "square" else "2-fold")
     if cls == "chair":
         s, h = u(0.4, 0.5), u(0.42, 0.48)
-        legs = [_box(0.04, h, 0.04, sx * (s / 2 - 0.03), h / 2, sz * (s / 2 - 0.03)) for sx in (-1, 1) for sz in (-1, 1)]
+        legs = [
+            _box(0.04, h, 0.04, sx * (s / 2 - 0.03), h / 2, sz * (s / 2 - 0.03)) for sx in (-1, 1) for sz in (-1, 1)
+        ]
         back = _box(s, u(0.4, 0.5), 0.04, 0, h + 0.22, -s / 2 + 0.02)
         return [_box(s, 0.05, s, 0, h, 0), *legs, back], "none"
     if cls == "sofa":
         w, d, h = u(1.6, 2.2), u(0.8, 0.95), u(0.4, 0.45)
-        return [_box(w, h, d, 0, h / 2, 0), _box(w, 0.45, 0.2, 0, h + 0.225, -d / 2 + 0.1),
-                _box(0.2, 0.25, d, -w / 2 + 0.1, h + 0.125, 0), _box(0.2, 0.25, d, w / 2 - 0.1, h + 0.125, 0)], "none"
+        return [
+            _box(w, h, d, 0, h / 2, 0),
+            _box(w, 0.45, 0.2, 0, h + 0.225, -d / 2 + 0.1),
+            _box(0.2, 0.25, d, -w / 2 + 0.1, h + 0.125, 0),
+            _box(0.2, 0.25, d, w / 2 - 0.1, h + 0.125, 0),
+        ], "none"
     if cls == "bed":
         w, l, h = u(1.4, 1.8), u(1.9, 2.1), u(0.45, 0.55)
-        return [_box(w, h, l, 0, h / 2, 0), _box(w, u(0.9, 1.1), 0.08, 0, 0.5, -l / 2 - 0.04),
-                _box(w * 0.35, 0.12, 0.4, -w * 0.22, h + 0.06, -l / 2 + 0.3)], "none"
+        return [
+            _box(w, h, l, 0, h / 2, 0),
+            _box(w, u(0.9, 1.1), 0.08, 0, 0.5, -l / 2 - 0.04),
+            _box(w * 0.35, 0.12, 0.4, -w * 0.22, h + 0.06, -l / 2 + 0.3),
+        ], "none"
     if cls == "bookcase":
         w, h, d, t = u(0.8, 1.2), u(1.6, 2.0), u(0.3, 0.4), 0.03
         n = int(rng.integers(3, 6))
         shelves = [_box(w - 2 * t, t, d, 0, k * (h - t) / n + t / 2, 0) for k in range(n + 1)]
-        return [_box(t, h, d, -w / 2 + t / 2, h / 2, 0), _box(t, h, d, w / 2 - t / 2, h / 2, 0),
-                _box(w, h, t, 0, h / 2, -d / 2 + t / 2), *shelves], "none"
+        return [
+            _box(t, h, d, -w / 2 + t / 2, h / 2, 0),
+            _box(t, h, d, w / 2 - t / 2, h / 2, 0),
+            _box(w, h, t, 0, h / 2, -d / 2 + t / 2),
+            *shelves,
+        ], "none"
     if cls == "cabinet":
         w, h, d = u(0.6, 1.0), u(0.8, 1.1), u(0.45, 0.6)
-        return [_box(w, h, d, 0, h / 2, 0), _box(0.15, 0.03, 0.03, 0, h * 0.8, d / 2 + 0.015),
-                _box(w, 0.06, d + 0.02, 0, h + 0.03, 0.01)], "none"
+        return [
+            _box(w, h, d, 0, h / 2, 0),
+            _box(0.15, 0.03, 0.03, 0, h * 0.8, d / 2 + 0.015),
+            _box(w, 0.06, d + 0.02, 0, h + 0.03, 0.01),
+        ], "none"
     if cls == "display":
         w, hh = u(0.5, 0.7), u(0.3, 0.45)
         base = u(0.75, 0.8)  # on a desk height
-        return [_box(w, hh, 0.04, 0, base + 0.1 + hh / 2, 0), _box(0.06, 0.1 + 0.02, 0.04, 0, base + 0.06, 0),
-                _box(0.25, 0.02, 0.2, 0, base + 0.01, 0), _box(0.3, base, 0.3, 0, base / 2, 0)], "none"
+        return [
+            _box(w, hh, 0.04, 0, base + 0.1 + hh / 2, 0),
+            _box(0.06, 0.1 + 0.02, 0.04, 0, base + 0.06, 0),
+            _box(0.25, 0.02, 0.2, 0, base + 0.01, 0),
+            _box(0.3, base, 0.3, 0, base / 2, 0),
+        ], "none"
     if cls == "bin":
         r, h = u(0.12, 0.2), u(0.3, 0.45)
         return [Part("cyl", np.array([r, h, 0]), np.array([0, h / 2, 0]))], "infinite"
     if cls == "bathtub":
         w, l, h, t = u(0.7, 0.8), u(1.5, 1.7), u(0.5, 0.6), 0.06
-        return [_box(w, t, l, 0, t / 2, 0), _box(t, h, l, -w / 2 + t / 2, h / 2, 0), _box(t, h, l, w / 2 - t / 2, h / 2, 0),
-                _box(w, h, t, 0, h / 2, -l / 2 + t / 2), _box(w, h, t, 0, h / 2, l / 2 - t / 2)], "2-fold"
+        return [
+            _box(w, t, l, 0, t / 2, 0),
+            _box(t, h, l, -w / 2 + t / 2, h / 2, 0),
+            _box(t, h, l, w / 2 - t / 2, h / 2, 0),
+            _box(w, h, t, 0, h / 2, -l / 2 + t / 2),
+            _box(w, h, t, 0, h / 2, l / 2 - t / 2),
+        ], "2-fold"
     raise ValueError(cls)
 
 
@@ -152,9 +187,14 @@ def room_meshes(room: Room) -> list[tuple[str, o3d.geometry.TriangleMesh]]:
     """Floor, ceiling and walls as thin boxes (names are surface kinds for texturing)."""
     X, Y, H = room.size
     t = 0.05
-    parts = [("floor", [X, Y, t], [0, 0, -t / 2]), ("ceiling", [X, Y, t], [0, 0, H + t / 2]),
-             ("wall", [t, Y, H], [-X / 2 - t / 2, 0, H / 2]), ("wall", [t, Y, H], [X / 2 + t / 2, 0, H / 2]),
-             ("wall", [X, t, H], [0, -Y / 2 - t / 2, H / 2]), ("wall", [X, t, H], [0, Y / 2 + t / 2, H / 2])]
+    parts = [
+        ("floor", [X, Y, t], [0, 0, -t / 2]),
+        ("ceiling", [X, Y, t], [0, 0, H + t / 2]),
+        ("wall", [t, Y, H], [-X / 2 - t / 2, 0, H / 2]),
+        ("wall", [t, Y, H], [X / 2 + t / 2, 0, H / 2]),
+        ("wall", [X, t, H], [0, -Y / 2 - t / 2, H / 2]),
+        ("wall", [X, t, H], [0, Y / 2 + t / 2, H / 2]),
+    ]
     out = []
     for name, size, c in parts:
         m = o3d.geometry.TriangleMesh.create_box(*size)
@@ -187,8 +227,10 @@ def make_room(seed: int, n_objects: tuple[int, int] = (6, 10)) -> Room:
         r = obj.footprint_radius()
         for _ in range(200):
             xy = rng.uniform(-size[:2] / 2 + r + 0.1, size[:2] / 2 - r - 0.1)
-            if all(np.linalg.norm(xy - o.translation[:2]) > r + o.footprint_radius() + 0.15 for o in placed) \
-                    and np.linalg.norm(xy) > r + 0.6:  # keep the middle free for the camera
+            if (
+                all(np.linalg.norm(xy - o.translation[:2]) > r + o.footprint_radius() + 0.15 for o in placed)
+                and np.linalg.norm(xy) > r + 0.6
+            ):  # keep the middle free for the camera
                 yaw = rng.uniform(-np.pi, np.pi)
                 c, s = np.cos(yaw), np.sin(yaw)
                 obj.rotation = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ Y_UP_TO_Z_UP
@@ -196,8 +238,10 @@ def make_room(seed: int, n_objects: tuple[int, int] = (6, 10)) -> Room:
                 placed.append(obj)
                 break
     X, Y = size[:2]
-    door = ((rng.uniform(-X / 2 + 0.6, X / 2 - 0.6), Y / 2 - 0.011),
-            (rng.uniform(-X / 2 + 0.8, X / 2 - 0.8), -Y / 2 + 0.011))
+    door = (
+        (rng.uniform(-X / 2 + 0.6, X / 2 - 0.6), Y / 2 - 0.011),
+        (rng.uniform(-X / 2 + 0.8, X / 2 - 0.8), -Y / 2 + 0.011),
+    )
     for k, o in enumerate(placed, start=1):
         o.id = k
     return Room(size, placed, door)

@@ -18,7 +18,7 @@ class SensorModel:
     exposure: float = 0.03  # per-frame gain random walk step
 
     @classmethod
-    def clean(cls) -> "SensorModel":
+    def clean(cls) -> SensorModel:
         return cls(False, 0.0, 0.0, 0.0, np.inf, 0.0, 0.0)
 
 

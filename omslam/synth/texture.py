@@ -33,7 +33,11 @@ def value_noise(p: np.ndarray, seed: int, octaves: int = 4, base: float = 4.0) -
         for dx in (0, 1):
             for dy in (0, 1):
                 for dz in (0, 1):
-                    w = (f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1]) * (f[:, 2] if dz else 1 - f[:, 2])
+                    w = (
+                        (f[:, 0] if dx else 1 - f[:, 0])
+                        * (f[:, 1] if dy else 1 - f[:, 1])
+                        * (f[:, 2] if dz else 1 - f[:, 2])
+                    )
                     acc += w * _hash(i[:, 0] + dx, i[:, 1] + dy, i[:, 2] + dz, seed + o)
         total += amp * acc
         norm += amp
@@ -65,8 +69,11 @@ class Texture:
 
 
 def random_texture(rng: np.random.Generator, plain_probability: float = 0.2) -> Texture:
-    kind = "plain" if rng.random() < plain_probability else str(rng.choice(["noise", "blotch", "stripes"],
-                                                                           p=[0.4, 0.4, 0.2]))
+    kind = (
+        "plain"
+        if rng.random() < plain_probability
+        else str(rng.choice(["noise", "blotch", "stripes"], p=[0.4, 0.4, 0.2]))
+    )
     a = rng.uniform(0.1, 0.9, 3)
     b = np.clip(a + rng.uniform(-0.6, 0.6, 3), 0.0, 1.0)
     return Texture(kind, a, b, float(rng.uniform(3.0, 10.0)), int(rng.integers(0, 2**31 - 1)))

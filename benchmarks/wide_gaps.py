@@ -1,0 +1,125 @@
+"""Wide gaps between keyframes: ATE, registered keyframes and the edge-decision confusion table
+(benchmarks/edge_decisions.py) on fr3_cabinet58 at several strides and on synthetic fast-rotation
+(sweep) and walking sequences at 1 Hz and 0.5 Hz.
+
+    python3 benchmarks/wide_gaps.py --work /tmp/omslam-gaps [--code DIR] [--label after]
+        [--matcher aliked] [--only cab58-s2,sweep-1hz]
+
+``--code DIR`` runs the omslam found in DIR (e.g. a worktree of an older commit) instead of the
+installed one, so before and after come from the same script on the same machine. Runs one at a
+time; results go to benchmarks/results/wide-gaps-<label>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from edge_decisions import table  # noqa: E402
+
+from omslam.data import open_sequence  # noqa: E402
+from omslam.data.frame import groundtruth  # noqa: E402
+from omslam.evaluation.pipeline import evaluate  # noqa: E402
+from omslam.trajectory import Trajectory  # noqa: E402
+
+CAB58 = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum" / "fr3_cabinet58"
+# name -> (omslam synth options, or None for fr3_cabinet58, stride)
+SEQUENCES = {
+    "cab58-s1": (None, 1),
+    "cab58-s2": (None, 2),
+    "cab58-s3": (None, 3),
+    "cab58-s4": (None, 4),
+    "sweep-1hz": (["--path", "sweep", "--speed", "2.0", "--fps", "1", "--frames", "30", "--scene-seed", "3"], 1),
+    "sweep-0.5hz": (["--path", "sweep", "--speed", "1.0", "--fps", "0.5", "--frames", "30", "--scene-seed", "4"], 1),
+    "walk-1hz": (["--path", "walk", "--speed", "0.5", "--fps", "1", "--frames", "40", "--scene-seed", "5"], 1),
+    "walk-0.5hz": (["--path", "walk", "--speed", "0.5", "--fps", "0.5", "--frames", "30", "--scene-seed", "6"], 1),
+}
+
+
+def data_for(name: str, work: Path) -> Path:
+    synth, _ = SEQUENCES[name]
+    if synth is None:
+        return CAB58
+    out = work / "data" / name
+    if not (out / "rgb.txt").is_file():
+        subprocess.run([sys.executable, "-m", "omslam", "synth", str(out), *synth], check=True, capture_output=True)
+    return out
+
+
+def motionless_ate(data: Path, stride: int) -> float:
+    seq = open_sequence(data).subsample(stride)
+    still = Trajectory.from_poses(seq.timestamps, np.tile(np.eye(4), (len(seq), 1, 1)))
+    return evaluate(still, groundtruth(open_sequence(data)))[0]["ate_m"]["rmse"]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--work", type=Path, default=Path("/tmp/omslam-gaps"))
+    ap.add_argument("--code", type=Path, default=None)
+    ap.add_argument("--label", default="after")
+    ap.add_argument("--matcher", default="aliked")
+    ap.add_argument("--only", default=",".join(SEQUENCES))
+    args = ap.parse_args()
+    env = dict(os.environ)
+    if args.code is not None:
+        env["PYTHONPATH"] = str(args.code)
+    rows = []
+    for name in args.only.split(","):
+        data = data_for(name, args.work)
+        stride = SEQUENCES[name][1]
+        out = args.work / args.label / name
+        t0 = time.perf_counter()
+        cmd = [
+            sys.executable,
+            "-m",
+            "omslam",
+            "run",
+            str(data),
+            "--stride",
+            str(stride),
+            "--no-mesh",
+            "--matcher",
+            args.matcher,
+            "--out",
+            str(out),
+        ]
+        cp = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if cp.returncode != 0:
+            rows.append({"sequence": name, "error": cp.stderr.strip().splitlines()[-1:]})
+            print(json.dumps(rows[-1]), flush=True)
+            continue
+        row = {
+            "sequence": name,
+            "wall_s": time.perf_counter() - t0,
+            "motionless_ate_m": motionless_ate(data, stride),
+            **table(out),
+        }
+        rows.append(row)
+        print(json.dumps({k: v for k, v in row.items() if k != "confusion"}), flush=True)
+    dst = Path(__file__).parent / "results" / f"wide-gaps-{args.label}.json"
+    dst.write_text(
+        json.dumps(
+            {
+                "date": str(date.today()),
+                "matcher": args.matcher,
+                "cpus": os.cpu_count(),
+                "code": str(args.code or "installed"),
+                "rows": rows,
+            },
+            indent=2,
+        )
+    )
+    print("wrote", dst)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,143 @@
+"""Wide gaps between keyframes: a hand-held sweep at 1 Hz where consecutive keyframes often share
+nothing but keyframes a sweep apart do. Every correct edge should be kept, no wrong one, and no
+keyframe guessed."""
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from omslam.config import preset
+from omslam.data import open_sequence
+from omslam.data.frame import groundtruth
+from omslam.geometry import make_pose, pose_error, relative
+from omslam.graph.filters import Rule
+from omslam.pipeline import run as run_mod
+from omslam.pipeline.outputs import evaluate_result, write_run_folder
+from omslam.pipeline.run import run
+from omslam.registration.verify import project
+from omslam.synth.generate import SynthConfig, generate
+from omslam.trajectory import read_tum
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "sweep"
+    generate(SynthConfig(scene_seed=3, frames=15, fps=1.0, speed=2.0, path="sweep", width=320, height=240), out)
+    return out
+
+
+def sift_conf():
+    conf = preset("tum")
+    conf.stride, conf.mesh = 1, False
+    conf.features.extractor = "sift"
+    return conf
+
+
+def correctness(result):
+    """pair -> True/False (within 15 deg / 30 cm of the truth) for every registered pair."""
+    poses = [r.pose for r in result.sequence.records]
+    out = {}
+    for (i, j), r in result.results.items():
+        if r.success:
+            dt, dr = pose_error(r.T_ij, relative(poses[i], poses[j]))
+            out[(i, j)] = dt <= 30 and dr <= 15
+    return out
+
+
+def test_consecutive_keyframes_that_share_nothing_still_give_a_trajectory(sweep, tmp_path):
+    seq = open_sequence(sweep)
+    frames = [seq[k] for k in range(len(seq))]
+    overlaps = [
+        project(relative(a.pose, b.pose), a.depth, b.depth, a.K, 10).overlap for a, b in zip(frames, frames[1:])
+    ]
+    assert sum(o == 0 for o in overlaps) >= 5  # the sequence has the wide gaps this test is about
+
+    result = run(sift_conf(), seq, tmp_path / "r")
+    ok = correctness(result)
+    decisions = result.decisions
+    wrong_accepted = [p for p, c in ok.items() if not c and decisions[p].accepted]
+    correct_rejected = [p for p, c in ok.items() if c and not decisions[p].accepted]
+    assert not wrong_accepted
+    assert len(correct_rejected) <= 0.1 * sum(ok.values()), [decisions[p].message for p in correct_rejected]
+    assert result.summary.odometry_failed >= 5
+    assert result.summary.registered == len(seq) and not result.summary.unregistered
+    # The camera turns where it stands, so ATE says little (a motionless estimate scores 3.3 cm, this
+    # run 4.5 cm): the test is on rotation. Measured: every keyframe within 6.5 deg of the truth;
+    # the constant-velocity back end that this replaced put 10 of 15 keyframes 45-103 deg off.
+    assert evaluate_result(result, groundtruth(seq)).ate.stats.rmse < 0.08
+    est = result.trajectory.poses()
+    truth = np.stack([r.pose for r in seq.records])
+    for k in range(len(est)):
+        assert pose_error(relative(est[0], est[k]), relative(truth[0], truth[k]))[1] < 10.0, k
+
+
+def test_an_injected_wrong_edge_is_rejected(sweep, tmp_path, monkeypatch):
+    """A wrong loop closure that passed every pairwise check (here injected after registration) must
+    not enter the graph: its chains already agree on something else."""
+    seq = open_sequence(sweep)
+    poses = [r.pose for r in seq.records]
+    target = (2, 7)  # five keyframes apart: one sweep, a real overlap
+    real = run_mod.registered
+
+    def corrupting(frames, pairs, i, j, context, *a, **kw):
+        r, cached = real(frames, pairs, i, j, context, *a, **kw)
+        if (i, j) == target:
+            wrong = relative(poses[i], poses[j]) @ make_pose(cv2.Rodrigues(np.array([0.0, 0.6, 0.0]))[0], [0.5, 0, 0.2])
+            r.T_ij, r.success, r.reason = wrong, True, ""
+        return r, cached
+
+    monkeypatch.setattr(run_mod, "registered", corrupting)
+    result = run(sift_conf(), seq, tmp_path / "r")
+    d = result.decisions[target]
+    assert not d.accepted and d.rule in (Rule.JOIN_DISAGREES, Rule.CHAIN_CONSISTENCY, Rule.GNC), d
+    assert evaluate_result(result, groundtruth(seq)).ate.stats.rmse < 0.08
+
+
+def test_a_keyframe_that_matches_nothing_is_reported_not_guessed(sweep, tmp_path):
+    broken = tmp_path / "sweep"
+    shutil.copytree(sweep, broken)
+    seq = open_sequence(broken)
+    name = seq.records[7].name
+    cv2.imwrite(str(broken / "rgb" / f"{name}.png"), np.full((240, 320, 3), 90, np.uint8))
+    conf = sift_conf()
+    conf.graph.max_all_pairs = 30  # a pair budget: the blank frame is tried again by relocalization
+    result = run(conf, open_sequence(broken), tmp_path / "r")
+    s = result.summary
+    assert s.unregistered == [name] and s.registered == len(seq) - 1
+    assert s.relocalization_pairs > 0
+    assert all(not d.accepted for (i, j), d in result.decisions.items() if 7 in (i, j))
+    write_run_folder(result, tmp_path / "r")
+    traj = read_tum(tmp_path / "r" / "trajectory.txt")
+    assert len(traj) == len(seq) - 1 and seq.records[7].timestamp not in traj.stamps
+
+
+def test_failed_odometry_in_the_middle_does_not_gate_loop_closures(tmp_path, monkeypatch):
+    """The 500-keyframe failure's mechanism: a run of failed odometry pairs mid-sequence. The loop
+    closures across it must still be accepted (they join the two chains), and no wrong one."""
+    data = tmp_path / "walk"  # about two rounds of the room, so places are seen again after the gap
+    generate(SynthConfig(scene_seed=7, frames=30, fps=1.0, speed=0.4, width=320, height=240, fx=262.5, fy=262.5), data)
+    seq = open_sequence(data)
+    real = run_mod.registered
+
+    def failing(frames, pairs, i, j, context, *a, **kw):
+        r, cached = real(frames, pairs, i, j, context, *a, **kw)
+        if context == "odometry" and i < 16 and j > 10:  # every odometry pair and bridge from 10 to 16
+            r.success, r.reason = False, "forced failure (test)"
+        return r, cached
+
+    monkeypatch.setattr(run_mod, "registered", failing)
+    result = run(sift_conf(), seq, tmp_path / "r")
+    assert result.summary.odometry_failed >= 4
+    ok = correctness(result)
+    decisions = result.decisions
+    assert not [p for p, c in ok.items() if not c and decisions[p].accepted]
+    across = [p for p, d in decisions.items() if d.accepted and p[0] <= 10 and p[1] >= 16]
+    assert across and all(decisions[p].rule in (Rule.JOIN, Rule.LOOP_ROBUST, Rule.LOOP_CERTAIN) for p in across)
+    # Both sides of the gap are in one registered chain. Frames in and next to it may stay
+    # unregistered (measured: 7 of 30, frames 11-17): a keyframe with only weak edges is reported.
+    registered = set(result.graph.frames)
+    outside = set(range(11)) | set(range(16, len(seq)))
+    assert {0, len(seq) - 1} <= registered and len(outside & registered) >= 20
+    assert evaluate_result(result, groundtruth(seq)).ate.stats.rmse < 0.05
