@@ -45,10 +45,10 @@ SEQUENCES = {
 }
 
 
-def data_for(name: str, work: Path) -> Path:
+def data_for(name: str, work: Path, cab58: Path) -> Path:
     synth, _ = SEQUENCES[name]
     if synth is None:
-        return CAB58
+        return cab58
     out = work / "data" / name
     if not (out / "rgb.txt").is_file():
         subprocess.run([sys.executable, "-m", "omslam", "synth", str(out), *synth], check=True, capture_output=True)
@@ -68,13 +68,14 @@ def main():
     ap.add_argument("--label", default="after")
     ap.add_argument("--matcher", default="aliked")
     ap.add_argument("--only", default=",".join(SEQUENCES))
+    ap.add_argument("--cab58", type=Path, default=CAB58)
     args = ap.parse_args()
     env = dict(os.environ)
     if args.code is not None:
         env["PYTHONPATH"] = str(args.code)
     rows = []
     for name in args.only.split(","):
-        data = data_for(name, args.work)
+        data = data_for(name, args.work, args.cab58)
         stride = SEQUENCES[name][1]
         out = args.work / args.label / name
         t0 = time.perf_counter()

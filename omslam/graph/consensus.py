@@ -156,25 +156,12 @@ def resolve(n: int, results: dict[Pair, PairResult], gated: dict[Pair, EdgeDecis
                 groups.setdefault((min(a, b), max(a, b)), []).append((i, j))
         if not groups:
             break
-        scored = []
-        unjoined: dict[Pair, tuple[Rule, str]] = {}
-        for (a, b), group in groups.items():
-            agree, X, rival = _consensus_oriented(group, a, chains, results, travel, conf)
-            if len(agree) == 1 and results[agree[0]].inliers.get("keypoints", 0) < conf.join_single_min_inliers:
-                # One weak edge alone: left unjoined (the frames may still join through others).
-                weak = conf.join_single_min_inliers
-                why = f"no other edge between its two chains agrees, and it has under {weak} inliers"
-                unjoined.update({p: (Rule.JOIN_UNVERIFIED, why) for p in group})
-            elif rival >= 2 and 2 * rival >= len(agree):
-                why = f"its two chains are joined two ways ({len(agree)} and {rival} edges agree)"
-                unjoined.update({p: (Rule.JOIN_AMBIGUOUS, why) for p in group})
-            else:
-                scored.append(((len(agree), -a, -b), a, b, group, agree, X))
-        if not scored:
+        best, unjoined = _best_join(groups, chains, results, travel, conf)
+        if best is None:
             for p, (rule, why) in unjoined.items():
                 decisions[p] = replace(decisions[p], accepted=False, certain=False, rule=rule, message=why)
             break
-        _, a, b, group, agree, X = max(scored, key=lambda s: s[0])
+        a, b, group, agree, X = best
         for p in group:
             d = decisions[p]
             if p in agree:
@@ -198,6 +185,34 @@ def resolve(n: int, results: dict[Pair, PairResult], gated: dict[Pair, EdgeDecis
                 d, accepted=False, certain=False, rule=Rule.UNREGISTERED, message="outside the registered keyframes"
             )
     return Resolution(decisions, registered, chains.poses.copy(), chains)
+
+
+def _best_join(
+    groups: dict[tuple[int, int], list[Pair]],
+    chains: Chains,
+    results: dict[Pair, PairResult],
+    travel: np.ndarray,
+    conf: GraphConfig,
+) -> tuple[tuple | None, dict[Pair, tuple[Rule, str]]]:
+    """The join with the most agreeing edges, as (chain a, chain b, edges, agreeing edges, placement
+    of b in a), or None; and why each refused group's edges were refused (one weak edge alone, or
+    two placements each with several edges: a symmetric object seen from its two sides)."""
+    scored = []
+    unjoined: dict[Pair, tuple[Rule, str]] = {}
+    for (a, b), group in groups.items():
+        agree, X, rival = _consensus_oriented(group, a, chains, results, travel, conf)
+        if len(agree) == 1 and results[agree[0]].inliers.get("keypoints", 0) < conf.join_single_min_inliers:
+            weak = conf.join_single_min_inliers
+            why = f"no other edge between its two chains agrees, and it has under {weak} inliers"
+            unjoined.update({p: (Rule.JOIN_UNVERIFIED, why) for p in group})
+        elif rival >= 2 and 2 * rival >= len(agree):
+            why = f"its two chains are joined two ways ({len(agree)} and {rival} edges agree)"
+            unjoined.update({p: (Rule.JOIN_AMBIGUOUS, why) for p in group})
+        else:
+            scored.append(((len(agree), -a, -b), (a, b, group, agree, X)))
+    if not scored:
+        return None, unjoined
+    return max(scored, key=lambda s: s[0])[1], unjoined
 
 
 def _consensus_oriented(

@@ -267,6 +267,8 @@ class InstanceIndex:
 def train(
     conf: TrainConfig, data: Dataset, out: Path, val: Dataset | None = None, resume: bool = False, progress=None
 ) -> dict:
+    # Long by design: the step loop with its seeding, checkpoints and validation kept together, so
+    # that an interrupted and resumed run visibly repeats the uninterrupted one.
     """Train, checkpointing every ``save_every`` steps; ``resume`` continues from ``out/last.pth``."""
     out.mkdir(parents=True, exist_ok=True)
     if conf.threads:

@@ -99,6 +99,34 @@ def _index_of(seq: Sequence, frame_id: int, by_number: bool, where: str) -> int:
     return frame_id
 
 
+def pair_record(spec: PairSpec, r, Pa: np.ndarray | None, Pb: np.ndarray | None) -> dict:
+    """One line of the pairs JSON: the registration and its error against the true relative pose."""
+    rec = {
+        "scene": spec.scene,
+        "i": spec.a,
+        "j": spec.b,
+        "overlap": spec.overlap,
+        "overlap_bin": overlap_bin(spec.overlap),
+        "success": bool(r.success),
+        "reason": r.reason,
+        "inliers": r.inliers,
+        "matches": r.n_matches,
+        "icp_fitness": r.icp_fitness,
+        "used_objects": r.used_objects,
+        "objects": r.objects,
+        "timings": r.timings,
+        "T_ij": r.T_ij.tolist(),
+    }
+    if Pa is None or Pb is None:
+        rec.update(trans_err_cm=None, rot_err_deg=None, success=False, reason=r.reason or "no ground truth")
+    else:
+        dt, dr = pose_error(r.T_ij, relative(Pa, Pb))
+        rec.update(trans_err_cm=dt, rot_err_deg=dr)
+    if rec["trans_err_cm"] is None:
+        rec["trans_err_cm"], rec["rot_err_deg"] = float("inf"), float("inf")
+    return rec
+
+
 def run_pairs(
     conf: RunConfig,
     data: Path,
@@ -134,30 +162,7 @@ def run_pairs(
         ia = _index_of(seq, spec.a, spec.scene is not None, pairs_path)
         ib = _index_of(seq, spec.b, spec.scene is not None, pairs_path)
         r, _ = registered(frames, store, ia, ib, "pair", conf.features, conf.registration)
-        Pa, Pb = seq.records[ia].pose, seq.records[ib].pose
-        rec = {
-            "scene": spec.scene,
-            "i": spec.a,
-            "j": spec.b,
-            "overlap": spec.overlap,
-            "overlap_bin": overlap_bin(spec.overlap),
-            "success": bool(r.success),
-            "reason": r.reason,
-            "inliers": r.inliers,
-            "matches": r.n_matches,
-            "icp_fitness": r.icp_fitness,
-            "used_objects": r.used_objects,
-            "objects": r.objects,
-            "timings": r.timings,
-            "T_ij": r.T_ij.tolist(),
-        }
-        if Pa is None or Pb is None:
-            rec.update(trans_err_cm=None, rot_err_deg=None, success=False, reason=r.reason or "no ground truth")
-        else:
-            dt, dr = pose_error(r.T_ij, relative(Pa, Pb))
-            rec.update(trans_err_cm=dt, rot_err_deg=dr)
-        if rec["trans_err_cm"] is None:
-            rec["trans_err_cm"], rec["rot_err_deg"] = float("inf"), float("inf")
+        rec = pair_record(spec, r, seq.records[ia].pose, seq.records[ib].pose)
         out.records.append(rec)
         if progress is not None:
             progress.advance(task)

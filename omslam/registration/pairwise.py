@@ -141,6 +141,88 @@ def _object_matches(a: FrameData, b: FrameData, conf: RegistrationConfig, contex
     return []
 
 
+def _joint_problem(a: FrameData, b: FrameData, p_i, p_j, kab, obj_matches: list, conf: RegistrationConfig):
+    """The energy of the pair: a camera pose from Kabsch (or the first object match), the keypoint
+    inliers and a 9-DoF variable per matched object. Returns (problem, keypoint block or None,
+    [(object block, its observation in a)])."""
+    if kab is not None and kab.success:
+        T0 = kab.T
+    else:
+        m = obj_matches[0]
+        assert a.objects is not None and b.objects is not None  # matches exist only between observed objects
+        T0 = a.objects[m.a].pose @ np.linalg.inv(b.objects[m.b].pose)
+    problem = Problem()
+    problem.add_variable("camera", PoseVariable(T0, conf.gn_rotation))
+    kp = None
+    if kab is not None and kab.success:
+        kp = KeypointBlock(p_i[kab.inliers], p_j[kab.inliers])
+        problem.add_block(kp)
+    obj_blocks = []
+    for k, m in enumerate(obj_matches):
+        assert a.objects is not None and b.objects is not None
+        oa, ob = a.objects[m.a], b.objects[m.b]
+        name = f"object{k}"
+        if conf.object_init == "zero":
+            problem.add_variable(name, ObjectVariable(np.eye(4), np.ones(3), conf.gn_rotation))
+        else:
+            problem.add_variable(name, ObjectVariable(oa.pose, np.abs(oa.scale), conf.gn_rotation))
+        blk = ObjectBlock(oa.points_noc, oa.points_cam, ob.points_noc, ob.points_cam, name, conf.object_weight)
+        problem.add_block(blk)
+        obj_blocks.append((blk, oa))
+    return problem, kp, obj_blocks
+
+
+def _object_summaries(problem: Problem, obj_blocks: list, T: np.ndarray) -> list[dict]:
+    """Per matched object: class, optimized extent and depth in each frame (for the paper's filters)."""
+    out = []
+    for blk, oa in obj_blocks:
+        var = problem.variables[blk.variable]
+        assert isinstance(var, ObjectVariable)
+        t_o = var.matrix[:3, 3]
+        t_in_j = np.linalg.inv(T)[:3, :3] @ t_o + np.linalg.inv(T)[:3, 3]
+        out.append(
+            {
+                "class": oa.cls,
+                "instance": oa.instance,
+                "extent": np.abs(var.scale).tolist(),
+                "z_i": float(t_o[2]),
+                "z_j": float(t_in_j[2]),
+                "points": blk.n_active,
+            }
+        )
+    return out
+
+
+def _refine_with_icp(result: PairResult, a: FrameData, b: FrameData, kp, conf: RegistrationConfig) -> None:
+    T = result.T_ij
+    r = icp(b.cloud, a.cloud, T, conf.icp_max_correspondence)
+    dt_cm, dr = pose_error(r.T, T)
+    result.icp_fitness, result.icp_rmse = r.fitness, r.inlier_rmse
+    if r.n_correspondences >= conf.icp_min_correspondences:
+        result.information = r.information
+    # ICP must not contradict the keypoints: trusted blindly it moved TUM fr1 pairs by 1 cm on
+    # average away from ground truth (BENCHMARKS.md). Its pose is kept only inside the keypoint
+    # pose's 95 % confidence region, so it refines pairs with few or noisy keypoints.
+    agrees = kp is None or _within_confidence(
+        kp.p_j[kp.active].numpy(), kp.p_i[kp.active].numpy(), T, r.T, conf.icp_keypoint_noise
+    )
+    if r.fitness >= conf.icp_min_fitness and dt_cm <= conf.icp_max_shift_m * 100 and dr <= conf.icp_max_shift_deg:
+        if agrees:
+            result.T_ij, result.icp_used = r.T, True
+
+
+def _verify(result: PairResult, a: FrameData, b: FrameData, conf: RegistrationConfig) -> None:
+    """The overlap the pose predicts, and the free-space check that fails it."""
+    check = check_pose(result.T_ij, a.frame.depth, b.frame.depth, a.frame.K, conf.max_depth)
+    result.free_space, result.overlap = check.violating, check.overlap
+    if result.free_space > conf.max_free_space_violation:
+        result.success = False
+        result.reason = (
+            f"geometric check: {100 * result.free_space:.0f} % of the points lie in space the "
+            f"other frame saw empty (> {100 * conf.max_free_space_violation:.0f} %)"
+        )
+
+
 def register_pair(
     a: FrameData,
     b: FrameData,
@@ -160,37 +242,14 @@ def register_pair(
     obj_matches = _object_matches(a, b, conf, context, kp_ok)
     if obj_matches:
         timings["objects"] = time.perf_counter() - t0
-    n_kp = 0 if kab is None else kab.n_inliers
     if not kp_ok and not obj_matches:
         reason = kp_reason + ("; no object match" if a.objects is not None else "")
+        n_kp = 0 if kab is None else kab.n_inliers
         return _fail(
             i, j, reason, context, timings, n_matches=n_matches, n_valid_depth=n_valid, inliers={"keypoints": n_kp}
         )
     t0 = time.perf_counter()
-    if kp_ok:
-        T0 = kab.T
-    else:
-        m = obj_matches[0]
-        assert a.objects is not None and b.objects is not None  # matches exist only between observed objects
-        T0 = a.objects[m.a].pose @ np.linalg.inv(b.objects[m.b].pose)
-    problem = Problem()
-    problem.add_variable("camera", PoseVariable(T0, conf.gn_rotation))
-    kp = None
-    if kp_ok:
-        kp = KeypointBlock(p_i[kab.inliers], p_j[kab.inliers])
-        problem.add_block(kp)
-    obj_blocks = []
-    for k, m in enumerate(obj_matches):
-        assert a.objects is not None and b.objects is not None
-        oa, ob = a.objects[m.a], b.objects[m.b]
-        name = f"object{k}"
-        if conf.object_init == "zero":
-            problem.add_variable(name, ObjectVariable(np.eye(4), np.ones(3), conf.gn_rotation))
-        else:
-            problem.add_variable(name, ObjectVariable(oa.pose, np.abs(oa.scale), conf.gn_rotation))
-        blk = ObjectBlock(oa.points_noc, oa.points_cam, ob.points_noc, ob.points_cam, name, conf.object_weight)
-        problem.add_block(blk)
-        obj_blocks.append((blk, oa))
+    problem, kp, obj_blocks = _joint_problem(a, b, p_i, p_j, kab, obj_matches, conf)
     problem.solve_robust(tuple(conf.gn_reject), min_active=conf.min_inliers, iterations=conf.gn_iterations)
     T = problem.variables["camera"].matrix
     timings["gn"] = time.perf_counter() - t0
@@ -217,52 +276,14 @@ def register_pair(
         information=point_information(info_points),
         used_objects=bool(obj_blocks),
     )
-    for blk, oa in obj_blocks:
-        var = problem.variables[blk.variable]
-        assert isinstance(var, ObjectVariable)
-        t_o = var.matrix[:3, 3]
-        t_in_j = np.linalg.inv(T)[:3, :3] @ t_o + np.linalg.inv(T)[:3, 3]
-        result.objects.append(
-            {
-                "class": oa.cls,
-                "instance": oa.instance,
-                "extent": np.abs(var.scale).tolist(),
-                "z_i": float(t_o[2]),
-                "z_j": float(t_in_j[2]),
-                "points": blk.n_active,
-            }
-        )
+    result.objects = _object_summaries(problem, obj_blocks, T)
     if conf.icp:
         t0 = time.perf_counter()
-        r = icp(b.cloud, a.cloud, T, conf.icp_max_correspondence)
-        dt_cm, dr = pose_error(r.T, T)
-        result.icp_fitness, result.icp_rmse = r.fitness, r.inlier_rmse
-        if r.n_correspondences >= conf.icp_min_correspondences:
-            result.information = r.information
-        # ICP must not contradict the keypoints: trusted blindly it moved TUM fr1 pairs by 1 cm on
-        # average away from ground truth (BENCHMARKS.md). Its pose is kept only inside the keypoint
-        # pose's 95 % confidence region, so it refines pairs with few or noisy keypoints.
-        agrees = kp is None or _within_confidence(
-            kp.p_j[kp.active].numpy(), kp.p_i[kp.active].numpy(), T, r.T, conf.icp_keypoint_noise
-        )
-        if (
-            r.fitness >= conf.icp_min_fitness
-            and dt_cm <= conf.icp_max_shift_m * 100
-            and dr <= conf.icp_max_shift_deg
-            and agrees
-        ):
-            result.T_ij, result.icp_used = r.T, True
+        _refine_with_icp(result, a, b, kp, conf)
         timings["icp"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    check = check_pose(result.T_ij, a.frame.depth, b.frame.depth, a.frame.K, conf.max_depth)
-    result.free_space, result.overlap = check.violating, check.overlap
+    _verify(result, a, b, conf)
     timings["verify"] = time.perf_counter() - t0
-    if result.free_space > conf.max_free_space_violation:
-        result.success = False
-        result.reason = (
-            f"geometric check: {100 * result.free_space:.0f} % of the points lie in space the "
-            f"other frame saw empty (> {100 * conf.max_free_space_violation:.0f} %)"
-        )
     return result
 
 

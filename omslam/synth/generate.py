@@ -83,6 +83,8 @@ def decode_noc(bgr16: np.ndarray) -> np.ndarray:
 
 
 def generate(conf: SynthConfig, out: Path, progress=None) -> dict:
+    # Long by design: one pass over the frames writing every file of the layout in order; the
+    # per-file steps are already functions (render, sensor model, frame_paths, _write_png).
     conf.check()
     out = ensure_writable_dir(out)
     rng = np.random.default_rng(conf.scene_seed)

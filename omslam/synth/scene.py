@@ -93,7 +93,9 @@ def _centred(parts: list[Part]) -> tuple[list[Part], np.ndarray]:
 
 
 def build_object(cls: str, rng: np.random.Generator) -> tuple[list[Part], str]:
-    """Primitive parts (canonical frame, y up, front towards +z) and the symmetry they have."""
+    """Primitive parts (canonical frame, y up, front towards +z) and the symmetry they have.
+
+    Long by design: a catalogue of the nine classes' shapes, one branch each, read side by side."""
     u = rng.uniform
     if cls == "table":
         h, top = u(0.7, 0.8), 0.04
