@@ -1,7 +1,8 @@
 """TSDF integration with Open3D.
 
 ``scalable``: the legacy ScalableTSDFVolume (memory grows with the observed surface). Verified on
-open3d 0.19.0, which omslam pins: 0.20.0's ScalableTSDFVolume extracts empty meshes (peers.md).
+open3d 0.19.0, which omslam pins: 0.20.0's ScalableTSDFVolume extracts empty meshes (seen on
+the same frames and settings; pyproject.toml says so next to the pin).
 ``vbg``: the tensor VoxelBlockGrid (CPU here, CUDA where available), whose hash map is allocated
 up front for ``block_count`` blocks of 16^3 voxels.
 """
@@ -54,7 +55,6 @@ class Integrator:
                 device=dev,
             )
             self.Kt = o3d.core.Tensor(K, o3d.core.float64)
-        self.frames = 0
 
     def integrate(self, color: np.ndarray, depth: np.ndarray, pose: np.ndarray) -> None:
         """color [H x W x 3] uint8, depth [H x W] metres, pose camera-to-world."""
@@ -78,7 +78,6 @@ class Integrator:
             self.vbg.integrate(
                 coords, d, c, self.Kt, self.Kt, ext, 1.0, self.conf.depth_max, self.conf.trunc / self.conf.voxel
             )
-        self.frames += 1
 
     def mesh(self) -> o3d.geometry.TriangleMesh:
         if self.conf.integrator == "scalable":

@@ -93,7 +93,8 @@ class Scan2CADTruth:
     """Objects of one ScanNet scan from Scan2CAD: a pixel belongs to a model when its back-projected
     point (camera -> scan by the frame pose -> CAD frame) lies inside the model's box; NOC is the CAD
     point relative to the box centre divided by the full box extent. The object scale is the full
-    extent times the ``trs`` scale (datasets.md)."""
+    extent times the ``trs`` scale (Scan2CAD's
+    annotation stores the CAD model's unit box and the scale separately; data/README.md)."""
 
     def __init__(self, annotations: str | Path, scan_id: str, margin: float = 0.0):
         path = Path(annotations)
