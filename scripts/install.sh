@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
 # One install for CI, the README quick start and the Dockerfile: the same steps everywhere.
-#   bash scripts/install.sh          # omslam with its test tools, editable, into the current Python
+#   bash scripts/install.sh          # omslam with its test tools, editable, into .venv/
 #   OMSLAM_EXTRAS="" bash scripts/install.sh   # without the test tools (the Docker image)
+# Everything goes into the virtual environment .venv/ beside this checkout, made with the system's
+# python3 (or $PYTHON): a stock Debian/Ubuntu Python refuses pip installs outside one (PEP 668).
+# Run inside an active virtual environment, it installs there and .venv/ links to it, so the
+# README's commands (.venv/bin/omslam, .venv/bin/python) work either way.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PY=${PYTHON:-python3}
+BASE_PY=${PYTHON:-python3}
 EXTRAS=${OMSLAM_EXTRAS-test}
 EDITABLE=${OMSLAM_EDITABLE-1}
 
@@ -15,6 +19,20 @@ if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libusb-1.0-0 libgomp1 >/dev/null
   fi
 fi
+
+# python3-venv: Debian splits the venv module (ensurepip) out of python3.
+if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ] && ! "$BASE_PY" -c "import ensurepip" >/dev/null 2>&1; then
+  apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends python3-venv >/dev/null
+fi
+
+active=$("$BASE_PY" -c 'import sys; print(sys.prefix if sys.prefix != sys.base_prefix else "")')
+if [ -n "$active" ]; then
+  [ -e .venv ] || ln -s "$active" .venv
+elif [ ! -x .venv/bin/python ]; then
+  "$BASE_PY" -m venv .venv
+fi
+PY=.venv/bin/python
 
 pip_install() { "$PY" -m pip install --disable-pip-version-check --root-user-action=ignore --no-input -q "$@"; }
 
