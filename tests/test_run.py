@@ -220,3 +220,20 @@ def test_loop_closure_must_agree_with_the_chain():
     assert decide(1, 5, agree, conf, expected, path, turn).accepted
     d = decide(1, 5, far, conf, expected, path, turn)
     assert not d.accepted and d.rule is Rule.CHAIN_CONSISTENCY and d.message.startswith("chain consistency")
+
+
+def test_a_failing_mesh_step_warns_and_the_run_completes(tmp_path):
+    """All-zero depth: nothing can be fused (nor registered). The optional mesh is a warning; the
+    run still writes its report instead of failing after its trajectory."""
+    import cv2
+
+    d = tmp_path / "fr1_nodepth"
+    shutil.copytree(FR1, d)
+    for f in (d / "depth").glob("*.png"):
+        cv2.imwrite(str(f), np.zeros((480, 640), np.uint16))
+    res = runner.invoke(app, ["run", str(d), "--stride", "2", "--matcher", "sift", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    assert "warning: no mesh" in res.output and "Traceback" not in res.output
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert report["summary"]["registered"] == 1 and len(report["summary"]["unregistered"]) == 4
+    assert not (tmp_path / "r" / "mesh.ply").exists()
