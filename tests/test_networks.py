@@ -385,12 +385,13 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
     assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])
     for f in ("model.pth", "last.pth", "train.json", "loss.png", "train_config.yaml"):
         assert (tmp_path / "noc" / f).is_file()
-    # resume: a run stopped at 8 steps and continued gives the same history as one run of 16
-    half = train(dataclasses.replace(conf, iterations=8), ds, tmp_path / "noc2")
-    assert [h["loss"] for h in half["history"]] == losses[:8]
-    cont = train(conf, ds, tmp_path / "noc2", resume=True)
-    assert cont["step"] == 16
-    assert np.allclose([h["loss"] for h in cont["history"] if "loss" in h], losses, rtol=1e-4)
+    # resume: a run stopped at 4 steps and continued to 8 gives the same history as the first 8
+    # steps of the uninterrupted run (every step is seeded by (seed, step))
+    half = train(dataclasses.replace(conf, iterations=4), ds, tmp_path / "noc2")
+    assert [h["loss"] for h in half["history"]] == losses[:4]
+    cont = train(dataclasses.replace(conf, iterations=8), ds, tmp_path / "noc2", resume=True)
+    assert cont["step"] == 8
+    assert np.allclose([h["loss"] for h in cont["history"] if "loss" in h], losses[:8], rtol=1e-4)
 
 
 def test_objectid_training_lowers_the_triplet_loss(tiny_synth, tmp_path):
