@@ -272,6 +272,7 @@ def run_cmd(
     partial_load: bool = PartialOpt,
     mesh: bool | None = typer.Option(None, "--mesh/--no-mesh", help="Fuse mesh.ply (and mesh.png) after the run."),
     intrinsics: str | None = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file, overriding the data's."),
+    force: bool = typer.Option(False, "--force", help="Write into --out even if it is a folder omslam did not make."),
 ):
     """Register a sequence at a low frame rate: trajectory, pose graph, edges, ATE report.
 
@@ -291,16 +292,24 @@ def run_cmd(
     )
     K = _intrinsics(intrinsics)
     full = open_sequence(data, K)
-    _run_and_write(conf, full, out or Path("runs") / f"{full.name}-{conf.stride}", K)
+    _run_and_write(conf, full, out or Path("runs") / f"{full.name}-{conf.stride}", K, force)
 
 
-def _run_and_write(conf, full, out: Path, K=None) -> None:
+def _run_and_write(conf, full, out: Path, K=None, force: bool = False) -> None:
+    from .pipeline import folder
     from .pipeline.outputs import write_run_folder
     from .pipeline.run import run
 
-    with _progress() as progress:
-        result = run(conf, full, out, K, progress)
-        summary = write_run_folder(result, out, progress, _warn)
+    try:
+        with _progress() as progress:
+            result = run(conf, full, out, K, progress, force)
+            summary = write_run_folder(result, out, progress, _warn)
+    except OmslamError as exc:
+        folder.finish(out, error_line(exc))
+        raise
+    except KeyboardInterrupt:
+        folder.finish(out, "interrupted")
+        raise
     console.print(summary_table(summary))
 
 

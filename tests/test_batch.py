@@ -91,3 +91,17 @@ def test_grid_and_yaml(tmp_path):
     bad.write_text("name,data\none,x\none,y\n")
     with pytest.raises(OmslamError, match="unique"):
         read_manifest(bad)
+
+
+def test_a_job_whose_options_changed_runs_again(tmp_path):
+    m = tmp_path / "jobs.csv"
+    m.write_text(f"name,data,stride,options\ndesk,{FR1},2,--matcher sift --no-mesh\n")
+    out = tmp_path / "out"
+    assert runner.invoke(app, ["batch", str(m), "--out", str(out)]).exit_code == 0
+    assert rows(out / "summary.csv")["desk"]["status"] == "ok"
+    assert runner.invoke(app, ["batch", str(m), "--out", str(out)]).exit_code == 0
+    assert rows(out / "summary.csv")["desk"]["status"] == "skipped"
+    m.write_text(f"name,data,stride,options\ndesk,{FR1},4,--matcher sift --no-mesh\n")  # another stride
+    assert runner.invoke(app, ["batch", str(m), "--out", str(out)]).exit_code == 0
+    s = rows(out / "summary.csv")["desk"]
+    assert s["status"] == "ok" and s["frames"] == "3"

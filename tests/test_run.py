@@ -1,5 +1,6 @@
 import csv
 import json
+import os
 import shutil
 
 import numpy as np
@@ -237,3 +238,31 @@ def test_a_failing_mesh_step_warns_and_the_run_completes(tmp_path):
     report = json.loads((tmp_path / "r" / "report.json").read_text())
     assert report["summary"]["registered"] == 1 and len(report["summary"]["unregistered"]) == 4
     assert not (tmp_path / "r" / "mesh.ply").exists()
+
+
+def test_a_folder_omslam_did_not_make_is_refused(tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "trajectory.txt").write_text("my own trajectory\n")
+    args = ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--no-mesh", "--out", str(mine)]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and "not an omslam run folder" in res.output and "--force" in res.output
+    assert (mine / "trajectory.txt").read_text() == "my own trajectory\n" and sorted(os.listdir(mine)) == [
+        "trajectory.txt"
+    ]
+    assert runner.invoke(app, [*args, "--force"]).exit_code == 0
+    assert json.loads((mine / "run.json").read_text())["status"] == "complete"
+
+
+def test_a_failed_rerun_leaves_no_stale_results(tmp_path):
+    out = tmp_path / "r"
+    args = ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--no-mesh", "--out", str(out)]
+    assert runner.invoke(app, args).exit_code == 0
+    record = json.loads((out / "run.json").read_text())
+    assert record["status"] == "complete" and "report.json" in record["outputs"] and record["keyframes"] == 5
+    res = runner.invoke(app, [*args, "--objects", "gt"])  # fails after the run started: no object truth here
+    assert res.exit_code == 2
+    record = json.loads((out / "run.json").read_text())
+    assert record["status"] == "failed" and "object ground truth" in record["error"] and record["outputs"] == []
+    for name in ("trajectory.txt", "report.json", "report.md", "edges.csv", "pose_graph.g2o"):
+        assert not (out / name).exists(), name  # the old results are not left to be taken for this run's

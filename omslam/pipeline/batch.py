@@ -24,7 +24,8 @@ from pathlib import Path
 import yaml
 
 from ..errors import ConfigError, OmslamError
-from ..io import write_text
+from ..io import write_json, write_text
+from .folder import is_complete
 
 SUMMARY_COLUMNS = [
     "name",
@@ -191,20 +192,27 @@ def _from_report(job: Job, out: Path, status: str, seconds: float) -> JobResult:
     )
 
 
-def complete(out: Path) -> bool:
-    return (out / "trajectory.txt").is_file() and (out / "report.json").is_file()
+def complete(job: Job, out: Path) -> bool:
+    """Finished, by this job's own command: a rerun with other options or data is not skipped."""
+    recorded = out / "job.json"
+    try:
+        same = recorded.is_file() and json.loads(recorded.read_text()).get("command") == job.command(out)[1:]
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+        same = False
+    return same and is_complete(out) and (out / "report.json").is_file()
 
 
 def run_job(job: Job, root: Path) -> JobResult:
     out = root / job.name
-    if complete(out):
+    if complete(job, out):
         return _from_report(job, out, "skipped", 0.0)
     out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "job.json", {"command": job.command(out)[1:]})
     t0 = time.perf_counter()
     with open(out / "omslam.log", "w") as log:
         cp = subprocess.run(job.command(out), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     seconds = time.perf_counter() - t0
-    if cp.returncode == 0 and complete(out):
+    if cp.returncode == 0 and complete(job, out):
         return _from_report(job, out, "ok", seconds)
     lines = [l.strip() for l in (out / "omslam.log").read_text(errors="replace").splitlines() if l.strip()]
     err = next((l for l in reversed(lines) if l.startswith("error:")), lines[-1] if lines else f"exit {cp.returncode}")

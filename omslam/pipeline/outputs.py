@@ -20,6 +20,7 @@ from ..evaluation.metrics import AteResult
 from ..graph.posegraph import write_g2o
 from ..io import write_json, write_text
 from ..trajectory import Trajectory, write_tum
+from . import folder
 from .progress import NO_PROGRESS, ProgressLike
 from .run import RunResult, RunSummary
 
@@ -168,6 +169,7 @@ def write_run_folder(
             warn(f"no mesh: {exc}")
         result.summary.timings["mesh"] = time.perf_counter() - t0
     write_reports(result, evaluation, out)
+    folder.finish(out)
     return result.summary
 
 

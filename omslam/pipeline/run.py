@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import FeatureConfig, GraphConfig, RegistrationConfig, RunConfig, dump_config
+from ..config import FeatureConfig, GraphConfig, RegistrationConfig, RunConfig
 from ..data.frame import Sequence
 from ..errors import ConfigError, InputError
 from ..graph.consensus import CHAIN_KINDS, Chains, Resolution, build_chains, resolve
@@ -26,9 +26,9 @@ from ..graph.filters import EdgeDecision, Rule, gate, rejected_by_gnc
 from ..graph.information import edge_information
 from ..graph.pairs import loop_candidates, odometry_pairs, relocalization_candidates
 from ..graph.posegraph import Edge, GraphResult, optimize
-from ..io import ensure_writable_dir, write_json, write_text
 from ..registration.pairwise import PairResult
 from ..trajectory import Trajectory
+from . import folder
 from .cache import (
     FeatureStore,
     FrameProvider,
@@ -268,24 +268,20 @@ def _timed(timings: dict, name: str):
     timings[name] = time.perf_counter() - t0
 
 
-def prepare_run_folder(conf: RunConfig, seq: Sequence, out: Path, K: np.ndarray | None) -> Path:
-    out = ensure_writable_dir(out)
-    write_text(out / "config.yaml", dump_config(conf))
-    write_json(
-        out / "run.json",
-        {"data": str(Path(seq.root).resolve()), "intrinsics": None if K is None else np.asarray(K).tolist()},
-    )
-    return out
-
-
 def run(
-    conf: RunConfig, sequence: Sequence, out: Path, K: np.ndarray | None = None, progress: ProgressLike = NO_PROGRESS
+    conf: RunConfig,
+    sequence: Sequence,
+    out: Path,
+    K: np.ndarray | None = None,
+    progress: ProgressLike = NO_PROGRESS,
+    force: bool = False,
 ) -> RunResult:
     """Registers the keyframes of ``sequence`` (the full sequence; ``conf`` picks the keyframes)
-    and optimizes their pose graph. ``out`` holds the caches, config.yaml and run.json."""
+    and optimizes their pose graph. ``out`` holds the caches, config.yaml and run.json
+    (``pipeline.folder``: a folder omslam did not make is refused unless ``force``)."""
     t_start = time.perf_counter()
     seq = select_keyframes(sequence, conf)
-    out = prepare_run_folder(conf, sequence, out, K)
+    out = folder.start(conf, seq, out, K, force)
     n = len(seq)
     summary = RunSummary(out, n)
     timings = summary.timings

@@ -1,0 +1,102 @@
+"""A run folder as a unit: ``run.json`` says what made it and whether it finished.
+
+``run.json``: omslam's version, the input (path, intrinsics, a digest of the keyframes' names and
+stamps), the resolved configuration's digest, ``status`` (``running``, ``complete`` or ``failed``
+with the error) and the outputs of a complete run. A run starts by removing the outputs an earlier
+run left (caches stay: they are keyed by what they depend on), so a failed or changed rerun never
+leaves old results beside new ones. A folder that is not empty and holds no ``run.json`` is not
+omslam's: it is refused unless ``force``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..config import RunConfig, dump_config
+from ..data.frame import Sequence
+from ..errors import InputError
+from ..io import ensure_writable_dir, write_json, write_text
+
+RUN_OUTPUTS = (
+    "trajectory.txt",
+    "pose_graph.g2o",
+    "edges.csv",
+    "report.json",
+    "report.md",
+    "trajectory.png",
+    "mesh.ply",
+    "mesh.png",
+    "mesh_report.json",
+)
+# Files a batch job writes beside a run before it starts (omslam.log, job.json): still a fresh folder.
+BATCH_FILES = ("omslam.log", "job.json")
+
+
+def digest(text: str) -> str:
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+def identity(conf: RunConfig, keyframes: Sequence, K: np.ndarray | None) -> dict:
+    """What a run's results depend on, as run.json records it."""
+    frames = "\n".join(f"{r.name} {r.timestamp:.6f}" for r in keyframes.records)
+    return {
+        "omslam": __version__,
+        "data": str(Path(keyframes.root).resolve()),
+        "intrinsics": None if K is None else np.asarray(K).tolist(),
+        "keyframes": len(keyframes),
+        "keyframes_digest": digest(frames),
+        "config_digest": digest(dump_config(conf)),
+    }
+
+
+def read_record(out: Path) -> dict | None:
+    path = out / "run.json"
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return {}
+    return record if isinstance(record, dict) else {}
+
+
+def start(conf: RunConfig, keyframes: Sequence, out: Path, K: np.ndarray | None, force: bool = False) -> Path:
+    """Claim ``out`` for this run: refuse a folder omslam did not make, remove earlier outputs,
+    write config.yaml and run.json (``running``)."""
+    out = Path(out)
+    if out.is_dir() and read_record(out) is None and not force:
+        foreign = [p.name for p in out.iterdir() if p.name not in BATCH_FILES]
+        if foreign:
+            raise InputError(
+                out,
+                f"is not empty and not an omslam run folder (it holds {foreign[0]!r}); "
+                "choose another --out, or pass --force to write into it",
+            )
+    out = ensure_writable_dir(out)
+    for name in RUN_OUTPUTS:
+        (out / name).unlink(missing_ok=True)
+    write_text(out / "config.yaml", dump_config(conf))
+    write_json(out / "run.json", {**identity(conf, keyframes, K), "status": "running", "error": None, "outputs": []})
+    return out
+
+
+def finish(out: Path, error: str | None = None) -> None:
+    """Mark the run ``complete`` with the outputs it wrote, or ``failed`` with ``error`` (nothing
+    happens where the run never started)."""
+    record = read_record(out)
+    if record is None:
+        return
+    record["status"] = "failed" if error else "complete"
+    record["error"] = error
+    record["outputs"] = [] if error else [name for name in RUN_OUTPUTS if (out / name).is_file()]
+    write_json(out / "run.json", record)
+
+
+def is_complete(out: Path) -> bool:
+    record = read_record(out) or {}
+    return record.get("status") == "complete" and (out / "trajectory.txt").is_file()
