@@ -20,8 +20,9 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     help="RGB-D SLAM with object correspondences (ObjectMatch) for low-frame-rate video.",
 )
-console = Console()
-err_console = Console(stderr=True)
+# markup=False: paths, names and trajectory lines the user gave are printed literally, brackets included.
+console = Console(markup=False)
+err_console = Console(stderr=True, markup=False)
 
 
 def _print_version(value: bool) -> None:
@@ -460,7 +461,7 @@ def checkpoints_check_cmd(
         console.print(f"  {line}", highlight=False)
     if len(shown) < len(lines):
         console.print(f"  ... {len(lines) - len(shown)} more (--full)")
-    console.print("loads completely" if info["loads"] else "[bold red]does not load completely[/]")
+    console.print(Text("loads completely") if info["loads"] else Text("does not load completely", style="bold red"))
     if not info["loads"]:
         raise typer.Exit(1)
 

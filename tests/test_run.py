@@ -266,3 +266,14 @@ def test_a_failed_rerun_leaves_no_stale_results(tmp_path):
     assert record["status"] == "failed" and "object ground truth" in record["error"] and record["outputs"] == []
     for name in ("trajectory.txt", "report.json", "report.md", "edges.csv", "pose_graph.g2o"):
         assert not (out / name).exists(), name  # the old results are not left to be taken for this run's
+
+
+def test_user_text_is_printed_literally(tmp_path):
+    """Brackets in a path are not terminal markup: they are printed, not swallowed or parsed."""
+    out = tmp_path / "[bold]run[/]"
+    res = runner.invoke(app, ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--no-mesh", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "[bold]run[/]" in "".join(res.output.split())  # the table title wraps the long path
+    res = runner.invoke(app, ["run", str(tmp_path / "missing[/]x"), "--out", str(out)])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert "missing[/]x:doesnotexist" in "".join(res.output.split())

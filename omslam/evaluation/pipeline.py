@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from rich.console import Console
+from rich.text import Text
 
 from ..errors import ConfigError
 from ..io import write_json
@@ -60,17 +61,16 @@ def evaluate_files(est_path: Path, gt_path: Path, *, json_path=None, plot=None, 
 
 def print_evaluation(console: Console, d: dict, a: AteResult) -> None:
     s = d["settings"]
-    console.print(
-        f"[bold]ATE[/] {s['align']} alignment, {s['association']} association, "
-        f"max diff {s['max_diff']} s, offset {s['offset']} s",
-        highlight=False,
+    settings = (
+        f" {s['align']} alignment, {s['association']} association, max diff {s['max_diff']} s, offset {s['offset']} s"
     )
+    console.print(Text.assemble(("ATE", "bold"), settings), highlight=False)
     console.print(stats_table("", {"ATE (m)": a.stats}))
     if "rpe" in d:
         from .metrics import Stats
 
         r = d["rpe"]
-        console.print(f"[bold]RPE[/] delta {r['delta']:g} {r['delta_unit']}", highlight=False)
+        console.print(Text.assemble(("RPE", "bold"), f" delta {r['delta']:g} {r['delta_unit']}"), highlight=False)
         console.print(stats_table("", {"trans (m)": Stats(**r["trans_m"]), "rot (deg)": Stats(**r["rot_deg"])}))
     for note in d.get("notes", []):
-        console.print(f"[yellow]note:[/] {note}")
+        console.print(Text.assemble(("note:", "yellow"), f" {note}"))
