@@ -63,6 +63,8 @@ FLAGS = {
     "delta": "--delta",
     "delta_unit": "--delta-unit",
     "integrator": "--integrator",
+    "trunc": "--trunc",
+    "depth_max": "--depth-max",
     "voxel": "--voxel",
     "frames": "--frames",
     "fps": "--fps",
@@ -769,6 +771,7 @@ def main() -> None:
     # torch's forward-mode autodiff (the LM energy's Jacobians) scripts its decompositions on first
     # use and warns that torch.jit.script is deprecated: a note for torch's developers, not ours.
     warnings.filterwarnings("ignore", message="`torch.jit.script` is deprecated", category=FutureWarning)
+    warnings.formatwarning = lambda message, *args, **kwargs: f"warning: {message}\n"
     app()
 
 

@@ -86,3 +86,23 @@ def test_version():
 
     res = runner.invoke(app, ["--version"])
     assert res.exit_code == 0 and res.output.strip() == f"omslam {__version__}"
+
+
+def test_sim3_on_a_motionless_estimate_is_refused_not_nan(tmp_path):
+    gt = read_tum(FR1 / "groundtruth.txt")
+    still = Trajectory.from_poses(gt.stamps[:50], np.tile(np.eye(4), (50, 1, 1)))
+    write_tum(tmp_path / "still.txt", still)
+    res = runner.invoke(
+        app,
+        [
+            "eval",
+            str(tmp_path / "still.txt"),
+            str(FR1 / "groundtruth.txt"),
+            "--align",
+            "sim3",
+            "--json",
+            str(tmp_path / "out.json"),
+        ],
+    )
+    assert res.exit_code == 2 and "--align: sim3 needs an estimate that moves" in res.output
+    assert not (tmp_path / "out.json").exists()

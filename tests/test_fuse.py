@@ -111,3 +111,13 @@ def test_fuse_run_folder_and_compare_gt(demo_run, tmp_path):
     assert a["aligned"] and a["fscore"] > 0.9 and a["chamfer_m"] < 0.03
     res = runner.invoke(app, ["fuse", str(tmp_path)])
     assert res.exit_code == 2 and "run.json" in res.output
+
+
+@pytest.mark.parametrize("flag, value", [("--voxel", "-0.01"), ("--trunc", "0"), ("--depth-max", "nan")])
+def test_nonpositive_fusion_sizes_are_refused(tmp_path, flag, value):
+    res = runner.invoke(
+        app,
+        ["fuse", str(FR1), "--trajectory", str(FR1 / "groundtruth.txt"), "--out", str(tmp_path / "m.ply"), flag, value],
+    )
+    assert res.exit_code == 2 and f"{flag}: must be a positive number" in res.output
+    assert not (tmp_path / "m.ply").exists()

@@ -277,3 +277,22 @@ def test_user_text_is_printed_literally(tmp_path):
     res = runner.invoke(app, ["run", str(tmp_path / "missing[/]x"), "--out", str(out)])
     assert res.exit_code == 2 and "Traceback" not in res.output
     assert "missing[/]x:doesnotexist" in "".join(res.output.split())
+
+
+def test_a_broken_cache_entry_is_recomputed_with_a_warning(tmp_path):
+    from omslam.pipeline.cache import CacheWarning
+
+    full = open_sequence(FR1)
+    first = run_folder(sift_conf(), full, tmp_path / "r")
+    trajectory = (tmp_path / "r" / "trajectory.txt").read_text()
+    feature = sorted((tmp_path / "r" / "cache" / "features").rglob("*.npz"))[0]
+    pair = sorted((tmp_path / "r" / "cache" / "pairs").rglob("*.json"))[0]
+    feature.write_bytes(feature.read_bytes()[:100])  # a kill in the middle of someone else's copy
+    pair.write_text(pair.read_text()[:50])
+    with pytest.warns(CacheWarning) as caught:
+        again = run_folder(sift_conf(), full, tmp_path / "r")
+    named = " ".join(str(w.message) for w in caught)
+    assert str(feature) in named and str(pair) in named
+    assert again.pairs_cached == first.pairs_tried - 1
+    assert (tmp_path / "r" / "trajectory.txt").read_text() == trajectory
+    assert run_folder(sift_conf(), full, tmp_path / "r").pairs_cached == first.pairs_tried  # healed

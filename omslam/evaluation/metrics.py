@@ -99,6 +99,9 @@ def match(
 
 def ate(m: Matched, align_method: str = "se3") -> AteResult:
     gt_P, est_P = m.gt.poses(), m.est.poses()
+    if align_method == "sim3" and np.ptp(m.est.positions, axis=0).max() < 1e-9:
+        # A scale fit to a motionless estimate divides by zero (NaN): there is no scale to find.
+        raise ConfigError("align", "sim3 needs an estimate that moves; this one stands still (use se3)")
     al = align(est_P, gt_P, align_method)
     est_aligned = al.apply_points(m.est.positions)
     errors = np.linalg.norm(est_aligned - m.gt.positions, axis=1)

@@ -32,6 +32,10 @@ class FuseConfig:
 
 class Integrator:
     def __init__(self, conf: FuseConfig, K: np.ndarray, width: int, height: int):
+        for name in ("voxel", "trunc", "depth_max"):
+            value = getattr(conf, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ConfigError(name, f"must be a positive number of metres, got {value}")
         if conf.integrator not in INTEGRATORS:
             raise ConfigError("integrator", f"unknown integrator {conf.integrator!r}; choose scalable or vbg")
         self.conf, self.K = conf, K

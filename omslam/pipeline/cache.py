@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import warnings
+import zipfile
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import asdict
@@ -22,6 +24,11 @@ from ..data.frame import Sequence
 from ..features import Features, extract, feature_key, matcher_settings
 from ..io import atomic_path, write_json
 from ..registration.pairwise import FrameData, PairResult, prepare_frame, register_pair
+
+
+class CacheWarning(UserWarning):
+    """A cache entry that does not load (a truncated or foreign file): it is recomputed."""
+
 
 # Bumped whenever what a cached PairResult holds changes (2: the overlap the pose predicts), so a
 # cache written by an older omslam is never read as if it held the new fields.
@@ -79,8 +86,11 @@ class FeatureStore:
         """Cached features of frame ``name``; ``color()`` decodes the image only when needed."""
         p = self.path(name)
         if p is not None and p.is_file():
-            with np.load(p) as d:
-                return Features.from_npz(d)
+            try:
+                with np.load(p) as d:
+                    return Features.from_npz(d)
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+                warnings.warn(f"{p}: cache entry does not load; recomputed", CacheWarning, stacklevel=2)
         f = extract(color(), self.conf)
         if p is not None:
             with atomic_path(p) as tmp:
@@ -100,7 +110,11 @@ class PairStore:
         p = self.path(a, b, context)
         if p is None or not p.is_file():
             return None
-        return PairResult.from_dict(json.loads(p.read_text()))
+        try:
+            return PairResult.from_dict(json.loads(p.read_text()))
+        except (ValueError, TypeError, KeyError, AttributeError, UnicodeDecodeError):  # a truncated or foreign file
+            warnings.warn(f"{p}: cache entry does not load; registered again", CacheWarning, stacklevel=2)
+            return None
 
     def put(self, a: str, b: str, context: str, r: PairResult) -> None:
         p = self.path(a, b, context)
