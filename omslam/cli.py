@@ -369,6 +369,8 @@ def pairs_cmd(
 
     if not pairs.is_file():
         raise OmslamError(pairs, "pairs file is missing")
+    if json_path is not None and json_path.is_dir():  # refused before the work, not after it
+        raise OmslamError(json_path, "is a folder: give the path of a file to write")
     specs = parse_pairs(pairs.read_text(), pairs)
     layout_probe = data if specs[0].scene is None else data / specs[0].scene
     conf = build_config(

@@ -35,6 +35,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     would hide results from the other users of a shared machine), is flushed to disk before the
     rename, and the folder after it, so a crash leaves the old file or the new one, never a part."""
     path = Path(path)
+    if path.is_dir():
+        raise OmslamError(path, "is a folder: give the path of a file to write")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp", dir=path.parent)

@@ -106,3 +106,11 @@ def test_sim3_on_a_motionless_estimate_is_refused_not_nan(tmp_path):
     )
     assert res.exit_code == 2 and "--align: sim3 needs an estimate that moves" in res.output
     assert not (tmp_path / "out.json").exists()
+
+
+def test_an_output_path_that_is_a_folder_is_an_error_not_a_traceback(est_file, tmp_path):
+    (tmp_path / "out.json").mkdir()
+    res = runner.invoke(
+        app, ["eval", str(est_file), str(FR1 / "groundtruth.txt"), "--json", str(tmp_path / "out.json")]
+    )
+    assert res.exit_code == 2 and "is a folder" in res.output and "Traceback" not in res.output

@@ -184,3 +184,12 @@ def test_scannet_export(tmp_path):
     assert f.color.shape == (48, 64, 3)  # colour resized to depth resolution
     np.testing.assert_array_equal(f.depth, depths[0] / np.float32(1000))
     assert s.records[1].timestamp == pytest.approx(1 / 30)
+
+
+@pytest.mark.parametrize("fx", [0.0, float("nan")])
+def test_sens_header_intrinsics_are_checked(tmp_path, fx):
+    colors, depths, poses = make_frames()
+    path = tmp_path / "s.sens"
+    write_sens(path, colors, depths, poses, np.array([[fx, 0, 32], [0, 50, 24], [0, 0, 1]]))
+    with pytest.raises(OmslamError, match="header's depth intrinsics.*positive focal lengths"):
+        open_sequence(path)

@@ -40,6 +40,11 @@ def parse_intrinsics_text(text: str, path: str | Path) -> np.ndarray:
         K = np.array(values).reshape(n, n)[:3, :3]
     else:
         raise OmslamError(path, f"intrinsics need 4, 9 or 16 numbers, found {len(values)}")
+    return check_intrinsics(K, path)
+
+
+def check_intrinsics(K: np.ndarray, path: str | Path) -> np.ndarray:
+    """``K`` if it is a usable pinhole matrix, else a one-line error naming where it came from."""
     if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise OmslamError(path, "intrinsics must be finite with positive focal lengths")
     return K

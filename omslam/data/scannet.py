@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import OmslamError
 from .frame import FrameRecord, Sequence
 from .images import read_color, read_depth
-from .intrinsics import read_intrinsics_file
+from .intrinsics import check_intrinsics, read_intrinsics_file
 
 DEPTH_SCALE = 1000.0
 FPS = 30.0
@@ -203,7 +203,7 @@ def open_sens(path: str | Path, K: np.ndarray | None = None) -> Sequence:
     path = Path(path)
     header, index = read_sens_index(path)
     if K is None:
-        K = header.intrinsic_depth[:3, :3].copy()
+        K = check_intrinsics(header.intrinsic_depth[:3, :3].copy(), f"{path} (header's depth intrinsics)")
     use_stamps = any(fr.stamp_color for fr in index)
     records = [
         FrameRecord(k, (fr.stamp_color / 1e6) if use_stamps else k / FPS, str(k), _valid_pose(fr.pose))
