@@ -9,7 +9,7 @@ from omslam.data import open_sequence
 from omslam.data.frame import Frame
 from omslam.features import extract
 from omslam.geometry import make_pose, pose_error, relative
-from omslam.graph.filters import Rule, decide
+from omslam.graph.filters import Rule, gate
 from omslam.objects.matching import match_objects
 from omslam.objects.observation import ObjectObservation, sample
 from omslam.objects.sources import Perturbed, Scan2CADTruth, SynthTruth
@@ -85,11 +85,11 @@ def test_object_filters_reject_far_or_degenerate_objects():
     conf = GraphConfig(loop_filters=True, chain_check=False, min_fitness_ratio=0)
     base = dict(i=0, j=5, T_ij=make_pose(np.eye(3), [0.3, 0, 0]), success=True, used_objects=True)
     far = PairResult(**base, objects=[{"class": "sofa", "extent": [1, 1, 1], "z_i": 3.0, "z_j": 2.6}])
-    assert not decide(0, 5, far, conf).accepted and decide(0, 5, far, conf).rule is Rule.OBJECT_FILTER
+    assert not gate(0, 5, far, conf).accepted and gate(0, 5, far, conf).rule is Rule.OBJECT_FILTER
     flat = PairResult(**base, objects=[{"class": "sofa", "extent": [1, 0.01, 1], "z_i": 1.0, "z_j": 1.2}])
-    assert not decide(0, 5, flat, conf).accepted
+    assert not gate(0, 5, flat, conf).accepted
     good = PairResult(**base, objects=[{"class": "sofa", "extent": [1, 0.5, 1], "z_i": 1.9, "z_j": 3.0}])
-    assert decide(0, 5, good, conf).accepted
+    assert gate(0, 5, good, conf).accepted
 
 
 def _obs(instance, symmetry="none", cls="chair", n=40):

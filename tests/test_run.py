@@ -14,6 +14,7 @@ from omslam.data import open_sequence
 from omslam.geometry import make_pose
 from omslam.graph.posegraph import Edge, optimize
 from omslam.pipeline import run as run_mod
+from omslam.pipeline.folder import RUN_OUTPUTS
 from omslam.pipeline.outputs import write_run_folder
 from omslam.pipeline.run import run
 from omslam.trajectory import read_tum
@@ -40,18 +41,9 @@ def test_end_to_end_fr1_desk9_aliked(demo_run):
     (peers.md) and a motionless camera 3.6 cm; 1 cm separates working from broken with margin.
     """
     out, output = demo_run
-    for name in (
-        "trajectory.txt",
-        "config.yaml",
-        "pose_graph.g2o",
-        "edges.csv",
-        "report.json",
-        "report.md",
-        "trajectory.png",
-        "mesh.ply",
-        "mesh.png",
-    ):
+    for name in ("config.yaml", "run.json", *RUN_OUTPUTS):  # every output a complete run lists
         assert (out / name).is_file(), name
+    assert json.loads((out / "run.json").read_text())["outputs"] == list(RUN_OUTPUTS)
     traj = read_tum(out / "trajectory.txt")
     assert len(traj) == 5
     seq = open_sequence(FR1)
@@ -206,7 +198,7 @@ def test_pairs_command(tmp_path):
 def test_loop_closure_must_agree_with_the_chain():
     from omslam.config import GraphConfig
     from omslam.graph.consensus import build_chains
-    from omslam.graph.filters import Rule, decide
+    from omslam.graph.filters import Rule, check_chain, gate
     from omslam.registration.pairwise import PairResult
 
     step = make_pose(np.eye(3), [0.1, 0, 0])
@@ -218,8 +210,8 @@ def test_loop_closure_must_agree_with_the_chain():
     agree = PairResult(1, 5, expected @ make_pose(np.eye(3), [0.05, 0, 0]), True)
     far = PairResult(1, 5, make_pose(np.eye(3), [-0.6, 0.3, 0]), True)
     path, turn = cum[5] - cum[1]
-    assert decide(1, 5, agree, conf, expected, path, turn).accepted
-    d = decide(1, 5, far, conf, expected, path, turn)
+    assert check_chain(gate(1, 5, agree, conf), agree, expected, path, turn, conf).accepted
+    d = check_chain(gate(1, 5, far, conf), far, expected, path, turn, conf)
     assert not d.accepted and d.rule is Rule.CHAIN_CONSISTENCY and d.message.startswith("chain consistency")
 
 

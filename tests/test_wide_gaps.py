@@ -65,7 +65,7 @@ def test_consecutive_keyframes_that_share_nothing_still_give_a_trajectory(sweep,
     assert result.summary.registered == len(seq) and not result.summary.unregistered
     # The camera turns where it stands, so ATE says little (a motionless estimate scores 3.3 cm, this
     # run 4.5 cm): the test is on rotation. Measured: every keyframe within 6.5 deg of the truth;
-    # the constant-velocity back end that this replaced put 10 of 15 keyframes 45-103 deg off.
+    # the constant-velocity back end that this replaced put 12 of 15 keyframes 45-103 deg off.
     assert evaluate_result(result, groundtruth(seq)).ate.stats.rmse < 0.08
     est = result.trajectory.poses()
     truth = np.stack([r.pose for r in seq.records])

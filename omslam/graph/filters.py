@@ -123,20 +123,3 @@ def check_chain(
         return d
     message = f"chain consistency: {dt:.2f} m / {dr:.0f} deg off the chain (allowed {max_t:.2f} m / {max_r:.0f} deg)"
     return replace(d, accepted=False, certain=False, rule=Rule.CHAIN_CONSISTENCY, message=message)
-
-
-def decide(
-    i: int,
-    j: int,
-    r: PairResult,
-    conf: GraphConfig,
-    expected: np.ndarray | None = None,
-    path_m: float = 0.0,
-    turn_deg: float = 0.0,
-) -> EdgeDecision:
-    """``gate``, then for a loop closure with the chain's relative pose ``expected`` (and its travel
-    between i and j) the chain check."""
-    d = gate(i, j, r, conf)
-    if expected is None or j == i + 1:
-        return d
-    return check_chain(d, r, expected, path_m, turn_deg, conf)

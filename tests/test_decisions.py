@@ -1,0 +1,76 @@
+"""Edge decisions on constructed registrations: the gate's fitness-vs-overlap rule and the joins
+between chains (agreement, a weak single edge, two placements)."""
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from omslam.config import GraphConfig
+from omslam.geometry import make_pose, relative
+from omslam.graph.consensus import resolve
+from omslam.graph.filters import Rule, gate
+from omslam.registration.pairwise import PairResult
+
+
+def test_fitness_is_judged_against_the_overlap_the_pose_predicts():
+    conf = GraphConfig()
+    T = make_pose(np.eye(3), [0.3, 0, 0])
+    low_overlap = PairResult(0, 5, T, True, icp_fitness=0.08, overlap=0.15)  # right pose, little overlap
+    assert gate(0, 5, low_overlap, conf).accepted  # an absolute 0.3 fitness gate rejected this
+    short = PairResult(0, 5, T, True, icp_fitness=0.2, overlap=0.9)  # the pose predicts 90 %, ICP finds 20 %
+    d = gate(0, 5, short, conf)
+    assert not d.accepted and d.rule is Rule.ICP_OVERLAP
+
+
+def _poses(n):
+    return [make_pose(Rotation.from_euler("z", 20 * k, degrees=True).as_matrix(), [0.2 * k, 0, 0]) for k in range(n)]
+
+
+def _case(loops, n=6, inliers=50):
+    """A chain 0..n-2 of odometry edges, keyframe n-1 reached only by ``loops``: pair -> T_ij."""
+    P = _poses(n)
+    results = {
+        (k, k + 1): PairResult(k, k + 1, relative(P[k], P[k + 1]), True, inliers={"keypoints": 100})
+        for k in range(n - 2)
+    }
+    results[(n - 2, n - 1)] = PairResult(n - 2, n - 1, np.eye(4), False, "no matches")
+    for (i, j), T in loops.items():
+        results[(i, j)] = PairResult(i, j, T, True, inliers={"keypoints": inliers})
+    conf = GraphConfig(min_fitness_ratio=0)
+    gated = {p: gate(p[0], p[1], r, conf) for p, r in results.items()}
+    return P, resolve(n, results, gated, conf)
+
+
+FLIP = make_pose(Rotation.from_euler("y", 180, degrees=True).as_matrix(), [0.0, 0, 2.0])
+
+
+def test_agreeing_edges_join_and_a_stray_one_is_rejected():
+    P = _poses(6)
+    right = {(k, 5): relative(P[k], P[5]) for k in (0, 1, 2)}
+    P, res = _case({**right, (3, 5): relative(P[3], P[5]) @ FLIP})
+    assert 5 in res.registered
+    assert all(res.decisions[p].accepted and res.decisions[p].rule is Rule.JOIN for p in right)
+    assert res.decisions[(3, 5)].rule is Rule.JOIN_DISAGREES and not res.decisions[(3, 5)].accepted
+    np.testing.assert_allclose(relative(res.initial[0], res.initial[5]), relative(P[0], P[5]), atol=1e-9)
+
+
+def test_a_keyframe_placed_two_ways_is_left_unregistered():
+    """A symmetric object seen from its two sides: two edges say one place, two say another."""
+    P = _poses(6)
+    loops = {
+        (0, 5): relative(P[0], P[5]),
+        (1, 5): relative(P[1], P[5]),
+        (2, 5): relative(P[2], P[5]) @ FLIP,
+        (3, 5): relative(P[3], P[5]) @ FLIP,
+    }
+    _, res = _case(loops)
+    assert 5 not in res.registered
+    assert all(res.decisions[p].rule is Rule.JOIN_AMBIGUOUS and not res.decisions[p].accepted for p in loops)
+
+
+def test_one_weak_edge_does_not_join_but_one_strong_edge_does():
+    P = _poses(6)
+    weak = {(2, 5): relative(P[2], P[5])}
+    _, res = _case(weak, inliers=6)
+    assert 5 not in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN_UNVERIFIED
+    _, res = _case(weak, inliers=60)
+    assert 5 in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN
