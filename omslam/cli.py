@@ -11,7 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 from rich.text import Text
 
-from .errors import ConfigError, OmslamError
+from .errors import ConfigError, OmslamError, UntrustedCheckpoint
 from .pipeline.configure import build_config
 
 app = typer.Typer(
@@ -71,6 +71,7 @@ FLAGS = {
     "layout": "--layout",
     "path": "--path",
     "size": "--width/--height",
+    "speed": "--speed",
     "pairs": "--pairs",
     "optimizer": "--optimizer",
     "network_preset": "--preset",
@@ -88,6 +89,9 @@ def error_line(exc: OmslamError) -> str:
     if isinstance(exc, ConfigError):
         where = FLAGS.get(exc.field, f"setting {exc.field}")
         return f"{where}: {exc.problem}"
+    if isinstance(exc, UntrustedCheckpoint):
+        # Every command that loads a user's checkpoint has this flag; train converts the error.
+        return f"{exc}. Pass --trust-checkpoint only if you trust where it came from"
     return str(exc)
 
 

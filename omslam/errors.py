@@ -33,3 +33,8 @@ class ConfigError(OmslamError):
     def __init__(self, field: str, problem: str):
         self.field = field
         super().__init__(field, problem)
+
+
+class UntrustedCheckpoint(InputError):
+    """A checkpoint whose unpickling would run code (it holds objects, not only tensors); loading it
+    needs the ``objects.trust_checkpoint`` setting."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -53,6 +54,26 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+# The name atomic_path gives its temporary file: ".<name>.<8 random characters><suffix>".
+_TEMPORARY = re.compile(r"\.(?P<name>.+)\.[a-z0-9_]{8}(?P<suffix>\.[^.]+)")
+
+
+def is_temporary(path: Path) -> bool:
+    """A file atomic_path left behind when its process was killed between writing and renaming."""
+    m = _TEMPORARY.fullmatch(path.name)
+    return m is not None and (m["suffix"] == ".tmp" or m["name"].endswith(m["suffix"]))
+
+
+def remove_temporaries(folder: Path) -> list[Path]:
+    """Delete what killed writers left in ``folder`` and below (only call it on omslam's own folders)."""
+    removed = []
+    for p in sorted(Path(folder).rglob(".*")):
+        if p.is_file() and is_temporary(p):
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
 
 
 def write_text(path: str | Path, text: str) -> None:

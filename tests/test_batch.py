@@ -23,8 +23,22 @@ def manifest(tmp_path_factory):
         f"desk,{FR1},2,--matcher sift --no-mesh\n"
         f"synth,{syn},1,--matcher sift --no-mesh\n"
         f"broken,{root / 'no_such_sequence'},1,--no-mesh\n"
+        # rows that cannot run: each is a failed job in the summary and the others still run
+        f'quote,{FR1},2,"--matcher \'sift --no-mesh"\n'
+        f"summary.csv,{FR1},2,--no-mesh\n"
+        "nodata,,1,\n"
+        f"badstride,{FR1},x,\n"
+        f"desk,{FR1},3,--no-mesh\n"
     )
     return m
+
+
+BAD_ROWS = {
+    "quote": "options cannot be parsed (No closing quotation)",
+    "summary.csv": "is taken by batch's summary files",
+    "nodata": "missing data",
+    "badstride": "stride 'x' is not a whole number",
+}
 
 
 def rows(path):
@@ -39,6 +53,10 @@ def test_batch_runs_skips_and_reports(manifest, tmp_path):
     assert s["desk"]["status"] == "ok" and float(s["desk"]["ate_rmse_m"]) < 0.02
     assert s["synth"]["status"] == "ok" and int(s["synth"]["frames"]) == 4
     assert s["broken"]["status"] == "failed" and "does not exist" in s["broken"]["error"]
+    for name, problem in BAD_ROWS.items():
+        assert s[name]["status"] == "failed" and problem in s[name]["error"], s[name]
+    assert not (out / "quote").exists() and (out / "summary.csv").is_file()
+    assert s["row-8"]["status"] == "failed" and "name 'desk' is already job 1's" in s["row-8"]["error"]
     md = (out / "summary.md").read_text().splitlines()
     desk_row = next(line for line in md if line.startswith("| desk |"))
     assert f"| {float(s['desk']['ate_rmse_m']) * 100:.2f} |" in desk_row and "| ok |" in desk_row
@@ -52,10 +70,29 @@ def test_batch_runs_skips_and_reports(manifest, tmp_path):
         runner.invoke(app, ["batch", str(manifest), "--out", str(out), "--shard", f"{i}/2"])
     res = runner.invoke(app, ["batch", str(manifest), "--out", str(out), "--merge"])
     merged = rows(out / "summary.csv")
-    assert set(merged) == {"desk", "synth", "broken"}
+    assert set(merged) == {"desk", "synth", "broken", "row-8", *BAD_ROWS}
     for name in merged:
         assert merged[name]["ate_rmse_m"] == s[name]["ate_rmse_m"]
-        assert merged[name]["status"] == ("failed" if name == "broken" else "skipped")
+        assert merged[name]["status"] == ("skipped" if name in ("desk", "synth") else "failed")
+    # Run again, not skipped: a finished job whose report.json was damaged (not reported from the
+    # damage), and a job whose row changed (another stride).
+    (out / "synth" / "report.json").write_text('{"summary": {"ate_rmse_m": ')
+    changed = manifest.parent / "changed.csv"
+    changed.write_text(manifest.read_text().replace(f"desk,{FR1},2,", f"desk,{FR1},4,", 1))
+    res = runner.invoke(app, ["batch", str(changed), "--out", str(out), "--jobs", "2"])
+    s3 = rows(out / "summary.csv")
+    assert s3["synth"]["status"] == "ok" and s3["synth"]["ate_rmse_m"] == s["synth"]["ate_rmse_m"], res.output
+    assert s3["desk"]["status"] == "ok" and s3["desk"]["frames"] == "3", res.output
+
+
+def test_one_bad_row_in_the_environment_or_a_shard_summary_is_one_line(manifest, tmp_path, monkeypatch):
+    monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "x")
+    res = runner.invoke(app, ["batch", str(manifest), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "SLURM_ARRAY_TASK_ID: is 'x' in the environment" in res.output, res.output
+    monkeypatch.delenv("SLURM_ARRAY_TASK_ID")
+    (tmp_path / "o" / "summary-shard-0-of-2.csv").write_text("name,status\nx\n")
+    res = runner.invoke(app, ["batch", str(manifest), "--out", str(tmp_path / "o"), "--merge"])
+    assert res.exit_code == 2 and "summary-shard-0-of-2.csv: not a batch summary" in res.output, res.output
 
 
 def test_shards_partition(manifest):
@@ -87,21 +124,10 @@ def test_grid_and_yaml(tmp_path):
     y.write_text("jobs:\n  - {name: one, data: x, stride: 3}\ngrid:\n  data: [y]\n  robust: [gnc, cauchy]\n")
     names = [j.name for j in read_manifest(y)]
     assert names == ["one", "y-robustgnc", "y-robustcauchy"]
-    bad = tmp_path / "bad.csv"
-    bad.write_text("name,data\none,x\none,y\n")
-    with pytest.raises(OmslamError, match="unique"):
-        read_manifest(bad)
-
-
-def test_a_job_whose_options_changed_runs_again(tmp_path):
-    m = tmp_path / "jobs.csv"
-    m.write_text(f"name,data,stride,options\ndesk,{FR1},2,--matcher sift --no-mesh\n")
-    out = tmp_path / "out"
-    assert runner.invoke(app, ["batch", str(m), "--out", str(out)]).exit_code == 0
-    assert rows(out / "summary.csv")["desk"]["status"] == "ok"
-    assert runner.invoke(app, ["batch", str(m), "--out", str(out)]).exit_code == 0
-    assert rows(out / "summary.csv")["desk"]["status"] == "skipped"
-    m.write_text(f"name,data,stride,options\ndesk,{FR1},4,--matcher sift --no-mesh\n")  # another stride
-    assert runner.invoke(app, ["batch", str(m), "--out", str(out)]).exit_code == 0
-    s = rows(out / "summary.csv")["desk"]
-    assert s["status"] == "ok" and s["frames"] == "3"
+    for text, problem in (("jobs: {name: one, data: x}\n", "'jobs:' must be a list"), ("grid: [1]\n", "mapping")):
+        y.write_text(text)
+        with pytest.raises(OmslamError, match=problem):
+            read_manifest(y)
+    y.write_text("jobs:\n  - just a string\n  - {name: two, data: x}\n")
+    first, second = read_manifest(y)
+    assert "expected a mapping" in first.problem and not second.problem

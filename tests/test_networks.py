@@ -265,9 +265,27 @@ def test_checkpoints_needing_code_are_refused_unless_trusted(tmp_path):
     assert runner.invoke(app, ["checkpoints", "check", str(path), "--trust-checkpoint"]).exit_code == 0
 
 
+def test_resume_from_a_foreign_last_pth_names_the_file_not_a_flag_train_lacks(tiny_synth, tmp_path):
+    out = tmp_path / "noc"
+    out.mkdir()
+    torch.save({"model": {}, "extra": NotATensor()}, out / "last.pth", pickle_module=pickle)
+    res = runner.invoke(app, ["train", "noc", str(tiny_synth), "--out", str(out), "--resume", "--iterations", "2"])
+    assert res.exit_code == 2 and "last.pth: was not written by omslam train" in res.output, res.output
+    assert "--trust-checkpoint" not in res.output and "Traceback" not in res.output
+
+
 def test_bad_checkpoint_files_give_one_line_errors(tmp_path):
     junk = tmp_path / "junk.pth"
     junk.write_bytes(b"not a torch file")
+    noise = tmp_path / "noise.pth"
+    noise.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    empty = tmp_path / "empty.pth"
+    empty.write_bytes(b"")
+    for bad in (junk, noise, empty):
+        # Corrupt bytes are not "a checkpoint that needs code": no --trust-checkpoint advice.
+        res = runner.invoke(app, ["checkpoints", "check", str(bad)])
+        assert res.exit_code == 2 and "not a readable torch checkpoint" in res.output, res.output
+        assert "arbitrary code" not in res.output and "trust" not in res.output
     for argv in (["checkpoints", "check", str(junk)], ["checkpoints", "check", str(tmp_path / "nope.pth")]):
         res = runner.invoke(app, argv)
         assert res.exit_code == 2 and "Traceback" not in res.output

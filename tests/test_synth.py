@@ -123,11 +123,21 @@ def test_deterministic(tmp_path):
 
 @pytest.mark.parametrize(
     "args, msg",
-    [(["--frames", "-3"], "at least 1"), (["--layout", "x"], "unknown layout"), (["--fps", "0"], "positive")],
+    [
+        (["--frames", "-3"], "at least 1"),
+        (["--layout", "x"], "unknown layout"),
+        (["--fps", "0"], "positive"),
+        (["--fps", "inf"], "--fps: must be a positive finite number"),
+        (["--speed", "nan"], "--speed: must be a finite number >= 0, got nan"),
+        (["--speed", "-1"], "--speed: must be a finite number >= 0"),
+        (["--width", "100000", "--height", "100000"], "--width/--height: images must be at most 4096x4096"),
+        (["--frames", "1000000000"], "--frames: at most 100000"),
+    ],
 )
 def test_bad_arguments(tmp_path, args, msg):
     res = CliRunner().invoke(app, ["synth", str(tmp_path / "o"), *args])
-    assert res.exit_code == 2 and msg in res.output
+    assert res.exit_code == 2 and msg in res.output, res.output
+    assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
 def test_unwritable_output(tmp_path):

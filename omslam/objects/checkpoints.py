@@ -26,7 +26,7 @@ import torch
 import yaml
 from torch import Tensor, nn
 
-from ..errors import OmslamError
+from ..errors import OmslamError, UntrustedCheckpoint
 from ..io import atomic_path
 
 FORMAT = "omslam-checkpoint"
@@ -68,6 +68,15 @@ class LoadReport:
 # ---------------------------------------------------------------------------------------------- reading
 
 
+def _load_failure(e: Exception) -> str:
+    """The informative part of torch.load's failure: the unpickler's own complaint, not its advice."""
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    detail = next((line for line in lines if line.startswith("Unsupported")), None)
+    if detail is None and lines and not lines[0].startswith("Weights only load failed"):
+        detail = lines[0]
+    return (detail or type(e).__name__)[:100]
+
+
 def read(path: str | Path, trust: bool = False) -> dict:
     """The checkpoint's top-level dict, loaded without running code unless ``trust``."""
     path = Path(path)
@@ -79,14 +88,15 @@ def read(path: str | Path, trust: bool = False) -> dict:
         obj = torch.load(path, map_location="cpu", weights_only=not trust)
     except Exception as e:  # noqa: BLE001 - torch raises several types for bad pickles
         text = str(e)
-        if not trust and ("weights_only" in text or "Unsupported global" in text or "Unpickl" in type(e).__name__):
-            raise OmslamError(
-                path,
-                "needs arbitrary code to unpickle (it holds more than tensors); refused. "
-                "Pass --trust-checkpoint only if you trust where it came from",
+        # Only a pickle that names a class or function needs code; random bytes, text, a truncated
+        # or empty file fail on an opcode or the archive and are simply not checkpoints.
+        needs = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+        if not trust and needs:
+            raise UntrustedCheckpoint(
+                path, f"needs arbitrary code to unpickle (it holds a {needs.group(1)}, not only tensors); refused"
             ) from None
         raise OmslamError(
-            path, f"not a readable torch checkpoint ({text.splitlines()[0][:120] if text else type(e).__name__})"
+            path, f"not a readable torch checkpoint (corrupt, truncated or another format: {_load_failure(e)})"
         ) from None
     if isinstance(obj, dict) and all(isinstance(v, Tensor) for v in obj.values()) and obj:
         obj = {"model": obj}

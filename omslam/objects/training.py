@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import yaml
 
-from ..errors import ConfigError, OmslamError
+from ..errors import ConfigError, InputError, OmslamError, UntrustedCheckpoint
 from ..geometry import backproject
 from ..io import write_json, write_text
 from . import checkpoints
@@ -279,7 +279,14 @@ def train(
     step, history = 0, []
     last = out / "last.pth"
     if resume and last.is_file():
-        ck = checkpoints.read(last)
+        try:
+            ck = checkpoints.read(last)
+        except UntrustedCheckpoint:
+            # omslam train writes only tensors and plain values, so this file came from elsewhere.
+            raise InputError(
+                last,
+                "was not written by omslam train (it needs code to unpickle); remove it or train into a new folder",
+            ) from None
         if ck.get("kind") != conf.network:
             raise OmslamError(last, f"holds a {ck.get('kind')} network, not {conf.network}")
         model = type(model)(type(model.conf).from_dict(ck["config"]))

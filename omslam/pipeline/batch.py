@@ -13,12 +13,13 @@ import io
 import itertools
 import json
 import os
+import re
 import shlex
 import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import yaml
@@ -56,6 +57,7 @@ class Job:
     stride: int | None = None
     options: str = ""
     setting: str = ""  # the grid setting this job belongs to (for the ablation table)
+    problem: str = ""  # why the manifest row cannot run: the job is reported failed, the others run
 
     def command(self, out: Path) -> list[str]:
         cmd = [sys.executable, "-m", "omslam", "run", self.data, "--out", str(out)]
@@ -64,19 +66,44 @@ class Job:
         return cmd + shlex.split(self.options)
 
 
-def _job(d: dict, where: str, row: int) -> Job:
+# Names that are batch's own files in DIR (a job folder there would clash with them).
+RESERVED = re.compile(r"summary(\.csv|\.md|-shard-.*)?", re.IGNORECASE)
+
+
+def _name_problem(name: str) -> str:
+    if not name or name in (".", "..") or name.startswith("."):
+        return f"name {name!r} cannot be a folder name (empty or starting with a dot)"
+    if any(c in name for c in "/\\\0"):
+        return f"name {name!r} cannot be a folder name (it holds a path separator)"
+    if RESERVED.fullmatch(name):
+        return f"name {name!r} is taken by batch's summary files"
+    return ""
+
+
+def _job(d: object, row: int) -> Job:
+    """One manifest row as a job; a row that cannot run becomes a job with its ``problem``."""
+    if not isinstance(d, dict):
+        return Job(f"row-{row}", "", problem=f"job {row}: expected a mapping of name, data, stride, options")
+    name = str(d.get("name") or "").strip() or f"row-{row}"
+    data, options, setting = (str(d.get(k) or "") for k in ("data", "options", "setting"))
+
+    def bad(problem: str, stride: int | None = None) -> Job:
+        return Job(name, data, stride, options, setting, problem=f"job {row}: {problem}")
+
     missing = [k for k in ("name", "data") if not d.get(k)]
     if missing:
-        raise OmslamError(where, f"job {row}: missing {', '.join(missing)}")
-    name = str(d["name"])
-    if "/" in name or name.startswith(".") or name in ("summary", ""):
-        raise OmslamError(where, f"job {row}: name {name!r} cannot be a folder name")
-    stride = d.get("stride")
+        return bad(f"missing {', '.join(missing)}")
+    if problem := _name_problem(name):
+        return bad(problem)
     try:
-        stride = None if stride in (None, "") else int(stride)
+        stride = None if d.get("stride") in (None, "") else int(d["stride"])
     except (TypeError, ValueError):
-        raise OmslamError(where, f"job {row}: stride {stride!r} is not a whole number") from None
-    return Job(name, str(d["data"]), stride, str(d.get("options") or ""), str(d.get("setting") or ""))
+        return bad(f"stride {d.get('stride')!r} is not a whole number")
+    try:
+        shlex.split(options)
+    except ValueError as e:
+        return bad(f"options cannot be parsed ({e})", stride)
+    return Job(name, data, stride, options, setting)
 
 
 def expand_grid(grid: dict, where: str) -> list[Job]:
@@ -101,9 +128,14 @@ def expand_grid(grid: dict, where: str) -> list[Job]:
 
 
 def read_manifest(path: Path) -> list[Job]:
+    """The manifest's jobs in order. A malformed manifest is an error; a bad row is a job whose
+    ``problem`` says why, so that the other jobs still run and the summary lists it as failed."""
     if not path.is_file():
         raise OmslamError(path, "manifest is missing")
-    text = path.read_text()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise OmslamError(path, "not a text file (expected UTF-8 CSV or YAML)") from None
     if path.suffix.lower() in (".yaml", ".yml"):
         try:
             doc = yaml.safe_load(text) or {}
@@ -113,21 +145,43 @@ def read_manifest(path: Path) -> list[Job]:
             doc = {"jobs": doc}
         if not isinstance(doc, dict):
             raise OmslamError(path, "expected 'jobs:' and/or 'grid:'")
-        jobs = [_job(d, str(path), k + 1) for k, d in enumerate(doc.get("jobs") or [])]
+        listed = doc.get("jobs") or []
+        if not isinstance(listed, list):
+            raise OmslamError(path, f"'jobs:' must be a list of jobs, got a {type(listed).__name__}")
+        if not isinstance(doc.get("grid") or {}, dict):
+            raise OmslamError(path, "'grid:' must be a mapping of data and settings")
+        jobs = [_job(d, k + 1) for k, d in enumerate(listed)]
         if doc.get("grid"):
             jobs += expand_grid(doc["grid"], str(path))
     else:
-        rows = list(csv.DictReader(io.StringIO(text)))
+        try:
+            rows = list(csv.DictReader(io.StringIO(text)))
+        except csv.Error as e:
+            raise OmslamError(path, f"not valid CSV ({e})") from None
         if not rows or "name" not in rows[0] or "data" not in rows[0]:
             raise OmslamError(path, "CSV manifest needs a header 'name,data,stride,options' and at least one job")
-        jobs = [_job(r, str(path), k + 1) for k, r in enumerate(rows)]
+        jobs = [_job(r, k + 1) for k, r in enumerate(rows)]
     if not jobs:
         raise OmslamError(path, "lists no jobs")
-    names = [j.name for j in jobs]
-    dup = {n for n in names if names.count(n) > 1}
-    if dup:
-        raise OmslamError(path, f"job names must be unique: {', '.join(sorted(dup))}")
+    first: dict[str, int] = {}
+    for k, job in enumerate(jobs):
+        if job.problem:
+            continue
+        if job.name in first:
+            # Renamed so that the summary (and a merge of shards) keeps one row per manifest row.
+            problem = f"job {k + 1}: name {job.name!r} is already job {first[job.name] + 1}'s"
+            jobs[k] = replace(job, name=f"row-{k + 1}", problem=problem)
+        else:
+            first[job.name] = k
     return jobs
+
+
+def _index(variable: str) -> int:
+    value = os.environ[variable]
+    try:
+        return int(value)
+    except ValueError:
+        raise OmslamError(variable, f"is {value!r} in the environment, not a whole number") from None
 
 
 def shard_from_env(shard: str | None, shards: int | None) -> tuple[int, int]:
@@ -140,10 +194,12 @@ def shard_from_env(shard: str | None, shards: int | None) -> tuple[int, int]:
         except ValueError:
             raise ConfigError("shard", "expected I/N, e.g. 0/4") from None
     elif "SLURM_ARRAY_TASK_ID" in os.environ:
-        i = int(os.environ["SLURM_ARRAY_TASK_ID"]) - int(os.environ.get("SLURM_ARRAY_TASK_MIN", 0))
-        n = int(os.environ.get("SLURM_ARRAY_TASK_COUNT", shards or 0))
+        i = _index("SLURM_ARRAY_TASK_ID") - (
+            _index("SLURM_ARRAY_TASK_MIN") if "SLURM_ARRAY_TASK_MIN" in os.environ else 0
+        )
+        n = _index("SLURM_ARRAY_TASK_COUNT") if "SLURM_ARRAY_TASK_COUNT" in os.environ else (shards or 0)
     elif "JOB_COMPLETION_INDEX" in os.environ or "AWS_BATCH_JOB_ARRAY_INDEX" in os.environ:
-        i = int(os.environ.get("JOB_COMPLETION_INDEX") or os.environ["AWS_BATCH_JOB_ARRAY_INDEX"])
+        i = _index("JOB_COMPLETION_INDEX" if "JOB_COMPLETION_INDEX" in os.environ else "AWS_BATCH_JOB_ARRAY_INDEX")
         n = shards or 0
     else:
         return 0, 1
@@ -174,16 +230,36 @@ class JobResult:
     setting: str = ""
 
 
-def _from_report(job: Job, out: Path, status: str, seconds: float) -> JobResult:
-    rep = json.loads((out / "report.json").read_text())
-    s = rep.get("summary", {})
+def _report_summary(out: Path) -> dict | None:
+    """The summary in ``out/report.json``, or None where it is missing or not a report."""
+    try:
+        rep = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):  # missing, unreadable, not UTF-8 or not JSON
+        return None
+    s = rep.get("summary") if isinstance(rep, dict) else None
+    return s if isinstance(s, dict) else None
+
+
+def _float(s: dict, key: str) -> float | None:
+    v = s.get(key)
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+
+def _int(s: dict, key: str) -> int | None:
+    v = _float(s, key)
+    return None if v is None else int(v)
+
+
+def _from_report(job: Job, s: dict, status: str, seconds: float) -> JobResult:
+    timings = s.get("timings")
+    recorded = _float(timings, "total") if isinstance(timings, dict) else None
     return JobResult(
         job.name,
         status,
-        s.get("ate_rmse_m"),
-        s.get("frames"),
-        s.get("loops_kept"),
-        seconds if status == "ok" else float(s.get("timings", {}).get("total", 0.0)),
+        _float(s, "ate_rmse_m"),
+        _int(s, "frames"),
+        _int(s, "loops_kept"),
+        seconds if status == "ok" else (recorded or 0.0),
         "",
         job.data,
         job.stride,
@@ -192,43 +268,43 @@ def _from_report(job: Job, out: Path, status: str, seconds: float) -> JobResult:
     )
 
 
-def complete(job: Job, out: Path) -> bool:
-    """Finished, by this job's own command: a rerun with other options or data is not skipped."""
+def _failed(job: Job, seconds: float, error: str) -> JobResult:
+    return JobResult(
+        job.name, "failed", None, None, None, seconds, error, job.data, job.stride, job.options, job.setting
+    )
+
+
+def complete(job: Job, out: Path) -> dict | None:
+    """The report's summary if the job finished by this job's own command (a rerun with other
+    options or data is not skipped) and left a readable report; else None."""
     recorded = out / "job.json"
     try:
         same = recorded.is_file() and json.loads(recorded.read_text()).get("command") == job.command(out)[1:]
-    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+    except (ValueError, AttributeError):  # not JSON, not UTF-8, not a mapping
         same = False
-    return same and is_complete(out) and (out / "report.json").is_file()
+    return _report_summary(out) if same and is_complete(out) else None
 
 
 def run_job(job: Job, root: Path) -> JobResult:
+    if job.problem:
+        return _failed(job, 0.0, job.problem)
     out = root / job.name
-    if complete(job, out):
-        return _from_report(job, out, "skipped", 0.0)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "job.json", {"command": job.command(out)[1:]})
+    if (done := complete(job, out)) is not None:
+        return _from_report(job, done, "skipped", 0.0)
     t0 = time.perf_counter()
-    with open(out / "omslam.log", "w") as log:
-        cp = subprocess.run(job.command(out), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "job.json", {"command": job.command(out)[1:]})
+        with open(out / "omslam.log", "w") as log:
+            cp = subprocess.run(job.command(out), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    except (OSError, OmslamError) as e:  # e.g. DIR/<name> is a file: this job fails, the others run
+        return _failed(job, time.perf_counter() - t0, f"{out}: cannot use as the job's folder ({e})")
     seconds = time.perf_counter() - t0
-    if cp.returncode == 0 and complete(job, out):
-        return _from_report(job, out, "ok", seconds)
+    if cp.returncode == 0 and (done := complete(job, out)) is not None:
+        return _from_report(job, done, "ok", seconds)
     lines = [l.strip() for l in (out / "omslam.log").read_text(errors="replace").splitlines() if l.strip()]
     err = next((l for l in reversed(lines) if l.startswith("error:")), lines[-1] if lines else f"exit {cp.returncode}")
-    return JobResult(
-        job.name,
-        "failed",
-        None,
-        None,
-        None,
-        seconds,
-        err.removeprefix("error:").strip(),
-        job.data,
-        job.stride,
-        job.options,
-        job.setting,
-    )
+    return _failed(job, seconds, err.removeprefix("error:").strip())
 
 
 def run_batch(jobs: list[Job], root: Path, workers: int = 1, on_done=None) -> list[JobResult]:
@@ -255,24 +331,34 @@ def summary_csv(results: list[JobResult]) -> str:
 
 
 def read_summary(path: Path) -> list[JobResult]:
+    def number(v: str, kind: type):
+        return kind(v) if v else None
+
     out = []
-    for r in csv.DictReader(path.open()):
-        out.append(
-            JobResult(
-                r["name"],
-                r["status"],
-                float(r["ate_rmse_m"]) if r["ate_rmse_m"] else None,
-                int(r["frames"]) if r["frames"] else None,
-                int(r["loop_closures"]) if r["loop_closures"] else None,
-                float(r["seconds"] or 0),
-                r["error"],
-                r["data"],
-                int(r["stride"]) if r["stride"] else None,
-                r["options"],
-                r["setting"],
+    try:
+        for r in csv.DictReader(path.open(encoding="utf-8")):
+            out.append(
+                JobResult(
+                    r["name"],
+                    r["status"],
+                    number(r["ate_rmse_m"], float),
+                    number(r["frames"], int),
+                    number(r["loop_closures"], int),
+                    float(r["seconds"] or 0),
+                    r["error"],
+                    r["data"],
+                    number(r["stride"], int),
+                    r["options"],
+                    r["setting"],
+                )
             )
-        )
+    except (KeyError, TypeError, ValueError, csv.Error) as e:
+        raise OmslamError(path, f"not a batch summary ({type(e).__name__}: {e}); rerun that shard") from None
     return out
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|").replace("\n", " ")
 
 
 def summary_markdown(results: list[JobResult]) -> str:
@@ -285,9 +371,9 @@ def summary_markdown(results: list[JobResult]) -> str:
     for r in results:
         ate = "" if r.ate_rmse_m is None else f"{r.ate_rmse_m * 100:.2f}"
         lines.append(
-            f"| {r.name} | {r.status} | {ate} | {r.frames or ''} "
+            f"| {_cell(r.name)} | {r.status} | {ate} | {r.frames or ''} "
             f"| {r.loop_closures if r.loop_closures is not None else ''} "
-            f"| {r.seconds:.1f} | {r.error} |"
+            f"| {r.seconds:.1f} | {_cell(r.error)} |"
         )
     settings = sorted({r.setting for r in results if r.setting})
     if settings:

@@ -3,9 +3,9 @@
 ``run.json``: omslam's version, the input (path, intrinsics, a digest of the keyframes' names and
 stamps), the resolved configuration's digest, ``status`` (``running``, ``complete`` or ``failed``
 with the error) and the outputs of a complete run. A run starts by removing the outputs an earlier
-run left (caches stay: they are keyed by what they depend on), so a failed or changed rerun never
-leaves old results beside new ones. A folder that is not empty and holds no ``run.json`` is not
-omslam's: it is refused unless ``force``.
+run left (caches stay: they are keyed by what they depend on) and the temporary files of a killed
+one, so a failed or changed rerun never leaves old results beside new ones. A folder that is not
+empty and holds no ``run.json`` is not omslam's: it is refused unless ``force``.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from .. import __version__
 from ..config import RunConfig, dump_config
 from ..data.frame import Sequence
 from ..errors import InputError
-from ..io import ensure_writable_dir, write_json, write_text
+from ..io import ensure_writable_dir, remove_temporaries, write_json, write_text
 
 RUN_OUTPUTS = (
     "trajectory.txt",
@@ -80,6 +80,8 @@ def start(conf: RunConfig, keyframes: Sequence, out: Path, K: np.ndarray | None,
     out = ensure_writable_dir(out)
     for name in RUN_OUTPUTS:
         (out / name).unlink(missing_ok=True)
+    if read_record(out) is not None:  # omslam's folder: what a killed run was writing goes too
+        remove_temporaries(out)
     write_text(out / "config.yaml", dump_config(conf))
     write_json(out / "run.json", {**identity(conf, keyframes, K), "status": "running", "error": None, "outputs": []})
     return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -18,6 +19,8 @@ from .scene import make_room
 from .sensor import SensorModel, apply_color, apply_depth
 
 LAYOUTS = ("tum", "scannet")
+MAX_SIDE = 4096  # pixels per image side
+MAX_FRAMES = 100_000
 
 
 @dataclass
@@ -38,14 +41,24 @@ class SynthConfig:
     def check(self) -> None:
         if self.frames < 1:
             raise ConfigError("frames", "must be at least 1")
-        if not self.fps > 0:
-            raise ConfigError("fps", "must be positive")
+        if self.frames > MAX_FRAMES:
+            raise ConfigError("frames", f"at most {MAX_FRAMES} frames per sequence, got {self.frames}")
+        if not (math.isfinite(self.fps) and self.fps > 0):
+            raise ConfigError("fps", f"must be a positive finite number, got {self.fps}")
+        if not (math.isfinite(self.speed) and self.speed >= 0):
+            raise ConfigError("speed", f"must be a finite number >= 0, got {self.speed}")
+        for name in ("fx", "fy"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ConfigError(name, f"must be a positive finite focal length in pixels, got {getattr(self, name)}")
         if self.layout not in LAYOUTS:
             raise ConfigError("layout", f"unknown layout {self.layout!r}; choose tum or scannet")
         if self.path not in PATHS:
             raise ConfigError("path", f"unknown path {self.path!r}; choose {', '.join(PATHS)}")
         if self.width < 16 or self.height < 16:
             raise ConfigError("size", "images must be at least 16x16")
+        if self.width > MAX_SIDE or self.height > MAX_SIDE:
+            # The renderer holds several float images of this size; past this it is a MemoryError.
+            raise ConfigError("size", f"images must be at most {MAX_SIDE}x{MAX_SIDE}, got {self.width}x{self.height}")
         if self.pairs < 0:
             raise ConfigError("pairs", "must be >= 0")
 

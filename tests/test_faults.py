@@ -1,0 +1,111 @@
+"""Fault injection: a run killed with SIGKILL at any stage resumes to the identical trajectory.
+
+Each killed run is a real ``omslam run`` process that sends itself SIGKILL at a chosen point: no
+Python cleanup, no ``finally``, as when a cluster's scheduler or the OOM killer ends a job. Only
+the point is chosen, by patching inside that process alone (this file, run as a script); everything
+it kills is omslam's real code writing real files. (A forked child would save the imports, but
+forking after OpenMP has run deadlocks the child, so each is a fresh interpreter.)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from omslam import io as io_mod
+from omslam.cli import app
+from omslam.pipeline import cache as cache_mod
+from omslam.pipeline import run as run_mod
+from omslam.pipeline.folder import read_record
+
+FR1 = Path(__file__).resolve().parents[1] / "data" / "tum" / "fr1_desk9"
+ARGS = ["--matcher", "sift", "--stride", "2", "--no-mesh"]
+runner = CliRunner()
+
+
+def _die() -> None:
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _dying_after_write(real, should_die):
+    """atomic_path that is killed after the body wrote its temporary file, before the rename."""
+
+    @contextlib.contextmanager
+    def atomic_path(path):
+        with real(path) as tmp:
+            yield tmp
+            if should_die(path):
+                _die()
+
+    return atomic_path
+
+
+def _nth_call(n: int):
+    calls = {"n": 0}
+
+    def hit(*_):
+        calls["n"] += 1
+        return calls["n"] == n
+
+    return hit
+
+
+def _patch_kill(point: str) -> None:
+    if point == "features":  # the third feature file, written but not yet renamed
+        cache_mod.atomic_path = _dying_after_write(io_mod.atomic_path, _nth_call(3))
+    elif point in ("odometry", "loops"):  # 5 keyframes: pairs 1-4 are odometry, 5-10 loop closures
+        real, hit = run_mod.registered, _nth_call(2 if point == "odometry" else 7)
+
+        def registered(*a, **kw):
+            if hit():
+                _die()
+            return real(*a, **kw)
+
+        run_mod.registered = registered
+    elif point == "outputs":  # trajectory.txt is written; report.json is a temporary file
+        io_mod.atomic_path = _dying_after_write(io_mod.atomic_path, lambda p: os.path.basename(p) == "report.json")
+
+
+def _killed_run(point: str, out: str) -> None:
+    _patch_kill(point)
+    app(["run", str(FR1), "--out", out, *ARGS], standalone_mode=False)
+    os._exit(3)  # reached only if the kill point was never hit
+
+
+def temporaries(folder):
+    return [p for p in folder.rglob(".*") if p.is_file() and io_mod.is_temporary(p)]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("faults") / "whole"
+    assert runner.invoke(app, ["run", str(FR1), "--out", str(out), *ARGS]).exit_code == 0
+    return (out / "trajectory.txt").read_bytes()
+
+
+@pytest.mark.parametrize("point", ["features", "odometry", "loops", "outputs"])
+def test_sigkill_at_any_stage_resumes_to_the_identical_trajectory(point, uninterrupted, tmp_path):
+    out = tmp_path / "r"
+    child = subprocess.run([sys.executable, __file__, point, str(out)], capture_output=True, text=True, timeout=300)
+    assert child.returncode == -signal.SIGKILL, f"not killed at {point}: exit {child.returncode}\n{child.stderr}"
+    assert read_record(out)["status"] == "running"  # what a killed run leaves: no claim of success
+    if point == "outputs":
+        assert (out / "trajectory.txt").is_file() and not (out / "report.json").exists()
+    if point in ("features", "outputs"):
+        assert temporaries(out), "the kill point should have left a temporary file"
+    res = runner.invoke(app, ["run", str(FR1), "--out", str(out), *ARGS])
+    assert res.exit_code == 0, res.output
+    assert (out / "trajectory.txt").read_bytes() == uninterrupted
+    assert read_record(out)["status"] == "complete"
+    assert temporaries(out) == []
+
+
+if __name__ == "__main__":
+    _killed_run(sys.argv[1], sys.argv[2])
