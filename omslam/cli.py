@@ -72,6 +72,7 @@ FLAGS = {
     "path": "--path",
     "size": "--width/--height",
     "speed": "--speed",
+    "depth_units": "--depth-units",
     "pairs": "--pairs",
     "optimizer": "--optimizer",
     "network_preset": "--preset",
@@ -226,6 +227,39 @@ def _intrinsics(value: str | None):
     return parse_intrinsics_option(value)
 
 
+def _depth_units(metres_per_unit: float | None) -> float | None:
+    """--depth-scale is metres per depth unit (RealSense's convention); readers use units per metre."""
+    import math
+
+    if metres_per_unit is None:
+        return None
+    if not (math.isfinite(metres_per_unit) and metres_per_unit > 0):
+        raise OmslamError("--depth-scale", f"must be a positive number of metres per depth unit, got {metres_per_unit}")
+    if metres_per_unit > 1:
+        raise OmslamError(
+            "--depth-scale",
+            f"is metres per depth unit; {metres_per_unit:g} looks like units per metre: pass {1 / metres_per_unit:g}",
+        )
+    return 1.0 / metres_per_unit
+
+
+def _open_data(data: Path, intrinsics=None, depth_scale=None, fps=None, poses=None):
+    """The sequence at ``data`` with the user's overrides; K is returned too (run.json records it)."""
+    import math
+
+    from .data import open_sequence
+
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        raise OmslamError("--fps", f"must be a positive frame rate, got {fps}")
+    K = _intrinsics(intrinsics)
+    return open_sequence(data, K, _depth_units(depth_scale), fps, poses), K
+
+
+DepthScaleOpt = typer.Option(
+    None, "--depth-scale", help="Metres per depth unit (0.001 for millimetres), overriding the data's."
+)
+FpsOpt = typer.Option(None, "--fps", help="Frame rate, for layouts without timestamps (default 30).")
+PosesOpt = typer.Option(None, "--poses", help="Ground-truth TUM trajectory, for layouts without poses.")
 StrideOpt = typer.Option(None, help="Use every N-th frame (preset: 30 for TUM, 20 for ScanNet).")
 MatcherOpt = typer.Option(None, "--matcher", help="Keypoints: aliked (default), disk (both + LightGlue) or sift.")
 NocWeightsOpt = typer.Option(
@@ -250,7 +284,9 @@ PartialOpt = typer.Option(
 @app.command("run")
 @cli_errors
 def run_cmd(
-    data: Path = typer.Argument(..., help="TUM folder, ScanNet export folder or .sens file."),
+    data: Path = typer.Argument(
+        ..., help="A sequence: TUM, ScanNet export or .sens, Open3D recorder, 7-Scenes, or a colour + depth folder."
+    ),
     out: Path | None = typer.Option(None, help="Run folder (default runs/<sequence>-<stride>)."),
     preset_name: str | None = typer.Option(None, "--preset", help="tum or scannet (default: from the data)."),
     config: Path | None = typer.Option(None, help="YAML file overriding preset settings (e.g. a config.yaml)."),
@@ -279,14 +315,17 @@ def run_cmd(
     partial_load: bool = PartialOpt,
     mesh: bool | None = typer.Option(None, "--mesh/--no-mesh", help="Fuse mesh.ply (and mesh.png) after the run."),
     intrinsics: str | None = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file, overriding the data's."),
+    depth_scale: float | None = DepthScaleOpt,
+    fps: float | None = FpsOpt,
+    poses: Path | None = PosesOpt,
     force: bool = typer.Option(False, "--force", help="Write into --out even if it is a folder omslam did not make."),
+    rerun: bool = typer.Option(False, "--rerun", help="Also write run.rrd for the Rerun viewer (omslam[viewer])."),
 ):
     """Register a sequence at a low frame rate: trajectory, pose graph, edges, ATE report.
 
     Example: omslam run rgbd_dataset_freiburg1_desk --stride 30
     A rerun with the same --out reuses cached features and pair results (resume after a kill).
     """
-    from .data import open_sequence
 
     conf = build_config(
         data,
@@ -297,16 +336,24 @@ def run_cmd(
         ),
         **_network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load),
     )
-    K = _intrinsics(intrinsics)
-    full = open_sequence(data, K)
-    _run_and_write(conf, full, out or Path("runs") / f"{full.name}-{conf.stride}", K, force)
+    full, K = _open_data(data, intrinsics, depth_scale, fps, poses)
+    from .data.inspect import describe
+
+    for warning in describe(full, depth_frames=4).warnings:  # the ones omslam info gives, before a long run
+        _warn(f"{data}: {warning}")
+    _run_and_write(conf, full, out or Path("runs") / f"{full.name}-{conf.stride}", K, force, "yes" if rerun else "no")
 
 
-def _run_and_write(conf, full, out: Path, K=None, force: bool = False) -> None:
+def _run_and_write(conf, full, out: Path, K=None, force: bool = False, recording: str = "no") -> None:
+    """Run, write the run folder, print the summary; ``recording``: no, yes (the viewer's run.rrd,
+    rerun-sdk required up front) or if-installed (the demo)."""
     from .pipeline import folder
     from .pipeline.outputs import write_run_folder
     from .pipeline.run import run
+    from .pipeline.view import viewer_available, write_recording
 
+    if recording == "yes" and not viewer_available():
+        raise OmslamError("--rerun", "the viewer needs rerun-sdk: pip install 'omslam[viewer]'")
     try:
         with _progress() as progress:
             result = run(conf, full, out, K, progress, force)
@@ -318,6 +365,10 @@ def _run_and_write(conf, full, out: Path, K=None, force: bool = False) -> None:
         folder.finish(out, "interrupted")
         raise
     console.print(summary_table(summary))
+    if recording == "yes" or (recording == "if-installed" and viewer_available()):
+        console.print(f"viewer recording: {write_recording(out, full)} (open it with: rerun {out / 'run.rrd'})")
+    elif recording == "if-installed":
+        _warn("no viewer recording: pip install 'omslam[viewer]' for run.rrd (omslam view)")
 
 
 def summary_table(s) -> Table:
@@ -328,6 +379,66 @@ def summary_table(s) -> Table:
     t.add_column()
     for k, v in summary_rows(s):
         t.add_row(k, v)
+    return t
+
+
+@app.command("info")
+@cli_errors
+def info_cmd(
+    data: Path = typer.Argument(..., help="A sequence, in any layout omslam run reads."),
+    intrinsics: str | None = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file, overriding the data's."),
+    depth_scale: float | None = DepthScaleOpt,
+    fps: float | None = FpsOpt,
+    poses: Path | None = PosesOpt,
+    depth_frames: int = typer.Option(8, help="Frames decoded for the depth figures."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON (for scripts)."),
+):
+    """What omslam detects in a capture and will use, with warnings for what looks wrong.
+
+    Example: omslam info my_capture --depth-scale 0.001 --fps 15
+    """
+    import json
+
+    from .data.inspect import describe
+
+    if depth_frames < 1:
+        raise OmslamError("--depth-frames", "must be at least 1")
+    info = describe(_open_data(data, intrinsics, depth_scale, fps, poses)[0], depth_frames)
+    if as_json:
+        console.print_json(json.dumps(info.to_dict()))
+    else:
+        console.print(info_table(info))
+        for warning in info.warnings:
+            _warn(warning)
+
+
+def info_table(info) -> Table:
+    def size(s):
+        return "?" if s is None else f"{s[0]}x{s[1]}"
+
+    k = info.intrinsics
+    pct = info.depth_percentiles_m
+    rate = "" if info.frame_rate_hz is None else f"{info.frame_rate_hz:.3g} Hz, "
+    rows = [
+        ("layout", info.layout),
+        ("frames", f"{info.frames} ({rate}{info.duration_s:.1f} s; stamps: {info.stamps_from})"),
+        ("colour / depth size", f"{size(info.color_size)} / {size(info.depth_size)}"),
+        ("intrinsics", f"fx {k['fx']:.2f} fy {k['fy']:.2f} cx {k['cx']:.2f} cy {k['cy']:.2f} ({info.intrinsics_from})"),
+        ("depth unit", f"{1 / info.depth_units_per_metre:.6g} m ({info.depth_scale_from})"),
+        (
+            "depth (m)",
+            " / ".join(f"{name} {v:.2f}" for name, v in pct.items()) + f" over {info.depth_frames} frames"
+            if pct
+            else "no valid depth",
+        ),
+        ("valid depth", f"{100 * info.valid_depth_share:.1f} %"),
+        ("ground truth", f"{info.groundtruth_frames} of {info.frames} frames"),
+    ]
+    t = Table(title=f"omslam info {info.path}", title_justify="left", show_header=False)
+    t.add_column(style="bold")
+    t.add_column()
+    for name, value in rows:
+        t.add_row(name, value)
     return t
 
 
@@ -343,7 +454,18 @@ def demo_cmd(out: Path = typer.Option(Path("runs/demo"), help="Run folder.")):
     if not (data / "rgb.txt").is_file():
         raise OmslamError(data, "the demo data is missing (run omslam demo from a checkout of the repository)")
     conf = build_config(data, "tum", None, stride=2)
-    _run_and_write(conf, open_sequence(data), out)
+    _run_and_write(conf, open_sequence(data), out, recording="if-installed")
+
+
+@app.command("view")
+@cli_errors
+def view_cmd(run_dir: Path = typer.Argument(..., help="A complete run folder.")):
+    """Write RUN_DIR/run.rrd: cameras, images, point clouds, trajectories, edges and mesh for the Rerun
+    viewer (pip install 'omslam[viewer]'; open it with: rerun RUN_DIR/run.rrd)."""
+    from .pipeline.view import write_recording
+
+    path = write_recording(run_dir)
+    console.print(f"wrote {path} (open it with: rerun {path})")
 
 
 @app.command("pairs")
@@ -650,12 +772,15 @@ def synth_cmd(
         "sweep (look left and right; --speed: peak turn rate).",
     ),
     layout: str = typer.Option(
-        "tum", help="tum (rgb/, depth/ /5000, rgb.txt ...) or scannet (color/, depth/ mm, pose/)."
+        "tum",
+        help="tum (rgb/, depth/ /5000, rgb.txt ...), scannet (color/, depth/ mm, pose/), open3d (color/, "
+        "depth/, camera_intrinsic.json, config.json), 7scenes (frame-N.color.png ...) or folder (rgb/, depth/ mm).",
     ),
     width: int = typer.Option(640),
     height: int = typer.Option(480),
     pairs: int = typer.Option(0, help="Pair mode: sample N pairs per overlap bin into pairs.txt."),
     clean: bool = typer.Option(False, help="Turn every noise source off (exact data)."),
+    depth_units: float = typer.Option(0.0, help="Depth units per metre in the files (0: the layout's own)."),
 ):
     """Render a synthetic RGB-D room with furniture: exact poses, instance masks, NOCs, objects.json.
 
@@ -663,7 +788,9 @@ def synth_cmd(
     """
     from .synth.generate import SynthConfig, generate
 
-    conf = SynthConfig(scene_seed, frames, fps, speed, path, layout, width, height, pairs=pairs, clean=clean)
+    conf = SynthConfig(
+        scene_seed, frames, fps, speed, path, layout, width, height, pairs=pairs, clean=clean, depth_units=depth_units
+    )
     with _progress() as progress:
         info = generate(conf, out, progress)
     console.print(

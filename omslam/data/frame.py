@@ -39,11 +39,27 @@ class FrameRecord:
     pose: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class Source:
+    """How a reader made sense of a capture: what ``omslam info`` reports and checks."""
+
+    layout: str = ""  # tum, scannet, sens, open3d, 7scenes, folder
+    intrinsics_from: str = ""  # the file, flag or default the intrinsics came from
+    depth_scale_from: str = ""
+    stamps_from: str = ""  # "timestamps" where the layout has them, else the frame rate's source
+    color_only: int = 0  # colour images without a depth partner (left out)
+    depth_only: int = 0  # depth images without a colour partner (left out)
+    color_size: tuple[int, int] | None = None  # (w, h) of the colour images as stored
+    depth_size: tuple[int, int] | None = None  # (w, h) of the depth images; colour is resized to it
+    separate_intrinsics: bool = False  # colour has its own intrinsics (so a size mismatch is expected)
+
+
 @dataclass
 class Sequence:
     """An RGB-D sequence whose images are decoded only when a frame is asked for.
 
-    ``load(record)`` returns (color, depth) for a record; readers provide it.
+    ``load(record)`` returns (color, depth) for a record; readers provide it. ``depth_scale`` is in
+    depth units per metre (5000 for TUM, 1000 for millimetres).
     """
 
     name: str
@@ -54,6 +70,7 @@ class Sequence:
     dataset: str = "tum"
     depth_scale: float = 5000.0
     groundtruth_path: str | None = None
+    source: Source = field(default_factory=Source)
 
     def __len__(self) -> int:
         return len(self.records)

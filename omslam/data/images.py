@@ -37,15 +37,19 @@ def read_color(path: str | Path, size: tuple[int, int] | None = None) -> np.ndar
     return img
 
 
-def read_depth(path: str | Path, scale: float) -> np.ndarray:
-    """16-bit single-channel depth PNG to [H x W] float32 metres (value / scale, 0 = invalid)."""
+def read_depth(path: str | Path, scale: float, invalid: int | None = None) -> np.ndarray:
+    """16-bit single-channel depth PNG to [H x W] float32 metres (value / scale, 0 = invalid);
+    ``invalid`` is a further value meaning no reading (65535 in 7-Scenes)."""
     path = Path(path)
     img = _read(path, cv2.IMREAD_UNCHANGED)
     if img.ndim != 2:
         raise OmslamError(path, f"depth image must have one channel, got {img.shape[2]}")
     if img.dtype != np.uint16:
         raise OmslamError(path, f"depth image must be 16-bit, got {img.dtype}")
-    return img.astype(np.float32) / np.float32(scale)
+    depth = img.astype(np.float32) / np.float32(scale)
+    if invalid is not None:
+        depth[img == invalid] = 0.0
+    return depth
 
 
 def check_same_size(color: np.ndarray, depth: np.ndarray, path: str | Path) -> None:
@@ -53,3 +57,14 @@ def check_same_size(color: np.ndarray, depth: np.ndarray, path: str | Path) -> N
         raise OmslamError(
             path, f"colour is {color.shape[1]}x{color.shape[0]} but depth is {depth.shape[1]}x{depth.shape[0]}"
         )
+
+
+def image_size(path: str | Path) -> tuple[int, int] | None:
+    """(w, h) from the file's header without decoding it; None where it cannot be read."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (OSError, ValueError):
+        return None

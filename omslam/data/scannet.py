@@ -17,8 +17,8 @@ import cv2
 import numpy as np
 
 from ..errors import OmslamError
-from .frame import FrameRecord, Sequence
-from .images import read_color, read_depth
+from .frame import FrameRecord, Sequence, Source
+from .images import image_size, read_color, read_depth
 from .intrinsics import check_intrinsics, read_intrinsics_file
 
 DEPTH_SCALE = 1000.0
@@ -44,6 +44,7 @@ def open_scannet_export(root: str | Path, K: np.ndarray | None = None) -> Sequen
     for d in (color_dir, depth_dir):
         if not d.is_dir():
             raise OmslamError(d, "folder is missing (not a ScanNet export?)")
+    k_from = "--intrinsics" if K is not None else str(root / "intrinsic" / "intrinsic_depth.txt")
     if K is None:
         K = read_intrinsics_file(root / "intrinsic" / "intrinsic_depth.txt")
     depth_files = {_frame_number(p): p for p in depth_dir.glob("*.png")}
@@ -67,6 +68,17 @@ def open_scannet_export(root: str | Path, K: np.ndarray | None = None) -> Sequen
         color = read_color(color_files[rec.index], size=(depth.shape[1], depth.shape[0]))
         return color, depth
 
+    source = Source(
+        "scannet",
+        k_from,
+        "ScanNet's millimetres",
+        f"frame numbers at {FPS:g} Hz",
+        len(set(color_files) - set(numbers)),
+        len(set(depth_files) - set(numbers)),
+        image_size(color_files[numbers[0]]),
+        image_size(depth_files[numbers[0]]),
+        separate_intrinsics=(root / "intrinsic" / "intrinsic_color.txt").is_file(),
+    )
     return Sequence(
         root.resolve().name,
         str(root),
@@ -76,6 +88,7 @@ def open_scannet_export(root: str | Path, K: np.ndarray | None = None) -> Sequen
         "scannet",
         DEPTH_SCALE,
         str(pose_dir) if any(r.pose is not None for r in records) else None,
+        source,
     )
 
 
@@ -202,9 +215,19 @@ def decode_sens_frame(path: Path, h: SensHeader, fr: SensFrameIndex, k: int) -> 
 def open_sens(path: str | Path, K: np.ndarray | None = None) -> Sequence:
     path = Path(path)
     header, index = read_sens_index(path)
+    k_from = "--intrinsics" if K is not None else f"{path} (header's depth intrinsics)"
     if K is None:
-        K = check_intrinsics(header.intrinsic_depth[:3, :3].copy(), f"{path} (header's depth intrinsics)")
+        K = check_intrinsics(header.intrinsic_depth[:3, :3].copy(), k_from)
     use_stamps = any(fr.stamp_color for fr in index)
+    source = Source(
+        "sens",
+        k_from,
+        f"{path} (header's depth shift)",
+        "the .sens file" if use_stamps else f"frame numbers at {FPS:g} Hz",
+        color_size=(header.color_width, header.color_height),
+        depth_size=(header.depth_width, header.depth_height),
+        separate_intrinsics=True,
+    )
     records = [
         FrameRecord(k, (fr.stamp_color / 1e6) if use_stamps else k / FPS, str(k), _valid_pose(fr.pose))
         for k, fr in enumerate(index)
@@ -218,6 +241,7 @@ def open_sens(path: str | Path, K: np.ndarray | None = None) -> Sequence:
         "scannet",
         header.depth_shift,
         str(path),
+        source,
     )
 
 

@@ -8,8 +8,8 @@ import numpy as np
 
 from ..errors import OmslamError
 from ..trajectory import associate_tum, read_tum
-from .frame import FrameRecord, Sequence
-from .images import check_same_size, read_color, read_depth
+from .frame import FrameRecord, Sequence, Source
+from .images import check_same_size, image_size, read_color, read_depth
 from .intrinsics import TUM_CAMERAS, matrix, read_intrinsics_file, tum_camera_from_name
 
 DEPTH_SCALE = 5000.0
@@ -39,11 +39,12 @@ def read_file_list(path: Path) -> list[tuple[float, str]]:
     return out
 
 
-def resolve_intrinsics(root: Path, K: np.ndarray | None) -> np.ndarray:
+def resolve_intrinsics(root: Path, K: np.ndarray | None) -> tuple[np.ndarray, str]:
+    """The intrinsics and where they came from: ``--intrinsics``, intrinsics.txt, the folder name."""
     if K is not None:
-        return K
+        return K, "--intrinsics"
     if (root / "intrinsics.txt").is_file():
-        return read_intrinsics_file(root / "intrinsics.txt")
+        return read_intrinsics_file(root / "intrinsics.txt"), str(root / "intrinsics.txt")
     cam = tum_camera_from_name(root.resolve().name)
     if cam is None:
         raise OmslamError(
@@ -52,16 +53,18 @@ def resolve_intrinsics(root: Path, K: np.ndarray | None) -> np.ndarray:
             "(fr1_*, rgbd_dataset_freiburg2_*) and there is no intrinsics.txt; "
             "pass --intrinsics fx,fy,cx,cy",
         )
-    return matrix(*TUM_CAMERAS[cam])
+    return matrix(*TUM_CAMERAS[cam]), f"TUM freiburg{cam} calibration (from the folder name)"
 
 
-def open_tum(root: str | Path, K: np.ndarray | None = None) -> Sequence:
+def open_tum(root: str | Path, K: np.ndarray | None = None, depth_scale: float | None = None) -> Sequence:
+    """A TUM RGB-D folder; ``depth_scale`` (units per metre) overrides TUM's 5000."""
     root = Path(root)
     if not root.is_dir():
         raise OmslamError(root, "folder does not exist")
     rgb = read_file_list(root / "rgb.txt")
     depth = read_file_list(root / "depth.txt")
-    K = resolve_intrinsics(root, K)
+    K, k_from = resolve_intrinsics(root, K)
+    scale = DEPTH_SCALE if depth_scale is None else depth_scale
     ia, ib = associate_tum(np.array([s for s, _ in rgb]), np.array([s for s, _ in depth]), MAX_RGB_DEPTH_DIFF)
     if len(ia) == 0:
         raise OmslamError(root / "depth.txt", f"no depth image within {MAX_RGB_DEPTH_DIFF} s of any colour image")
@@ -83,10 +86,20 @@ def open_tum(root: str | Path, K: np.ndarray | None = None) -> Sequence:
     def load(rec: FrameRecord):
         color_path, depth_path = files[rec.index]
         color = read_color(color_path)
-        d = read_depth(depth_path, DEPTH_SCALE)
+        d = read_depth(depth_path, scale)
         check_same_size(color, d, depth_path)
         return color, d
 
+    source = Source(
+        "tum",
+        k_from,
+        "--depth-scale" if depth_scale is not None else "TUM's 5000 units per metre",
+        "rgb.txt and depth.txt",
+        color_only=len(rgb) - len(ia),
+        depth_only=len(depth) - len(ib),
+        color_size=image_size(files[0][0]),
+        depth_size=image_size(files[0][1]),
+    )
     return Sequence(
-        root.resolve().name, str(root), K, records, load, "tum", DEPTH_SCALE, str(gt_path) if gt is not None else None
+        root.resolve().name, str(root), K, records, load, "tum", scale, str(gt_path) if gt is not None else None, source
     )

@@ -35,14 +35,19 @@ class CacheWarning(UserWarning):
 PAIR_FORMAT = 2
 
 
-def registration_key(feat: FeatureConfig, reg: RegistrationConfig, extra: str = "") -> str:
+def calibration_key(seq: Sequence) -> str:
+    """What a pair result depends on in the data beyond its images: the intrinsics and depth unit
+    (both can be set by the user: --intrinsics, --depth-scale)."""
+    return json.dumps({"K": np.round(np.asarray(seq.K, float), 9).tolist(), "depth_units": float(seq.depth_scale)})
+
+
+def registration_key(feat: FeatureConfig, reg: RegistrationConfig, extra: str = "", calibration: str = "") -> str:
     """What a pair result depends on: the features, the matcher's settings, every registration
-    setting, the object source (``extra``) and the pair format."""
-    blob = json.dumps(
-        {"f": feature_key(feat), "m": matcher_settings(feat), "r": asdict(reg), "x": extra, "v": PAIR_FORMAT},
-        sort_keys=True,
-        default=str,
-    ).encode()
+    setting, the object source (``extra``), the data's calibration and the pair format."""
+    key = {"f": feature_key(feat), "m": matcher_settings(feat), "r": asdict(reg), "x": extra, "v": PAIR_FORMAT}
+    if calibration:
+        key["c"] = calibration
+    blob = json.dumps(key, sort_keys=True, default=str).encode()
     return hashlib.sha1(blob).hexdigest()[:12]
 
 

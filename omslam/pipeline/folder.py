@@ -32,6 +32,7 @@ RUN_OUTPUTS = (
     "mesh.ply",
     "mesh.png",
     "mesh_report.json",
+    "run.rrd",  # the viewer's recording, written after the run completes (omslam view, --rerun)
 )
 # Files a batch job writes beside a run before it starts (omslam.log, job.json): still a fresh folder.
 BATCH_FILES = ("omslam.log", "job.json")
@@ -47,9 +48,11 @@ def identity(conf: RunConfig, keyframes: Sequence, K: np.ndarray | None) -> dict
     return {
         "omslam": __version__,
         "data": str(Path(keyframes.root).resolve()),
-        "intrinsics": None if K is None else np.asarray(K).tolist(),
+        "intrinsics": np.asarray(keyframes.K if K is None else K).tolist(),
+        "depth_units_per_metre": float(keyframes.depth_scale),
         "keyframes": len(keyframes),
         "keyframes_digest": digest(frames),
+        "keyframe_names": [r.name for r in keyframes.records],
         "config_digest": digest(dump_config(conf)),
     }
 
@@ -97,6 +100,14 @@ def finish(out: Path, error: str | None = None) -> None:
     record["error"] = error
     record["outputs"] = [] if error else [name for name in RUN_OUTPUTS if (out / name).is_file()]
     write_json(out / "run.json", record)
+
+
+def add_output(out: Path, name: str) -> None:
+    """List ``name`` among the outputs of the complete run in ``out`` (written after it finished)."""
+    record = read_record(out) or {}
+    if record.get("status") == "complete" and name not in record.get("outputs", []):
+        record["outputs"] = [n for n in RUN_OUTPUTS if n == name or n in record.get("outputs", [])]
+        write_json(out / "run.json", record)
 
 
 def is_complete(out: Path) -> bool:

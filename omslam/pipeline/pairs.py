@@ -21,7 +21,7 @@ from ..errors import OmslamError
 from ..geometry import pose_error, relative
 from ..synth.overlap import BINS as OVERLAP_BINS
 from ..synth.overlap import bin_of
-from .cache import FeatureStore, FrameProvider, PairStore, registered, registration_key
+from .cache import FeatureStore, FrameProvider, PairStore, calibration_key, registered, registration_key
 
 THRESHOLDS = ((5.0, 10.0), (10.0, 20.0), (15.0, 30.0))  # (deg, cm)
 
@@ -151,7 +151,12 @@ def run_pairs(
             seqs[name] = (
                 seq,
                 FrameProvider(seq, feats, conf.registration, capacity=16, objects=objects),
-                PairStore(root, registration_key(conf.features, conf.registration, object_source_key(conf, objects))),
+                PairStore(
+                    root,
+                    registration_key(
+                        conf.features, conf.registration, object_source_key(conf, objects), calibration_key(seq)
+                    ),
+                ),
             )
         return seqs[name]
 

@@ -33,6 +33,7 @@ from .cache import (
     FeatureStore,
     FrameProvider,
     PairStore,
+    calibration_key,
     object_source_key,
     predict_objects,
     registered,
@@ -290,7 +291,10 @@ def run(
 
     objects = source_for(conf.objects, seq, out / "objects")
     frames = FrameProvider(seq, FeatureStore(cache, conf.features), conf.registration, objects=objects)
-    store = PairStore(cache, registration_key(conf.features, conf.registration, object_source_key(conf, objects)))
+    store = PairStore(
+        cache,
+        registration_key(conf.features, conf.registration, object_source_key(conf, objects), calibration_key(seq)),
+    )
     reg = PairRegistrar(frames, store, conf.features, conf.registration)
 
     with _timed(timings, "features"):

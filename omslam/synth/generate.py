@@ -18,7 +18,9 @@ from .render import Renderer
 from .scene import make_room
 from .sensor import SensorModel, apply_color, apply_depth
 
-LAYOUTS = ("tum", "scannet")
+LAYOUTS = ("tum", "scannet", "open3d", "7scenes", "folder")
+# Depth units per metre each layout is written in (depth_units overrides).
+LAYOUT_DEPTH_UNITS = {"tum": 5000.0, "scannet": 1000.0, "open3d": 1000.0, "7scenes": 1000.0, "folder": 1000.0}
 MAX_SIDE = 4096  # pixels per image side
 MAX_FRAMES = 100_000
 
@@ -37,6 +39,7 @@ class SynthConfig:
     fy: float = 525.0
     pairs: int = 0  # pairs per overlap bin (pair mode)
     clean: bool = False
+    depth_units: float = 0.0  # depth units per metre in the files; 0: the layout's own (LAYOUT_DEPTH_UNITS)
 
     def check(self) -> None:
         if self.frames < 1:
@@ -51,7 +54,9 @@ class SynthConfig:
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ConfigError(name, f"must be a positive finite focal length in pixels, got {getattr(self, name)}")
         if self.layout not in LAYOUTS:
-            raise ConfigError("layout", f"unknown layout {self.layout!r}; choose tum or scannet")
+            raise ConfigError("layout", f"unknown layout {self.layout!r}; choose {', '.join(LAYOUTS)}")
+        if not (math.isfinite(self.depth_units) and self.depth_units >= 0):
+            raise ConfigError("depth_units", f"must be a finite number >= 0, got {self.depth_units}")
         if self.path not in PATHS:
             raise ConfigError("path", f"unknown path {self.path!r}; choose {', '.join(PATHS)}")
         if self.width < 16 or self.height < 16:
@@ -74,14 +79,58 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 
 
 def frame_paths(out: Path, layout: str, k: int, stamp: float) -> dict[str, Path]:
-    stem = f"{stamp:.6f}" if layout == "tum" else str(k)
-    color_dir = "rgb" if layout == "tum" else "color"
+    """Where frame k's files go; instance/ and noc/ use the stem the reader names the frame by."""
+    if layout == "7scenes":
+        stem = f"frame-{k:06d}"
+        color, depth = out / f"{stem}.color.png", out / f"{stem}.depth.png"
+    else:
+        stem = {"tum": f"{stamp:.6f}", "scannet": str(k)}.get(layout, f"{k:06d}")
+        color_dir = {"tum": "rgb", "folder": "rgb"}.get(layout, "color")
+        color, depth = out / color_dir / f"{stem}.png", out / "depth" / f"{stem}.png"
     return {
-        "color": out / color_dir / f"{stem}.png",
-        "depth": out / "depth" / f"{stem}.png",
+        "color": color,
+        "depth": depth,
         "instance": out / "instance" / f"{stem}.png",
         "noc": out / "noc" / f"{stem}.png",
     }
+
+
+def _matrix_text(M: np.ndarray, digits: int) -> str:
+    return "\n".join(" ".join(f"{v:.{digits}f}" for v in row) for row in M) + "\n"
+
+
+def write_index(out: Path, conf: SynthConfig, stamps: np.ndarray, poses: np.ndarray, units: float) -> None:
+    """The files beside the images that each layout's reader needs (data/README.md)."""
+    K = conf.K
+    if conf.layout == "tum":
+        names = [frame_paths(out, "tum", k, s) for k, s in enumerate(stamps)]
+        for kind, folder in (("color", "rgb"), ("depth", "depth")):
+            lines = "".join(f"{s:.6f} {folder}/{p[kind].name}\n" for s, p in zip(stamps, names))
+            write_text(out / f"{folder}.txt", "# timestamp filename\n" + lines)
+        write_text(out / "groundtruth.txt", format_tum(Trajectory.from_poses(stamps, poses)))
+        write_text(out / "intrinsics.txt", f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
+    elif conf.layout == "scannet":
+        M = np.eye(4)
+        M[:3, :3] = K
+        for k in range(conf.frames):
+            write_text(out / "pose" / f"{k}.txt", _matrix_text(poses[k], 9))
+        for name in ("intrinsic_depth.txt", "intrinsic_color.txt"):
+            write_text(out / "intrinsic" / name, _matrix_text(M, 6))
+        for name in ("extrinsic_depth.txt", "extrinsic_color.txt"):
+            write_text(out / "intrinsic" / name, _matrix_text(np.eye(4), 6))
+    elif conf.layout == "open3d":
+        # Open3D's PinholeCameraIntrinsic JSON stores the matrix column-major.
+        intrinsic = {"width": conf.width, "height": conf.height, "intrinsic_matrix": K.T.reshape(-1).tolist()}
+        write_json(out / "camera_intrinsic.json", intrinsic)
+        write_json(out / "config.json", {"depth_scale": units, "fps": conf.fps})
+        write_text(out / "groundtruth.txt", format_tum(Trajectory.from_poses(stamps, poses)))
+    elif conf.layout == "7scenes":
+        for k in range(conf.frames):
+            write_text(out / f"frame-{k:06d}.pose.txt", _matrix_text(poses[k], 9))
+    else:  # folder: the reader needs --depth-scale 1/units and --fps
+        write_text(out / "intrinsics.txt", f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
+        for k in range(conf.frames):
+            write_text(out / "pose" / f"{k:06d}.txt", _matrix_text(poses[k], 9))
 
 
 def encode_noc(noc: np.ndarray, instance: np.ndarray) -> np.ndarray:
@@ -110,7 +159,9 @@ def generate(conf: SynthConfig, out: Path, progress=None) -> dict:
         else np.ones(conf.frames)
     )
     renderer = Renderer(room, conf.K, conf.width, conf.height, conf.scene_seed)
-    depth_scale = 5000.0 if conf.layout == "tum" else 1000.0
+    units = conf.depth_units or LAYOUT_DEPTH_UNITS[conf.layout]
+    # 7-Scenes marks a missing reading 65535, the others 0.
+    missing = 65535 if conf.layout == "7scenes" else 0
     stamps = np.arange(conf.frames) / conf.fps
     clean_depths: list[np.ndarray] = []
     task = progress.add_task("rendering", total=conf.frames) if progress is not None else None
@@ -125,37 +176,15 @@ def generate(conf: SynthConfig, out: Path, progress=None) -> dict:
         for p in paths.values():
             p.parent.mkdir(parents=True, exist_ok=True)
         _write_png(paths["color"], cv2.cvtColor(color, cv2.COLOR_RGB2BGR))
-        _write_png(paths["depth"], np.clip(np.round(depth * depth_scale), 0, 65535).astype(np.uint16))
+        raw = np.clip(np.round(depth * units), 0, 65535).astype(np.uint16)
+        raw[depth <= 0] = missing
+        _write_png(paths["depth"], raw)
         _write_png(paths["instance"], r.instance)
         _write_png(paths["noc"], encode_noc(r.noc, r.instance))
         if progress is not None:
             progress.advance(task)
+    write_index(out, conf, stamps, poses, units)
     K = conf.K
-    if conf.layout == "tum":
-        names = [frame_paths(out, "tum", k, s) for k, s in enumerate(stamps)]
-        write_text(
-            out / "rgb.txt",
-            "# timestamp filename\n" + "".join(f"{s:.6f} rgb/{p['color'].name}\n" for s, p in zip(stamps, names)),
-        )
-        write_text(
-            out / "depth.txt",
-            "# timestamp filename\n" + "".join(f"{s:.6f} depth/{p['depth'].name}\n" for s, p in zip(stamps, names)),
-        )
-        write_text(out / "groundtruth.txt", format_tum(Trajectory.from_poses(stamps, poses)))
-        write_text(out / "intrinsics.txt", f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
-    else:
-        M = np.eye(4)
-        M[:3, :3] = K
-        for k in range(conf.frames):
-            write_text(
-                out / "pose" / f"{k}.txt", "\n".join(" ".join(f"{v:.9f}" for v in row) for row in poses[k]) + "\n"
-            )
-        for name in ("intrinsic_depth.txt", "intrinsic_color.txt"):
-            write_text(out / "intrinsic" / name, "\n".join(" ".join(f"{v:.6f}" for v in row) for row in M) + "\n")
-        for name in ("extrinsic_depth.txt", "extrinsic_color.txt"):
-            write_text(
-                out / "intrinsic" / name, "\n".join(" ".join(f"{v:.6f}" for v in row) for row in np.eye(4)) + "\n"
-            )
     write_json(
         out / "objects.json", {"objects": [o.as_json() for o in room.objects], "room": {"size": room.size.tolist()}}
     )
