@@ -28,6 +28,7 @@ RUN_OUTPUTS = (
     "edges.csv",
     "report.json",
     "report.md",
+    "report.html",
     "trajectory.png",
     "mesh.ply",
     "mesh.png",

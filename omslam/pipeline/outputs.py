@@ -21,6 +21,7 @@ from ..graph.posegraph import write_g2o
 from ..io import write_json, write_text
 from ..trajectory import Trajectory, write_tum
 from . import folder
+from .html import read_images, render_report
 from .progress import NO_PROGRESS, ProgressLike
 from .run import RunResult, RunSummary
 
@@ -168,9 +169,20 @@ def write_run_folder(
         except OmslamError as exc:  # the mesh is optional: the run itself is complete
             warn(f"no mesh: {exc}")
         result.summary.timings["mesh"] = time.perf_counter() - t0
-    write_reports(result, evaluation, out)
+    report = write_reports(result, evaluation, out)
+    write_html_report(result, report, out)
     folder.finish(out)
     return result.summary
+
+
+def write_html_report(result: RunResult, report: dict, out: Path) -> None:
+    """report.html from what the run folder now holds (edges.csv, config.yaml, the pictures)."""
+    with (out / "edges.csv").open() as fh:
+        edges = list(csv.DictReader(fh))
+    config = (out / "config.yaml").read_text() if (out / "config.yaml").is_file() else ""
+    title = f"omslam run: {result.sequence.name}, stride {result.conf.stride}"
+    page = render_report(title, summary_rows(result.summary), report.get("evaluation"), edges, config, read_images(out))
+    write_text(out / "report.html", page)
 
 
 def summary_markdown(s: RunSummary) -> str:
