@@ -1,5 +1,6 @@
 """Configuration: types checked once, errors naming the field, every result-changing setting in a cache key."""
 
+import numpy as np
 import pytest
 from conftest import FR1
 from typer.testing import CliRunner
@@ -76,3 +77,17 @@ def test_every_matcher_and_registration_setting_is_in_the_pair_cache_key():
     )
     assert registration_key(FeatureConfig(), RegistrationConfig(icp_min_correspondences=10)) != base
     assert registration_key(FeatureConfig(), RegistrationConfig(object_threshold_widening=(0.5,))) != base
+
+
+def test_intrinsics_and_depth_unit_are_in_the_pair_cache_key(tmp_path):
+    from conftest import FR1
+
+    from omslam.data import open_sequence
+    from omslam.pipeline.cache import calibration_key
+
+    seq = open_sequence(FR1)
+    base = registration_key(FeatureConfig(), RegistrationConfig(), "", calibration_key(seq))
+    other_K = open_sequence(FR1, K=seq.K * np.array([[1.01], [1.0], [1.0]]))
+    other_unit = open_sequence(FR1, depth_scale=1000.0)
+    for changed in (other_K, other_unit):
+        assert registration_key(FeatureConfig(), RegistrationConfig(), "", calibration_key(changed)) != base

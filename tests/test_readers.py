@@ -9,7 +9,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
-from conftest import FR1
+from conftest import FR1, FR3
 from typer.testing import CliRunner
 
 from omslam.cli import app
@@ -72,18 +72,20 @@ def test_bad_layouts_give_one_line_errors(layouts, tmp_path):
         assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output, (argv, res.output)
 
 
-def test_info_figures_on_a_shipped_sequence():
-    res = runner.invoke(app, ["info", str(FR1), "--json"])
+@pytest.mark.parametrize("data, camera, fx", [(FR1, 1, 517.3), (FR3, 3, 535.4)])
+def test_info_figures_on_the_shipped_sequences(data, camera, fx):
+    res = runner.invoke(app, ["info", str(data), "--json"])
     assert res.exit_code == 0, res.output
     info = json.loads(res.output)
-    depths = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) / 5000.0 for p in sorted((FR1 / "depth").glob("*.png"))]
-    picked = np.unique(np.linspace(0, 8, 8).round().astype(int))
+    depths = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) / 5000.0 for p in sorted((data / "depth").glob("*.png"))]
+    n = len(depths)
+    picked = np.unique(np.linspace(0, n - 1, min(8, n)).round().astype(int))
     valid = np.concatenate([depths[k][depths[k] > 0] for k in picked])
-    assert info["layout"] == "tum" and info["frames"] == 9 and info["groundtruth_frames"] == 9
-    assert info["color_size"] == [640, 480] and info["intrinsics"]["fx"] == 517.3
-    assert "freiburg1" in info["intrinsics_from"] and info["depth_units_per_metre"] == 5000.0
-    stamps = open_sequence(FR1).timestamps
-    assert info["frame_rate_hz"] == pytest.approx(8 / (stamps[-1] - stamps[0]))
+    assert info["layout"] == "tum" and info["frames"] == n and info["groundtruth_frames"] == n
+    assert info["color_size"] == [640, 480] and info["intrinsics"]["fx"] == fx
+    assert f"freiburg{camera}" in info["intrinsics_from"] and info["depth_units_per_metre"] == 5000.0
+    stamps = open_sequence(data).timestamps
+    assert info["frame_rate_hz"] == pytest.approx((n - 1) / (stamps[-1] - stamps[0]))
     assert info["depth_percentiles_m"]["p50"] == pytest.approx(np.median(valid), abs=1e-4)
     assert info["valid_depth_share"] == pytest.approx(valid.size / sum(depths[k].size for k in picked), abs=1e-4)
     assert info["warnings"] == []
