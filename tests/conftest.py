@@ -1,4 +1,10 @@
+import os
 from pathlib import Path
+
+# Under pytest-xdist (the default: pyproject's addopts) two workers share the 2 cores; one OpenMP
+# thread each keeps them from oversubscribing (measured: 149 s for the suite, 205 s serial).
+if "PYTEST_XDIST_WORKER" in os.environ:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 import pytest

@@ -26,7 +26,7 @@ from omslam.pipeline import run as run_mod
 from omslam.pipeline.folder import read_record
 
 FR1 = Path(__file__).resolve().parents[1] / "data" / "tum" / "fr1_desk9"
-ARGS = ["--matcher", "sift", "--stride", "2", "--no-mesh"]
+ARGS = ["--matcher", "sift", "--stride", "4", "--no-mesh"]  # 3 keyframes: 2 odometry pairs, 1 loop
 runner = CliRunner()
 
 
@@ -60,8 +60,8 @@ def _nth_call(n: int):
 def _patch_kill(point: str) -> None:
     if point == "features":  # the third feature file, written but not yet renamed
         cache_mod.atomic_path = _dying_after_write(io_mod.atomic_path, _nth_call(3))
-    elif point in ("odometry", "loops"):  # 5 keyframes: pairs 1-4 are odometry, 5-10 loop closures
-        real, hit = run_mod.registered, _nth_call(2 if point == "odometry" else 7)
+    elif point in ("odometry", "loops"):  # pair 2 is the second odometry pair, pair 3 the loop closure
+        real, hit = run_mod.registered, _nth_call(2 if point == "odometry" else 3)
 
         def registered(*a, **kw):
             if hit():
