@@ -52,6 +52,7 @@ FLAGS = {
     "features.extractor": "--matcher",
     "features.max_keypoints": "--max-keypoints",
     "graph.robust": "--robust",
+    "graph.loop_enough": "--loop-enough",
     "objects.source": "--objects",
     "objects.device": "--device",
     "objects.noc_weights": "--noc-weights",
@@ -297,6 +298,11 @@ def run_cmd(
     matcher: str | None = MatcherOpt,
     max_keypoints: int | None = typer.Option(None, help="Keypoints per frame (default 1024)."),
     robust: str | None = typer.Option(None, help="Loop-closure robustness: gnc (default), cauchy, huber, dcs, none."),
+    loop_enough: int | None = typer.Option(
+        None,
+        "--loop-enough",
+        help="A keyframe stops trying loop candidates (most similar first) once this many passed (0: try all).",
+    ),
     loop_filters: bool | None = typer.Option(
         None,
         "--loop-filters/--no-loop-filters",
@@ -335,6 +341,7 @@ def run_cmd(
             stride, start, end, max_frames, matcher, max_keypoints, robust, loop_filters, objects, mesh, scan2cad
         ),
         **_network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load),
+        **{"graph.loop_enough": loop_enough},
     )
     full, K = _open_data(data, intrinsics, depth_scale, fps, poses)
     from .data.inspect import describe

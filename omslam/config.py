@@ -91,6 +91,9 @@ class GraphConfig:
     edge_sigma_t: float = 0.05  # m, translation tolerance of a registered edge (sets its information scale)
     max_all_pairs: int = 300  # register every pair while the count stays below this
     candidates_per_frame: int = 6  # beyond that budget: loop candidates per frame
+    # A keyframe stops trying loop candidates (most mutual nearest neighbours first) once this many
+    # passed their own checks; 0 tries them all.
+    loop_enough: int = 0
     # ICP fitness (points with a partner) is at most the overlap the pose predicts: a loop closure
     # needs fitness >= this fraction of that overlap (0 disables).
     min_fitness_ratio: float = 0.35
@@ -238,6 +241,7 @@ MINIMUMS = {
     "graph.bridge_gap": 1,
     "graph.max_all_pairs": 0,
     "graph.candidates_per_frame": 1,
+    "graph.loop_enough": 0,
     "graph.relocalization_pairs": 0,
     "mesh_depth_max": 0.1,
 }

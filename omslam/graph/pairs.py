@@ -88,3 +88,27 @@ def relocalization_candidates(
         fresh = [int(k) for k in order if (min(u, int(k)), max(u, int(k))) not in tried]
         out.update((min(u, k), max(u, k)) for k in fresh[:per_frame])
     return sorted(out, key=lambda p: (p[1], p[0]))
+
+
+def mutual_neighbours(a: np.ndarray, b: np.ndarray, min_similarity: float = 0.75) -> int:
+    """Descriptors of ``a`` [N x D] and ``b`` [M x D] that are each other's nearest neighbour with
+    a cosine similarity of at least ``min_similarity``: a matching-free estimate of how much two
+    frames share, for the cost of one matrix product. (Without the threshold, unrelated descriptor
+    sets have chance mutual neighbours for about half their points.)"""
+    if len(a) == 0 or len(b) == 0:
+        return 0
+    a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+    sim = a.astype(np.float32) @ b.astype(np.float32).T
+    ab, ba = sim.argmax(1), sim.argmax(0)
+    mutual = ba[ab] == np.arange(len(a))
+    return int(np.sum(mutual & (sim[np.arange(len(a)), ab] >= min_similarity)))
+
+
+def screened_order(pairs: list[tuple[int, int]], descriptors: list[np.ndarray]) -> dict[int, list[tuple[int, int]]]:
+    """Each later frame's candidates, most mutual nearest neighbours first (ties: earlier frame)."""
+    score = {p: mutual_neighbours(descriptors[p[0]], descriptors[p[1]]) for p in pairs}
+    by_frame: dict[int, list[tuple[int, int]]] = {}
+    for p in sorted(pairs, key=lambda p: (p[1], -score[p], p[0])):
+        by_frame.setdefault(p[1], []).append(p)
+    return by_frame

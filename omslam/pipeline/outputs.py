@@ -205,7 +205,10 @@ def summary_rows(s: RunSummary) -> list[tuple[str, str]]:
         ("registered keyframes", f"{s.registered} of {s.frames}{unregistered}"),
         ("pairs registered", f"{s.pairs_tried} ({s.pairs_cached} from cache)"),
         ("odometry failed", f"{s.odometry_failed} (bridged {s.bridged})"),
-        ("loop candidates", str(s.loop_candidates)),
+        (
+            "loop candidates",
+            str(s.loop_candidates) + (f" ({s.loops_skipped} skipped: enough per keyframe)" if s.loops_skipped else ""),
+        ),
         ("loop closures kept", str(s.loops_kept)),
         ("loop closures rejected", rej),
         ("ATE rmse", ate_text(s)),

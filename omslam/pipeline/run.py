@@ -24,7 +24,7 @@ from ..errors import ConfigError, InputError
 from ..graph.consensus import CHAIN_KINDS, Chains, Resolution, build_chains, resolve
 from ..graph.filters import EdgeDecision, Rule, gate, rejected_by_gnc
 from ..graph.information import edge_information
-from ..graph.pairs import loop_candidates, odometry_pairs, relocalization_candidates
+from ..graph.pairs import loop_candidates, odometry_pairs, relocalization_candidates, screened_order
 from ..graph.posegraph import Edge, GraphResult, optimize
 from ..registration.pairwise import PairResult
 from ..trajectory import Trajectory
@@ -58,6 +58,7 @@ class RunSummary:
     unregistered: list = field(default_factory=list)  # names of the keyframes no verified edge reaches
     relocalization_pairs: int = 0
     loop_candidates: int = 0
+    loops_skipped: int = 0  # candidates not registered: their keyframe had graph.loop_enough already
     loops_kept: int = 0
     loops_rejected: dict = field(default_factory=dict)
     ate_rmse_m: float | None = None
@@ -172,9 +173,27 @@ def register_bridges(
     return bridges
 
 
-def register_loops(reg: PairRegistrar, candidates: list[Pair], progress: ProgressLike) -> None:
-    if candidates:
+def register_loops(
+    reg: PairRegistrar, candidates: list[Pair], descriptors: list[np.ndarray], conf: GraphConfig, progress: ProgressLike
+) -> list[Pair]:
+    """Registers the loop-closure candidates; with ``conf.loop_enough``, each keyframe's in the order
+    of the descriptor screen, until that many passed their own checks. Returns the pairs skipped."""
+    if not candidates:
+        return []
+    if conf.loop_enough <= 0:
         reg.all(candidates, "loop", progress, "loop-closure pairs")
+        return []
+    task = progress.add_task("loop-closure pairs", total=len(candidates))
+    skipped = []
+    for pairs in screened_order(candidates, descriptors).values():
+        passed = 0
+        for i, j in pairs:
+            if passed >= conf.loop_enough:
+                skipped.append((i, j))
+            elif gate(i, j, reg(i, j, "loop"), conf).accepted:
+                passed += 1
+            progress.advance(task)
+    return skipped
 
 
 def edge_of(d: EdgeDecision, r: PairResult, conf: GraphConfig) -> Edge:
@@ -309,7 +328,7 @@ def run(
     with _timed(timings, "loops"):
         chains = chains_of(n, gate_all(reg.results, kinds, conf.graph), reg.results)
         candidates = select_loop_candidates(descriptors, chains, reg.results, conf.graph)
-        register_loops(reg, candidates, progress)
+        summary.loops_skipped = len(register_loops(reg, candidates, descriptors, conf.graph, progress))
     with _timed(timings, "decisions"):
         resolution = decide_edges(n, reg, kinds, conf.graph)
     if len(resolution.registered) < n:

@@ -1,0 +1,53 @@
+"""The loop-closure budget: candidates screened by mutual nearest neighbours, and a keyframe that
+has enough loop closures stops trying more."""
+
+from __future__ import annotations
+
+import numpy as np
+from conftest import FR1
+
+from omslam.config import preset
+from omslam.data import open_sequence
+from omslam.graph.pairs import mutual_neighbours, screened_order
+from omslam.pipeline.run import run
+
+
+def test_mutual_neighbours_count_shared_descriptors(rng):
+    a = rng.normal(size=(200, 64))
+    assert mutual_neighbours(a, a) == 200
+    shared = np.concatenate([a[:50] + 0.01 * rng.normal(size=(50, 64)), rng.normal(size=(150, 64))])
+    assert mutual_neighbours(a, shared) == 50  # the shared ones; chance neighbours are not similar
+    assert mutual_neighbours(a, rng.normal(size=(200, 64))) == 0
+    assert mutual_neighbours(a, np.zeros((0, 64))) == 0
+
+
+def test_screened_order_puts_the_most_similar_partner_first(rng):
+    base = rng.normal(size=(100, 32))
+    descriptors = [
+        rng.normal(size=(100, 32)),
+        base + 0.01 * rng.normal(size=(100, 32)),
+        rng.normal(size=(100, 32)),
+        base,
+    ]
+    order = screened_order([(0, 3), (1, 3), (2, 3)], descriptors)
+    assert order[3][0] == (1, 3) and sorted(order[3]) == [(0, 3), (1, 3), (2, 3)]
+
+
+def test_a_keyframe_with_enough_loop_closures_tries_no_more(tmp_path):
+    conf = preset("tum")
+    conf.stride, conf.mesh = 1, False
+    conf.features.extractor = "sift"
+    conf.graph.max_all_pairs = 0  # 9 frames: candidates per frame, as on a long sequence
+    conf.graph.candidates_per_frame = 4
+    seq = open_sequence(FR1)
+    full = run(conf, seq, tmp_path / "all")
+    conf.graph.loop_enough = 1
+    budget = run(conf, seq, tmp_path / "budget")
+    s_full, s_budget = full.summary, budget.summary
+    assert s_budget.loop_candidates == s_full.loop_candidates and s_budget.loops_skipped > 0
+    assert s_budget.pairs_tried == s_full.pairs_tried - s_budget.loops_skipped
+    loops = [p for p in budget.results if p[1] - p[0] > 1]
+    per_frame = {j: sum(budget.decisions[p].accepted for p in loops if p[1] == j) for j in range(len(budget.sequence))}
+    assert all(v <= 1 for v in per_frame.values())  # none tried past its first that passed
+    assert budget.summary.registered == len(budget.sequence)
+    np.testing.assert_allclose(budget.trajectory.positions, full.trajectory.positions, atol=0.01)
