@@ -53,6 +53,7 @@ FLAGS = {
     "features.max_keypoints": "--max-keypoints",
     "graph.robust": "--robust",
     "graph.loop_enough": "--loop-enough",
+    "graph.backend": "--backend",
     "objects.source": "--objects",
     "objects.device": "--device",
     "objects.noc_weights": "--noc-weights",
@@ -298,6 +299,9 @@ def run_cmd(
     matcher: str | None = MatcherOpt,
     max_keypoints: int | None = typer.Option(None, help="Keypoints per frame (default 1024)."),
     robust: str | None = typer.Option(None, help="Loop-closure robustness: gnc (default), cauchy, huber, dcs, none."),
+    backend: str | None = typer.Option(
+        None, help="Pose graph: gtsam (default) or open3d (the paper's global_optimization, line process)."
+    ),
     loop_enough: int | None = typer.Option(
         None,
         "--loop-enough",
@@ -341,7 +345,7 @@ def run_cmd(
             stride, start, end, max_frames, matcher, max_keypoints, robust, loop_filters, objects, mesh, scan2cad
         ),
         **_network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load),
-        **{"graph.loop_enough": loop_enough},
+        **{"graph.loop_enough": loop_enough, "graph.backend": backend},
     )
     full, K = _open_data(data, intrinsics, depth_scale, fps, poses)
     from .data.inspect import describe

@@ -15,6 +15,7 @@ from .errors import ConfigError, InputError
 
 Extractor = Literal["aliked", "disk", "sift"]
 Robust = Literal["gnc", "cauchy", "huber", "dcs", "none"]
+Backend = Literal["gtsam", "open3d"]
 Rotation = Literal["euler", "lie"]
 ObjectInit = Literal["procrustes", "zero"]
 ObjectSource = Literal["none", "gt", "network"]
@@ -83,7 +84,12 @@ class GraphConfig:
     loop_near_frames: int = 20
     loop_near_max_translation: float = 0.6
     loop_far_max_translation: float = 1.5
+    backend: Backend = "gtsam"  # gtsam (robust as below) | open3d (global_optimization with line process, the paper's)
     robust: Robust = "gnc"  # gnc (TLS, certain edges known inliers) | cauchy | huber | dcs | none
+    # backend open3d, the paper's settings (TUM; its ScanNet runs prefer loop closures at 1.0):
+    open3d_max_correspondence_distance: float = 0.1
+    open3d_edge_prune_threshold: float = 0.45  # a loop closure whose line-process weight ends below this is pruned
+    open3d_loop_preference: float = 0.35
     cauchy_k: float = 1.0  # robust kernel widths, in whitened residual units
     huber_k: float = 1.345
     dcs_phi: float = 1.0
@@ -163,7 +169,7 @@ def preset(name: str) -> RunConfig:
             preset="scannet",
             stride=20,
             mesh_depth_max=4.0,
-            graph=GraphConfig(odometry_uncertain_above=0.50, loop_filters=True),
+            graph=GraphConfig(odometry_uncertain_above=0.50, loop_filters=True, open3d_loop_preference=1.0),
         )
     raise ConfigError("preset", f"unknown preset {name!r}; choose tum or scannet")
 

@@ -143,6 +143,11 @@ def test_gnc_rejects_an_injected_false_loop_closure():
     plain = optimize(list(range(n)), edges, GraphConfig(robust="none"))
     err_plain = np.linalg.norm(plain.poses[:, :3, 3] - gt[:, :3, 3], axis=1).max()
     assert err < 0.05 < err_plain
+    # The paper's back end on the same edges: its line process prunes the false one, keeps the others.
+    o3d = optimize(list(range(n)), edges, GraphConfig(backend="open3d"))
+    assert o3d.weights == {(0, 11): 1.0, (2, 9): 1.0, (3, 8): 0.0}
+    np.testing.assert_allclose(o3d.poses[0], np.eye(4), atol=1e-9)
+    assert np.linalg.norm(o3d.poses[:, :3, 3] - gt[:, :3, 3], axis=1).max() < 0.05
 
 
 @pytest.mark.parametrize(
@@ -288,3 +293,14 @@ def test_a_broken_cache_entry_is_recomputed_with_a_warning(tmp_path):
     assert again.pairs_cached == first.pairs_tried - 1
     assert (tmp_path / "r" / "trajectory.txt").read_text() == trajectory
     assert run_folder(sift_conf(), full, tmp_path / "r").pairs_cached == first.pairs_tried  # healed
+
+
+def test_open3d_backend_from_the_command_line(tmp_path):
+    args = ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--no-mesh"]
+    res = runner.invoke(app, [*args, "--out", str(tmp_path / "o3d"), "--backend", "open3d"])
+    assert res.exit_code == 0, res.output
+    assert "backend: open3d" in (tmp_path / "o3d" / "config.yaml").read_text()
+    report = json.loads((tmp_path / "o3d" / "report.json").read_text())
+    assert report["evaluation"]["ate_m"]["rmse"] < 0.01 and report["summary"]["registered"] == 5
+    res = runner.invoke(app, [*args, "--out", str(tmp_path / "x"), "--backend", "ceres"])
+    assert res.exit_code == 2 and "--backend: expected one of gtsam, open3d, got 'ceres'" in res.output

@@ -34,6 +34,7 @@ class Rule(StrEnum):
     LOOP_ROBUST = "loop closure"
     UNREGISTERED = "frames not registered"
     GNC = "GNC rejected"
+    LINE_PROCESS = "pruned by Open3D's line process"
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,10 @@ class EdgeDecision:
     message: str  # for people: the rule with its numbers
 
 
-def rejected_by_gnc(d: EdgeDecision, weight: float) -> EdgeDecision:
+def rejected_by_gnc(d: EdgeDecision, weight: float, backend: str = "gtsam") -> EdgeDecision:
+    """The decision once the back end's robust weights turned the edge down."""
+    if backend == "open3d":
+        return replace(d, accepted=False, rule=Rule.LINE_PROCESS, message="pruned by Open3D's line process")
     return replace(d, accepted=False, rule=Rule.GNC, message=f"GNC rejected (weight {weight:.2f})")
 
 

@@ -254,7 +254,7 @@ def optimize_graph(
     ]
     graph = optimize(resolution.registered, edges, conf, resolution.initial)
     overturned = {
-        p: rejected_by_gnc(decisions[p], w)
+        p: rejected_by_gnc(decisions[p], w, conf.backend)
         for p, w in graph.weights.items()
         if p in decisions and w < conf.gnc_min_weight
     }
