@@ -36,6 +36,8 @@ def main():
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--matcher", default="aliked")
     ap.add_argument("--work", type=Path, default=Path("/tmp/omslam-objects-bench"))
+    ap.add_argument("--init", default="procrustes", help="registration.object_init: procrustes or zero")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma list of the variants to run")
     args = ap.parse_args()
     scenes = []
     t0 = time.perf_counter()
@@ -60,8 +62,11 @@ def main():
         "perturbation": PERTURBED,
         "variants": {},
     }
-    for name, v in VARIANTS.items():
+    out["object_init"] = args.init
+    for name in args.variants.split(","):
+        v = VARIANTS[name]
         conf = preset("tum")
+        conf.registration.object_init = args.init
         conf.features.extractor = args.matcher
         conf.objects.source = v["objects"]
         conf.registration.use_keypoints = v["keypoints"]
@@ -78,7 +83,8 @@ def main():
             "pairs": len(records),
         }
         print(name, json.dumps(out["variants"][name]["recall"]), flush=True)
-    dst = Path(__file__).parent / "results" / f"objects_pairs-{args.matcher}.json"
+    suffix = "" if args.init == "procrustes" else f"-init-{args.init}"
+    dst = Path(__file__).parent / "results" / f"objects_pairs-{args.matcher}{suffix}.json"
     dst.write_text(json.dumps(out, indent=2))
     print("wrote", dst)
 

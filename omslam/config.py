@@ -69,7 +69,9 @@ class RegistrationConfig:
     object_min_points: int = 15
     object_use_symmetric: bool = False  # symmetric objects are ambiguous: excluded by default
     object_top_k: int = 1
-    object_init: ObjectInit = "procrustes"  # procrustes (from the per-frame fit) | zero (the release)
+    # procrustes: camera from Kabsch (or an object match), objects from their per-frame fit;
+    # zero: everything at zero as the release (camera and objects at the identity, scales 1)
+    object_init: ObjectInit = "procrustes"
     # Embedding thresholds tried in turn when keypoints give nothing (those above the context's own).
     object_threshold_widening: tuple = (0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0)
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One install for CI, the README quick start and the Dockerfile: the same steps everywhere.
 #   bash scripts/install.sh          # omslam with its test tools, editable, into .venv/
-#   OMSLAM_EXTRAS="" bash scripts/install.sh   # without the test tools (the Docker image)
+#   OMSLAM_EXTRAS="viewer" bash scripts/install.sh   # without the test tools (the Docker image; "" for neither)
 # Everything goes into the virtual environment .venv/ beside this checkout, made with the system's
 # python3 (or $PYTHON): a stock Debian/Ubuntu Python refuses pip installs outside one (PEP 668).
 # Run inside an active virtual environment, it installs there and .venv/ links to it, so the

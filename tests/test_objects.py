@@ -183,3 +183,33 @@ def test_run_with_ground_truth_objects(tmp_path):
     assert any(r["used_objects"] == "1" and int(r["object_points"]) > 0 for r in rows)
     report = json.loads((tmp_path / "r" / "report.json").read_text())
     assert report["summary"]["ate_rmse_m"] < 0.05
+
+
+def test_zero_initialization_starts_everything_at_zero_as_the_release(orbit):
+    """object_init zero: camera and objects at the identity, scales 1 (the release); procrustes:
+    the camera from Kabsch (or an object match) and each object from its per-frame fit."""
+    import dataclasses
+
+    from omslam.registration import pairwise
+
+    seq, src = open_sequence(orbit), SynthTruth(orbit)
+    results = {}
+    for init in ("procrustes", "zero"):
+        conf = dataclasses.replace(RegistrationConfig(), object_init=init)
+        a, b = prepared(seq, src, 0, conf), prepared(seq, src, 1, conf)
+        p_i, p_j, kab, *_ = pairwise._keypoints(a, b, FeatureConfig("sift"), conf, "pair", {})
+        matches = pairwise._object_matches(a, b, conf, "pair", kab is not None and kab.success)
+        problem, _, blocks = pairwise._joint_problem(a, b, p_i, p_j, kab, matches, conf)
+        camera, objects = problem.variables["camera"].matrix, [problem.variables[blk.variable] for blk, _ in blocks]
+        assert blocks, "the orbit's first frames share an object"
+        if init == "zero":
+            np.testing.assert_allclose(camera, np.eye(4))
+            for var in objects:
+                np.testing.assert_allclose(var.matrix, np.eye(4))
+                np.testing.assert_allclose(var.scale, np.ones(3))
+        else:  # from Kabsch, or here (too few keypoints) from the first object match
+            assert kab is None or not kab.success or np.allclose(camera, kab.T)
+            assert not np.allclose(camera, np.eye(4)) and not np.allclose(objects[0].matrix, np.eye(4))
+        results[init] = register_pair(a, b, FeatureConfig("sift"), conf)
+    dt, dr = pose_error(results["zero"].T_ij, results["procrustes"].T_ij)
+    assert results["zero"].success and dt < 1.0 and dr < 1.0, (dt, dr)

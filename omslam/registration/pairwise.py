@@ -143,9 +143,12 @@ def _object_matches(a: FrameData, b: FrameData, conf: RegistrationConfig, contex
 
 def _joint_problem(a: FrameData, b: FrameData, p_i, p_j, kab, obj_matches: list, conf: RegistrationConfig):
     """The energy of the pair: a camera pose from Kabsch (or the first object match), the keypoint
-    inliers and a 9-DoF variable per matched object. Returns (problem, keypoint block or None,
-    [(object block, its observation in a)])."""
-    if kab is not None and kab.success:
+    inliers and a 9-DoF variable per matched object; with ``object_init`` zero everything starts at
+    zero as in the release (camera and objects at the identity, scales 1). Returns (problem,
+    keypoint block or None, [(object block, its observation in a)])."""
+    if conf.object_init == "zero":
+        T0 = np.eye(4)
+    elif kab is not None and kab.success:
         T0 = kab.T
     else:
         m = obj_matches[0]
