@@ -42,7 +42,21 @@ def test_a_keyframe_with_enough_loop_closures_tries_no_more(tmp_path):
     seq = open_sequence(FR1)
     full = run(conf, seq, tmp_path / "all")
     conf.graph.loop_enough = 1
-    budget = run(conf, seq, tmp_path / "budget")
+
+    class Recorder:
+        descriptions: list[str] = []
+
+        def add_task(self, description, *a, **kw):
+            self.descriptions.append(description)
+
+        def advance(self, task, advance=1):
+            pass
+
+        def update(self, task, *, description):
+            self.descriptions.append(description)
+
+    progress = Recorder()
+    budget = run(conf, seq, tmp_path / "budget", progress=progress)
     s_full, s_budget = full.summary, budget.summary
     assert s_budget.loop_candidates == s_full.loop_candidates and s_budget.loops_skipped > 0
     assert s_budget.pairs_tried == s_full.pairs_tried - s_budget.loops_skipped
@@ -51,3 +65,4 @@ def test_a_keyframe_with_enough_loop_closures_tries_no_more(tmp_path):
     assert all(v <= 1 for v in per_frame.values())  # none tried past its first that passed
     assert budget.summary.registered == len(budget.sequence)
     np.testing.assert_allclose(budget.trajectory.positions, full.trajectory.positions, atol=0.01)
+    assert progress.descriptions[-1].endswith(f"{s_budget.loops_skipped} skipped")

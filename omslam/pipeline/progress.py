@@ -12,6 +12,8 @@ class ProgressLike(Protocol):
 
     def advance(self, task_id: Any, advance: float = 1) -> None: ...
 
+    def update(self, task_id: Any, *, description: str) -> None: ...
+
 
 class NoProgress:
     """Reports nothing (library use, tests, benchmarks)."""
@@ -20,6 +22,9 @@ class NoProgress:
         return 0
 
     def advance(self, task_id: Any, advance: float = 1) -> None:
+        return None
+
+    def update(self, task_id: Any, *, description: str) -> None:
         return None
 
 

@@ -184,7 +184,7 @@ def register_loops(
         reg.all(candidates, "loop", progress, "loop-closure pairs")
         return []
     task = progress.add_task("loop-closure pairs", total=len(candidates))
-    skipped = []
+    skipped, passed_all = [], 0
     for pairs in screened_order(candidates, descriptors).values():
         passed = 0
         for i, j in pairs:
@@ -193,6 +193,9 @@ def register_loops(
             elif gate(i, j, reg(i, j, "loop"), conf).accepted:
                 passed += 1
             progress.advance(task)
+        passed_all += passed
+        # The bar's total counts skipped pairs too, so its time left holds; the text says which is which.
+        progress.update(task, description=f"loop closures: {passed_all} passed, {len(skipped)} skipped")
     return skipped
 
 
