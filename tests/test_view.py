@@ -68,3 +68,20 @@ def test_view_command_and_its_errors(demo_run, tmp_path):
     assert res.exit_code == 2 and "the run is running, not complete" in res.output
     res = runner.invoke(app, ["view", str(tmp_path / "nothing")])
     assert res.exit_code == 2 and "not a complete omslam run folder" in res.output
+
+
+def test_view_reopens_a_generic_folder_with_the_runs_depth_unit(tmp_path):
+    from omslam.synth.generate import SynthConfig, generate
+
+    data = tmp_path / "capture"  # a generic folder: no depth unit of its own, only --depth-scale
+    generate(
+        SynthConfig(scene_seed=2, frames=4, fps=3.0, width=320, height=240, fx=262.5, fy=262.5, layout="folder"), data
+    )
+    out = tmp_path / "run"
+    args = ["run", str(data), "--depth-scale", "0.001", "--fps", "3", "--stride", "1", "--matcher", "sift"]
+    res = runner.invoke(app, [*args, "--no-mesh", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["view", str(out)])
+    assert res.exit_code == 0, res.output
+    ent = entities(out / "run.rrd")
+    assert sum(e.startswith("/world/points/") for e in ent) == len(read_tum(out / "trajectory.txt"))

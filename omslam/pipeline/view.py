@@ -24,6 +24,7 @@ import numpy as np
 
 from ..data import open_sequence
 from ..data.frame import Sequence, groundtruth
+from ..data.open import detect_layout
 from ..errors import InputError
 from ..evaluation.alignment import align
 from ..geometry import depth_to_points
@@ -66,10 +67,10 @@ def reopen(out: Path, record: dict) -> Sequence:
     if not data.exists():
         raise InputError(data, "the run's data is not here any more (run.json names it)")
     K = np.asarray(record["intrinsics"], float) if record.get("intrinsics") else None
-    seq = open_sequence(data, K)
-    if record.get("depth_units_per_metre") and seq.depth_scale != record["depth_units_per_metre"]:
-        seq = open_sequence(data, K, depth_scale=float(record["depth_units_per_metre"]))
-    return seq
+    units = record.get("depth_units_per_metre")
+    # ScanNet states its own depth unit (and refuses another); every other layout takes the run's.
+    fixed_unit = detect_layout(data) in ("scannet", "sens")
+    return open_sequence(data, K, None if fixed_unit or not units else float(units))
 
 
 def edge_kind(row: dict) -> str | None:
