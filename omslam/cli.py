@@ -835,20 +835,17 @@ def fuse_cmd(
     """
     from .fusion.tsdf import FuseConfig
     from .pipeline.fuse import main as fuse_main
-    from .pipeline.fuse import run_folder_inputs
+    from .pipeline.fuse import main_run_folder
 
     K = _intrinsics(intrinsics)
-    if trajectory is None:
-        data, K_run = run_folder_inputs(source)
-        K = K if K is not None else K_run
-        trajectory = source / "trajectory.txt"
-        out = out or source / "mesh.ply"
-    else:
-        data = source
-        out = out or Path("mesh.ply")
     conf = FuseConfig(voxel, trunc, depth_max, integrator, max_gap=max_gap, every=every)
     with _progress() as progress:
-        rep = fuse_main(data, trajectory, out, conf, K=K, compare=compare, compare_gt=compare_gt, progress=progress)
+        if trajectory is None:  # a run folder: its data as the run read it, along its trajectory
+            out = out or source / "mesh.ply"
+            rep = main_run_folder(source, out, conf, K, compare, compare_gt, progress)
+        else:
+            out = out or Path("mesh.ply")
+            rep = fuse_main(source, trajectory, out, conf, K, compare, compare_gt, progress=progress)
     console.print(
         f"mesh {rep['mesh']}: {rep['vertices']} vertices from {rep['frames_fused']} frames in {rep['seconds']:.1f} s"
     )

@@ -70,7 +70,7 @@ def test_view_command_and_its_errors(demo_run, tmp_path):
     assert res.exit_code == 2 and "not a complete omslam run folder" in res.output
 
 
-def test_view_reopens_a_generic_folder_with_the_runs_depth_unit(tmp_path):
+def test_view_and_fuse_reopen_a_generic_folder_as_the_run_read_it(tmp_path):
     from omslam.synth.generate import SynthConfig, generate
 
     data = tmp_path / "capture"  # a generic folder: no depth unit of its own, only --depth-scale
@@ -85,3 +85,6 @@ def test_view_reopens_a_generic_folder_with_the_runs_depth_unit(tmp_path):
     assert res.exit_code == 0, res.output
     ent = entities(out / "run.rrd")
     assert sum(e.startswith("/world/points/") for e in ent) == len(read_tum(out / "trajectory.txt"))
+    # fuse finds the frames by the run's stamps (--fps 3, not the default 30) and its depth unit
+    res = runner.invoke(app, ["fuse", str(out), "--compare-gt"])
+    assert res.exit_code == 0 and "from 4 frames" in res.output, res.output

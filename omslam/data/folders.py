@@ -125,7 +125,13 @@ def _sequence(
         depth = read_depth(depth_path, scale, invalid=invalid_depth)
         return read_color(color_path, size=(depth.shape[1], depth.shape[0])), depth
 
-    source = replace(source, color_size=image_size(pairs[0][0]), depth_size=image_size(pairs[0][1]))
+    source = replace(
+        source,
+        color_size=image_size(pairs[0][0]),
+        depth_size=image_size(pairs[0][1]),
+        fps=fps,
+        poses_file=str(gt_path) if gt_path is not None and gt_path.is_file() else None,
+    )
     gt = None if gt_path is None else str(gt_path)
     return Sequence(root.resolve().name, str(root), K, records, load, layout, scale, gt, source)
 

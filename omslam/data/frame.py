@@ -52,6 +52,8 @@ class Source:
     color_size: tuple[int, int] | None = None  # (w, h) of the colour images as stored
     depth_size: tuple[int, int] | None = None  # (w, h) of the depth images; colour is resized to it
     separate_intrinsics: bool = False  # colour has its own intrinsics (so a size mismatch is expected)
+    fps: float | None = None  # the frame rate stamps were made from (layouts without timestamps)
+    poses_file: str | None = None  # the TUM ground-truth file matched by stamp (layouts without poses)
 
 
 @dataclass

@@ -18,7 +18,9 @@ import numpy as np
 
 from .. import __version__
 from ..config import RunConfig, dump_config
+from ..data import open_sequence
 from ..data.frame import Sequence
+from ..data.open import detect_layout
 from ..errors import InputError
 from ..io import ensure_writable_dir, remove_temporaries, write_json, write_text
 
@@ -51,6 +53,8 @@ def identity(conf: RunConfig, keyframes: Sequence, K: np.ndarray | None) -> dict
         "data": str(Path(keyframes.root).resolve()),
         "intrinsics": np.asarray(keyframes.K if K is None else K).tolist(),
         "depth_units_per_metre": float(keyframes.depth_scale),
+        "fps": keyframes.source.fps,
+        "poses": keyframes.source.poses_file,
         "keyframes": len(keyframes),
         "keyframes_digest": digest(frames),
         "keyframe_names": [r.name for r in keyframes.records],
@@ -109,6 +113,24 @@ def add_output(out: Path, name: str) -> None:
     if record.get("status") == "complete" and name not in record.get("outputs", []):
         record["outputs"] = [n for n in RUN_OUTPUTS if n == name or n in record.get("outputs", [])]
         write_json(out / "run.json", record)
+
+
+def reopen(out: Path, K: np.ndarray | None = None) -> Sequence:
+    """The run's data, read as the run read it (intrinsics, depth unit, frame rate and poses file
+    from run.json); ``K`` overrides the intrinsics."""
+    record = read_record(out)
+    if not record or "data" not in record:
+        raise InputError(out, "not an omslam run folder (run.json missing or unreadable)")
+    data = Path(record["data"])
+    if not data.exists():
+        raise InputError(data, "the run's data is not here any more (its run.json names it)")
+    if K is None and record.get("intrinsics"):
+        K = np.asarray(record["intrinsics"], float)
+    layout = detect_layout(data)
+    stamped = layout in ("tum", "scannet", "sens")  # these hold their own stamps and poses
+    units = None if layout in ("scannet", "sens") else record.get("depth_units_per_metre")
+    fps, poses = (None, None) if stamped else (record.get("fps"), record.get("poses"))
+    return open_sequence(data, K, units, fps, poses)
 
 
 def is_complete(out: Path) -> bool:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -20,6 +19,7 @@ from ..fusion.picture import mesh_picture
 from ..fusion.tsdf import FuseConfig, Integrator
 from ..io import atomic_path, ensure_writable_dir, write_json
 from ..trajectory import Trajectory, associate_tum, read_tum
+from .folder import reopen
 
 
 def fuse(seq: Sequence, traj: Trajectory, conf: FuseConfig, progress=None, where: str = "--trajectory"):
@@ -149,10 +149,16 @@ def main(
     )
 
 
-def run_folder_inputs(run_dir: Path) -> tuple[Path, np.ndarray | None]:
-    info = run_dir / "run.json"
-    if not info.is_file():
-        raise OmslamError(run_dir, "not an omslam run folder (no run.json); use omslam fuse DATA --trajectory FILE")
-    d = json.loads(info.read_text())
-    K = None if d.get("intrinsics") is None else np.array(d["intrinsics"])
-    return Path(d["data"]), K
+def main_run_folder(
+    run_dir: Path,
+    out_mesh: Path,
+    conf: FuseConfig,
+    K=None,
+    compare: Path | None = None,
+    compare_gt: bool = False,
+    progress=None,
+) -> dict:
+    """``omslam fuse RUN``: the run's data, read as the run read it, along its trajectory."""
+    seq = reopen(run_dir, K)
+    traj = run_dir / "trajectory.txt"
+    return fuse_to_files(seq, read_tum(traj), out_mesh, conf, compare, compare_gt, True, progress, str(traj))

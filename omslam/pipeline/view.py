@@ -22,15 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data import open_sequence
 from ..data.frame import Sequence, groundtruth
-from ..data.open import detect_layout
 from ..errors import InputError
 from ..evaluation.alignment import align
 from ..geometry import depth_to_points
 from ..io import atomic_path
 from ..trajectory import associate_tum, read_tum
-from .folder import add_output
+from .folder import add_output, reopen
 
 RECORDING = "run.rrd"
 EDGE_COLOURS = {"odometry": (90, 160, 255), "loop_kept": (40, 200, 80), "loop_rejected": (230, 60, 50)}
@@ -61,18 +59,6 @@ def _record(out: Path) -> dict:
     return record
 
 
-def reopen(out: Path, record: dict) -> Sequence:
-    """The run's sequence, read as the run read it (its intrinsics and depth unit)."""
-    data = Path(record["data"])
-    if not data.exists():
-        raise InputError(data, "the run's data is not here any more (run.json names it)")
-    K = np.asarray(record["intrinsics"], float) if record.get("intrinsics") else None
-    units = record.get("depth_units_per_metre")
-    # ScanNet states its own depth unit (and refuses another); every other layout takes the run's.
-    fixed_unit = detect_layout(data) in ("scannet", "sens")
-    return open_sequence(data, K, None if fixed_unit or not units else float(units))
-
-
 def edge_kind(row: dict) -> str | None:
     """odometry / loop_kept / loop_rejected for a registered pair, None for a pair that failed."""
     if row["success"] != "1":
@@ -87,7 +73,7 @@ def write_recording(out: Path, seq: Sequence | None = None, stride: int = 8, ima
     rr = _rerun()
     out = Path(out)
     record = _record(out)
-    seq = seq if seq is not None else reopen(out, record)
+    seq = seq if seq is not None else reopen(out)
     traj = read_tum(out / "trajectory.txt")
     report = json.loads((out / "report.json").read_text())
     unregistered = set(report.get("summary", {}).get("unregistered", []))
