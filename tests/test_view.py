@@ -51,6 +51,12 @@ def test_demo_writes_a_recording_with_cameras_clouds_trajectories_edges_and_mesh
     kept = [r for r in rows if r["accepted"] == "1" and r["context"] != "odometry"]
     (labels,) = ent["/world/edges/loop_kept"]["LineStrips3D:labels"]
     assert sorted(labels) == sorted(f"{r['i']}-{r['j']} {r['rule']}" for r in kept)
+    rejected = [r for r in rows if r["success"] == "1" and r["accepted"] == "0"]
+    if rejected:
+        (labels,) = ent["/world/edges/rejected"]["LineStrips3D:labels"]
+        assert sorted(labels) == sorted(f"{r['i']}-{r['j']} {r['rule']}" for r in rejected)
+    else:
+        assert "/world/edges/rejected" not in ent
     assert "Mesh3D:vertex_positions" in ent["/world/mesh"]
 
 

@@ -9,7 +9,7 @@ Entities (world frame of the estimate; cameras in OpenCV axes):
 - ``world/cameras/<frame>``: Transform3D (camera-to-world), Pinhole, Image (colour, downsampled)
 - ``world/points/<frame>``: Points3D of the keyframe's depth (every ``stride``-th pixel), coloured
 - ``world/trajectory/estimate``, ``world/trajectory/groundtruth`` (se3-aligned to the estimate)
-- ``world/edges/odometry``, ``world/edges/loop_kept``, ``world/edges/loop_rejected``: LineStrips3D
+- ``world/edges/odometry``, ``world/edges/loop_kept``, ``world/edges/rejected``: LineStrips3D
   between camera centres, one label per edge (``i-j rule``)
 - ``world/mesh``: Mesh3D of mesh.ply when the run fused one
 """
@@ -31,7 +31,7 @@ from ..trajectory import associate_tum, read_tum
 from .folder import add_output, reopen
 
 RECORDING = "run.rrd"
-EDGE_COLOURS = {"odometry": (90, 160, 255), "loop_kept": (40, 200, 80), "loop_rejected": (230, 60, 50)}
+EDGE_COLOURS = {"odometry": (90, 160, 255), "loop_kept": (40, 200, 80), "rejected": (230, 60, 50)}
 TRAJECTORY_COLOURS = {"estimate": (255, 160, 0), "groundtruth": (160, 160, 160)}
 
 
@@ -60,12 +60,13 @@ def _record(out: Path) -> dict:
 
 
 def edge_kind(row: dict) -> str | None:
-    """odometry / loop_kept / loop_rejected for a registered pair, None for a pair that failed."""
+    """odometry or loop_kept for an accepted edge, rejected for a registered pair the decisions or
+    the back end turned down (odometry or loop closure), None for a pair that failed to register."""
     if row["success"] != "1":
         return None
-    if row["context"] == "odometry":
-        return "odometry" if row["accepted"] == "1" else "loop_rejected"
-    return "loop_kept" if row["accepted"] == "1" else "loop_rejected"
+    if row["accepted"] != "1":
+        return "rejected"
+    return "odometry" if row["context"] == "odometry" else "loop_kept"
 
 
 def write_recording(out: Path, seq: Sequence | None = None, stride: int = 8, image_scale: int = 4) -> Path:
