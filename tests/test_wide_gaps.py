@@ -95,7 +95,12 @@ def test_an_injected_wrong_edge_is_rejected(sweep, tmp_path, monkeypatch):
     assert evaluate_result(result, groundtruth(seq)).ate.stats.rmse < 0.08
 
 
-def test_a_keyframe_that_matches_nothing_is_reported_not_guessed(sweep, tmp_path):
+def test_a_keyframe_that_matches_nothing_is_reported_not_guessed(sweep, tmp_path, monkeypatch):
+    import omslam.graph.pairs as pairs_mod
+
+    built = []
+    real_bow = pairs_mod.bag_of_words
+    monkeypatch.setattr(pairs_mod, "bag_of_words", lambda *a, **kw: built.append(1) or real_bow(*a, **kw))
     broken = tmp_path / "sweep"
     shutil.copytree(sweep, broken)
     seq = open_sequence(broken)
@@ -107,6 +112,7 @@ def test_a_keyframe_that_matches_nothing_is_reported_not_guessed(sweep, tmp_path
     s = result.summary
     assert s.unregistered == [name] and s.registered == len(seq) - 1
     assert s.relocalization_pairs > 0
+    assert len(built) == 1  # loop candidates and relocalization share one bag of words
     assert all(not d.accepted for (i, j), d in result.decisions.items() if 7 in (i, j))
     write_run_folder(result, tmp_path / "r")
     traj = read_tum(tmp_path / "r" / "trajectory.txt")

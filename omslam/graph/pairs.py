@@ -38,13 +38,27 @@ def bag_of_words(
     return tfidf / np.maximum(np.linalg.norm(tfidf, axis=1, keepdims=True), 1e-12)
 
 
+class Appearance:
+    """The keyframes' bag-of-words histograms, computed once when first needed: loop-candidate
+    ranking and relocalization share them."""
+
+    def __init__(self, descriptors: list[np.ndarray], seed: int = 0):
+        self.descriptors, self.seed = descriptors, seed
+        self._bow: np.ndarray | None = None
+
+    @property
+    def bow(self) -> np.ndarray:
+        if self._bow is None:
+            self._bow = bag_of_words(self.descriptors, seed=self.seed)
+        return self._bow
+
+
 def loop_candidates(
     n: int,
-    descriptors: list[np.ndarray],
+    appearance: Appearance,
     positions: np.ndarray | None,
     max_all_pairs: int,
     per_frame: int,
-    seed: int = 0,
     chains: np.ndarray | None = None,
 ) -> list[tuple[int, int]]:
     """Non-consecutive pairs (i < j - 1) to try as loop closures. ``positions`` are comparable only
@@ -52,7 +66,7 @@ def loop_candidates(
     all_pairs = [(i, j) for j in range(n) for i in range(j - 1)]
     if len(all_pairs) <= max_all_pairs:
         return all_pairs
-    bow = bag_of_words(descriptors, seed=seed)
+    bow = appearance.bow
     sim = bow @ bow.T
     chosen: set[tuple[int, int]] = set()
     half = max(1, per_frame // 2)
@@ -71,16 +85,15 @@ def loop_candidates(
 def relocalization_candidates(
     unregistered: list[int],
     registered: list[int],
-    descriptors: list[np.ndarray],
+    appearance: Appearance,
     tried: set,
     per_frame: int,
-    seed: int = 0,
 ) -> list[tuple[int, int]]:
     """For each keyframe outside the registered ones, the ``per_frame`` registered keyframes it has
     not been tried with, most similar in appearance first."""
     if not unregistered or not registered or per_frame == 0:
         return []
-    bow = bag_of_words(descriptors, seed=seed)
+    bow = appearance.bow
     out: set[tuple[int, int]] = set()
     reg = np.array(registered)
     for u in unregistered:

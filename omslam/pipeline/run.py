@@ -24,7 +24,13 @@ from ..errors import ConfigError, InputError
 from ..graph.consensus import CHAIN_KINDS, Chains, Resolution, build_chains, resolve
 from ..graph.filters import EdgeDecision, Rule, gate, rejected_by_gnc
 from ..graph.information import edge_information
-from ..graph.pairs import loop_candidates, odometry_pairs, relocalization_candidates, screened_order
+from ..graph.pairs import (
+    Appearance,
+    loop_candidates,
+    odometry_pairs,
+    relocalization_candidates,
+    screened_order,
+)
 from ..graph.posegraph import Edge, GraphResult, optimize
 from ..registration.pairwise import PairResult
 from ..trajectory import Trajectory
@@ -217,11 +223,11 @@ def chains_of(n: int, decisions: dict[Pair, EdgeDecision], results: dict[Pair, P
 
 
 def select_loop_candidates(
-    descriptors: list[np.ndarray], chains: Chains, tried: dict[Pair, PairResult], conf: GraphConfig
+    appearance: Appearance, chains: Chains, tried: dict[Pair, PairResult], conf: GraphConfig
 ) -> list[Pair]:
-    n = len(descriptors)
+    n = len(appearance.descriptors)
     pairs = loop_candidates(
-        n, descriptors, chains.poses[:, :3, 3], conf.max_all_pairs, conf.candidates_per_frame, chains=chains.label
+        n, appearance, chains.poses[:, :3, 3], conf.max_all_pairs, conf.candidates_per_frame, chains=chains.label
     )
     return [p for p in pairs if p not in tried]
 
@@ -231,13 +237,13 @@ def decide_edges(n: int, reg: PairRegistrar, kinds: dict[Pair, str], conf: Graph
 
 
 def relocalize(
-    reg: PairRegistrar, resolution: Resolution, descriptors: list[np.ndarray], conf: GraphConfig, progress: ProgressLike
+    reg: PairRegistrar, resolution: Resolution, appearance: Appearance, conf: GraphConfig, progress: ProgressLike
 ) -> list[Pair]:
     """Tries each keyframe outside the registered ones against registered keyframes it has not met."""
     inside = set(resolution.registered)
-    outside = [k for k in range(len(descriptors)) if k not in inside]
+    outside = [k for k in range(len(appearance.descriptors)) if k not in inside]
     pairs = relocalization_candidates(
-        outside, resolution.registered, descriptors, set(reg.results), conf.relocalization_pairs
+        outside, resolution.registered, appearance, set(reg.results), conf.relocalization_pairs
     )
     if pairs:
         reg.all(pairs, "loop", progress, "relocalizing keyframes")
@@ -321,6 +327,7 @@ def run(
 
     with _timed(timings, "features"):
         descriptors = extract_features(frames, progress)
+    appearance = Appearance(descriptors)  # bag of words, built once if candidates or relocalization need it
     if getattr(objects, "is_network", False):  # predict every keyframe once, in batches, into the cache
         with _timed(timings, "objects"):
             predict_objects(objects, seq, progress)
@@ -330,13 +337,13 @@ def run(
     kinds: dict[Pair, str] = {p: "bridge" for p in bridges}
     with _timed(timings, "loops"):
         chains = chains_of(n, gate_all(reg.results, kinds, conf.graph), reg.results)
-        candidates = select_loop_candidates(descriptors, chains, reg.results, conf.graph)
+        candidates = select_loop_candidates(appearance, chains, reg.results, conf.graph)
         summary.loops_skipped = len(register_loops(reg, candidates, descriptors, conf.graph, progress))
     with _timed(timings, "decisions"):
         resolution = decide_edges(n, reg, kinds, conf.graph)
     if len(resolution.registered) < n:
         with _timed(timings, "relocalization"):
-            relocalized = relocalize(reg, resolution, descriptors, conf.graph, progress)
+            relocalized = relocalize(reg, resolution, appearance, conf.graph, progress)
             kinds.update({p: "relocalization" for p in relocalized})
             if relocalized:
                 resolution = decide_edges(n, reg, kinds, conf.graph)
