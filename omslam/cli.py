@@ -331,6 +331,7 @@ def run_cmd(
     force: bool = typer.Option(False, "--force", help="Write into --out even if it is a folder omslam did not make."),
     rerun: bool = typer.Option(False, "--rerun", help="Also write run.rrd for the Rerun viewer (omslam[viewer])."),
 ):
+    # Long only by its options (one typer parameter each); the body is five calls.
     """Register a sequence at a low frame rate: trajectory, pose graph, edges, ATE report.
 
     Example: omslam run rgbd_dataset_freiburg1_desk --stride 30

@@ -69,17 +69,10 @@ def edge_kind(row: dict) -> str | None:
     return "odometry" if row["context"] == "odometry" else "loop_kept"
 
 
-def write_recording(out: Path, seq: Sequence | None = None, stride: int = 8, image_scale: int = 4) -> Path:
-    """``out/run.rrd`` for the complete run in ``out``; ``seq`` saves reopening its data."""
-    rr = _rerun()
-    out = Path(out)
-    record = _record(out)
-    seq = seq if seq is not None else reopen(out)
-    traj = read_tum(out / "trajectory.txt")
+def registered_keyframes(out: Path, record: dict, seq: Sequence, traj) -> list:
+    """The records of the trajectory's rows: the run's keyframes less those it left unregistered."""
     report = json.loads((out / "report.json").read_text())
     unregistered = set(report.get("summary", {}).get("unregistered", []))
-    with (out / "edges.csv").open() as fh:
-        edges = list(csv.DictReader(fh))
     by_name = {r.name: r for r in seq.records}
     names = [n for n in record.get("keyframe_names", []) if n not in unregistered]
     registered = [by_name[n] for n in names if n in by_name]
@@ -87,82 +80,99 @@ def write_recording(out: Path, seq: Sequence | None = None, stride: int = 8, ima
         raise InputError(
             out / "trajectory.txt", "does not match the run's keyframes in its data (was the data changed?)"
         )
-    poses = traj.poses()
-    centre = {r.name: P[:3, 3] for r, P in zip(registered, poses)}
+    return registered
 
+
+def _log_keyframe(rr, rec, frame, name: str, P: np.ndarray, stride: int, image_scale: int) -> None:
+    """Camera (pose, pinhole), a downsampled image and the coloured cloud of one keyframe."""
+    cam = f"world/cameras/{name}"
+    h, w = frame.depth.shape
+    rec.log(cam, rr.Transform3D(translation=P[:3, 3], mat3x3=P[:3, :3]), static=True)
+    rec.log(cam, rr.Pinhole(image_from_camera=frame.K, resolution=[w, h]), static=True)
+    small = frame.color[::image_scale, ::image_scale]
+    K_small = frame.K.copy()
+    K_small[:2] /= image_scale
+    pinhole = rr.Pinhole(image_from_camera=K_small, resolution=[small.shape[1], small.shape[0]])
+    rec.log(f"{cam}/image", pinhole, static=True)
+    rec.log(f"{cam}/image", rr.Image(small), static=True)
+    pts = depth_to_points(frame.depth, frame.K, stride)
+    v, u = np.mgrid[0:h:stride, 0:w:stride]
+    colours = frame.color[v, u][frame.depth[::stride, ::stride] > 0]
+    points = rr.Points3D(pts @ P[:3, :3].T + P[:3, 3], colors=colours, radii=0.004)
+    rec.log(f"world/points/{name}", points, static=True)
+
+
+def _log_trajectories(rr, rec, traj, seq: Sequence) -> None:
+    rec.log(
+        "world/trajectory/estimate",
+        rr.LineStrips3D([traj.positions], colors=[TRAJECTORY_COLOURS["estimate"]]),
+        static=True,
+    )
+    gt = groundtruth(seq)
+    if gt is None:
+        return
+    ia, ib = associate_tum(traj.stamps, gt.stamps, 0.02)
+    if len(ia) < 3:
+        return
+    A = align(traj.poses()[ia], gt.poses()[ib], "se3")
+    # The ground truth brought into the estimate's frame: the inverse of the ATE alignment.
+    gt_in_est = (gt.positions - A.t) @ A.R / A.scale
+    strip = rr.LineStrips3D([gt_in_est], colors=[TRAJECTORY_COLOURS["groundtruth"]])
+    rec.log("world/trajectory/groundtruth", strip, static=True)
+
+
+def _log_edges(rr, rec, edges: list[dict], centre: dict) -> None:
+    for kind, colour in EDGE_COLOURS.items():
+        rows = [e for e in edges if edge_kind(e) == kind and e["frame_i"] in centre and e["frame_j"] in centre]
+        if rows:
+            strips = rr.LineStrips3D(
+                [[centre[e["frame_i"]], centre[e["frame_j"]]] for e in rows],
+                colors=[colour],
+                labels=[f"{e['i']}-{e['j']} {e['rule']}" for e in rows],
+            )
+            rec.log(f"world/edges/{kind}", strips, static=True)
+
+
+def _log_mesh(rr, rec, path: Path) -> None:
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    if not len(mesh.triangles):
+        return
+    colours = (np.asarray(mesh.vertex_colors) * 255).astype(np.uint8) if mesh.has_vertex_colors() else None
+    rec.log(
+        "world/mesh",
+        rr.Mesh3D(
+            vertex_positions=np.asarray(mesh.vertices),
+            triangle_indices=np.asarray(mesh.triangles),
+            vertex_colors=colours,
+        ),
+        static=True,
+    )
+
+
+def write_recording(out: Path, seq: Sequence | None = None, stride: int = 8, image_scale: int = 4) -> Path:
+    """``out/run.rrd`` for the complete run in ``out``; ``seq`` saves reopening its data."""
+    rr = _rerun()
+    out = Path(out)
+    record = _record(out)
+    seq = seq if seq is not None else reopen(out)
+    traj = read_tum(out / "trajectory.txt")
+    registered = registered_keyframes(out, record, seq, traj)
+    with (out / "edges.csv").open() as fh:
+        edges = list(csv.DictReader(fh))
+    poses = traj.poses()
+    position = {r.index: k for k, r in enumerate(seq.records)}
     rec = rr.RecordingStream("omslam", recording_id=str(out.resolve()))
     with atomic_path(out / RECORDING) as tmp:
         rec.save(str(tmp))
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        position = {r.index: k for k, r in enumerate(seq.records)}
-        for rec_k, P in zip(registered, poses):
-            frame = seq[position[rec_k.index]]
-            cam = f"world/cameras/{rec_k.name}"
-            h, w = frame.depth.shape
-            rec.log(cam, rr.Transform3D(translation=P[:3, 3], mat3x3=P[:3, :3]), static=True)
-            rec.log(cam, rr.Pinhole(image_from_camera=frame.K, resolution=[w, h]), static=True)
-            small = frame.color[::image_scale, ::image_scale]
-            K_small = frame.K.copy()
-            K_small[:2] /= image_scale
-            rec.log(
-                f"{cam}/image",
-                rr.Pinhole(image_from_camera=K_small, resolution=[small.shape[1], small.shape[0]]),
-                static=True,
-            )
-            rec.log(f"{cam}/image", rr.Image(small), static=True)
-            pts = depth_to_points(frame.depth, frame.K, stride)
-            v, u = np.mgrid[0:h:stride, 0:w:stride]
-            colours = frame.color[v, u][frame.depth[::stride, ::stride] > 0]
-            rec.log(
-                f"world/points/{rec_k.name}",
-                rr.Points3D(pts @ P[:3, :3].T + P[:3, 3], colors=colours, radii=0.004),
-                static=True,
-            )
-        rec.log(
-            "world/trajectory/estimate",
-            rr.LineStrips3D([traj.positions], colors=[TRAJECTORY_COLOURS["estimate"]]),
-            static=True,
-        )
-        gt = groundtruth(seq)
-        if gt is not None:
-            ia, ib = associate_tum(traj.stamps, gt.stamps, 0.02)
-            if len(ia) >= 3:
-                A = align(poses[ia], gt.poses()[ib], "se3")
-                # The ground truth brought into the estimate's frame: the inverse of the ATE alignment.
-                gt_in_est = (gt.positions - A.t) @ A.R / A.scale
-                rec.log(
-                    "world/trajectory/groundtruth",
-                    rr.LineStrips3D([gt_in_est], colors=[TRAJECTORY_COLOURS["groundtruth"]]),
-                    static=True,
-                )
-        for kind, colour in EDGE_COLOURS.items():
-            rows = [e for e in edges if edge_kind(e) == kind and e["frame_i"] in centre and e["frame_j"] in centre]
-            if rows:
-                rec.log(
-                    f"world/edges/{kind}",
-                    rr.LineStrips3D(
-                        [[centre[e["frame_i"]], centre[e["frame_j"]]] for e in rows],
-                        colors=[colour],
-                        labels=[f"{e['i']}-{e['j']} {e['rule']}" for e in rows],
-                    ),
-                    static=True,
-                )
+        for r, P in zip(registered, poses):
+            _log_keyframe(rr, rec, seq[position[r.index]], r.name, P, stride, image_scale)
+        _log_trajectories(rr, rec, traj, seq)
+        _log_edges(rr, rec, edges, {r.name: P[:3, 3] for r, P in zip(registered, poses)})
         if (out / "mesh.ply").is_file():
-            import open3d as o3d
-
-            mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
-            if len(mesh.triangles):
-                rec.log(
-                    "world/mesh",
-                    rr.Mesh3D(
-                        vertex_positions=np.asarray(mesh.vertices),
-                        triangle_indices=np.asarray(mesh.triangles),
-                        vertex_colors=(np.asarray(mesh.vertex_colors) * 255).astype(np.uint8)
-                        if mesh.has_vertex_colors()
-                        else None,
-                    ),
-                    static=True,
-                )
+            _log_mesh(rr, rec, out / "mesh.ply")
         rec.flush()
         rec.disconnect()
     add_output(out, RECORDING)
