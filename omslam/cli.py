@@ -329,7 +329,9 @@ def run_cmd(
     fps: float | None = FpsOpt,
     poses: Path | None = PosesOpt,
     force: bool = typer.Option(False, "--force", help="Write into --out even if it is a folder omslam did not make."),
-    rerun: bool = typer.Option(False, "--rerun", help="Also write run.rrd for the Rerun viewer (omslam[viewer])."),
+    rerun: bool = typer.Option(
+        False, "--rerun", help="Also write run.rrd for the Rerun viewer (the viewer extra: omslam\\[viewer])."
+    ),
 ):
     # Long only by its options (one typer parameter each); the body is five calls.
     """Register a sequence at a low frame rate: trajectory, pose graph, edges, ATE report.
@@ -473,7 +475,7 @@ def demo_cmd(out: Path = typer.Option(Path("runs/demo"), help="Run folder.")):
 @cli_errors
 def view_cmd(run_dir: Path = typer.Argument(..., help="A complete run folder.")):
     """Write RUN_DIR/run.rrd: cameras, images, point clouds, trajectories, edges and mesh for the Rerun
-    viewer (pip install 'omslam[viewer]'; open it with: rerun RUN_DIR/run.rrd)."""
+    viewer (pip install 'omslam\\[viewer]'; open it with: rerun RUN_DIR/run.rrd)."""
     from .pipeline.view import write_recording
 
     path = write_recording(run_dir)

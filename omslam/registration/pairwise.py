@@ -236,6 +236,8 @@ def register_pair(
     j: int | None = None,
 ) -> PairResult:
     """Relative pose of frame b (j) in frame a (i). Never raises on bad images: failures carry a reason."""
+    # Long by design: the paper's order of steps (keypoints, object matches, joint energy, ICP,
+    # verification) read top to bottom; each step is already a function, this only passes results on.
     i = a.frame.index if i is None else i
     j = b.frame.index if j is None else j
     timings: dict[str, float] = {}
