@@ -3,7 +3,8 @@
     python3 benchmarks/scaling.py --frames 500 --matcher sift
 
 The sequence is rendered at 1 fps (0.3 m/s walk); each length is a fresh run (no cache) of
-``--max-frames N``; results go to benchmarks/results/scaling-<matcher>.json.
+``--max-frames N``; results go to benchmarks/results/scaling-<matcher>.json. Peak RSS is each run's
+own (``os.wait4``), the ``omslam run`` process with everything it imported.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -36,38 +36,28 @@ def main():
     for n in [int(v) for v in args.lengths.split(",")]:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            cp = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "omslam",
-                    "run",
-                    str(seq),
-                    "--stride",
-                    "1",
-                    "--max-frames",
-                    str(n),
-                    "--matcher",
-                    args.matcher,
-                    "--no-mesh",
-                    "--out",
-                    f"{tmp}/r",
-                ],
-                capture_output=True,
-                text=True,
-            )
+            cmd = [sys.executable, "-m", "omslam", "run", str(seq), "--stride", "1", "--max-frames", str(n)]
+            cmd += ["--matcher", args.matcher, "--no-mesh", "--out", f"{tmp}/r"]
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            assert proc.stderr is not None
+            err = proc.stderr.read()
+            _, status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = os.waitstatus_to_exitcode(status)
             wall = time.perf_counter() - t0
-            rep = json.loads(Path(f"{tmp}/r/report.json").read_text()) if cp.returncode == 0 else {}
+            rep = json.loads(Path(f"{tmp}/r/report.json").read_text()) if proc.returncode == 0 else {}
         s = rep.get("summary", {})
         rows.append(
             {
                 "frames": n,
                 "wall_s": wall,
                 "pairs": s.get("pairs_tried"),
+                "registered": s.get("registered"),
+                "unregistered": s.get("unregistered"),
                 "ate_rmse_m": s.get("ate_rmse_m"),
                 "timings": s.get("timings"),
-                "peak_rss_mb_children": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
-                "rc": cp.returncode,
+                "peak_rss_mb": usage.ru_maxrss / 1024,
+                "rc": proc.returncode,
+                "error": err.strip().splitlines()[-1:] if proc.returncode else None,
             }
         )
         print(json.dumps(rows[-1]), flush=True)

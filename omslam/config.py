@@ -116,8 +116,10 @@ class GraphConfig:
     information_scale: float = 1.0
     bridge_gap: int = 2  # a failed odometry pair is bridged by trying frames up to this far ahead
     relocalization_pairs: int = 20  # a keyframe no verified edge reaches is tried against this many more
-    # Two chains joined by a single edge have nothing to check it against: it must then carry at
-    # least this many keypoint inliers (wrong low-overlap poses come from a handful of matches).
+    # An edge nothing checks must carry at least this many keypoint inliers (wrong low-overlap
+    # poses come from a handful of matches): one that alone joins two chains, and a bridge that
+    # links frames into a chain (a weaker bridge is verified as loop closures are; odometry and
+    # object-supported edges link regardless; 0 trusts every edge).
     join_single_min_inliers: int = 20
 
 
@@ -251,6 +253,7 @@ MINIMUMS = {
     "graph.candidates_per_frame": 1,
     "graph.loop_enough": 0,
     "graph.relocalization_pairs": 0,
+    "graph.join_single_min_inliers": 0,
     "mesh_depth_max": 0.1,
 }
 

@@ -74,3 +74,36 @@ def test_one_weak_edge_does_not_join_but_one_strong_edge_does():
     assert 5 not in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN_UNVERIFIED
     _, res = _case(weak, inliers=60)
     assert 5 in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN
+
+
+def _bridged(bridge_inliers: int, conf: GraphConfig):
+    """Chains 0..3 and 4..7 (odometry 3-4 failed), a bridge 3-5 that is wrong (the room seen
+    180 degrees off) and two loop closures 0-5 and 1-6 that are right."""
+    P = _poses(8)
+    results = {
+        (k, k + 1): PairResult(k, k + 1, relative(P[k], P[k + 1]), True, inliers={"keypoints": 100})
+        for k in range(7)
+        if k != 3
+    }
+    results[(3, 4)] = PairResult(3, 4, np.eye(4), False, "no matches")
+    results[(3, 5)] = PairResult(3, 5, relative(P[3], P[5]) @ FLIP, True, inliers={"keypoints": bridge_inliers})
+    for i, j in ((0, 5), (1, 6)):
+        results[(i, j)] = PairResult(i, j, relative(P[i], P[j]), True, inliers={"keypoints": 50})
+    gated = {p: gate(p[0], p[1], r, conf, "bridge" if p == (3, 5) else None) for p, r in results.items()}
+    return P, resolve(8, results, gated, conf)
+
+
+def test_a_weak_wrong_bridge_is_checked_not_trusted():
+    """The 0.5 Hz walk's failure: a bridge with 5 inliers, 180 degrees off, used to join two chains
+    unchecked; the right loop closures were then judged against it and rejected."""
+    P, res = _bridged(5, GraphConfig(min_fitness_ratio=0))
+    assert res.registered == list(range(8))
+    assert res.decisions[(3, 5)].rule is Rule.JOIN_DISAGREES and not res.decisions[(3, 5)].accepted
+    assert all(res.decisions[p].accepted and res.decisions[p].rule is Rule.JOIN for p in ((0, 5), (1, 6)))
+    np.testing.assert_allclose(relative(res.initial[0], res.initial[7]), relative(P[0], P[7]), atol=1e-9)
+    # join_single_min_inliers 0 (every bridge links unchecked, as before) reproduces the failure
+    _, old = _bridged(5, GraphConfig(min_fitness_ratio=0, join_single_min_inliers=0))
+    assert all(old.decisions[p].rule is Rule.CHAIN_CONSISTENCY for p in ((0, 5), (1, 6)))
+    # a strong bridge still links its chains directly, as odometry does
+    _, strong = _bridged(40, GraphConfig(min_fitness_ratio=0))
+    assert strong.decisions[(3, 5)].accepted and strong.decisions[(3, 5)].rule is Rule.LOOP_ROBUST

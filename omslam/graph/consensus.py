@@ -1,13 +1,15 @@
 """Which registered edges the pose graph gets, checked against what is verified, with no guessed frame.
 
-1. Chains: keyframes joined by accepted odometry and bridge edges. Poses within a chain compose
+1. Chains: keyframes joined by accepted odometry edges and by bridges strong enough to need no
+   check (``links_chain``; weaker bridges are checked as loop closures are). Poses within a chain compose
    its edges along a spanning tree (shortest edges first), the chain's first frame at the identity.
 2. A loop closure inside a chain must agree with the chain up to its drift (``check_chain``).
 3. Loop closures between two chains each propose where one chain lies in the other. The largest set
    of proposals that agree with each other joins the two (``Rule.JOIN``); the others are rejected
    (``Rule.JOIN_DISAGREES``). Joins repeat, best supported first, until no loop closure links two
    chains; loop closures that a join puts inside one chain are then checked against it.
-   Two chains joined by one edge alone need that edge to be strong (``join_single_min_inliers``).
+   Two chains joined by one edge alone need that edge to be strong (``join_single_min_inliers``,
+   the same bar as a bridge's that links a chain: both are edges nothing else checks).
 4. The registered keyframes are the largest chain. Edges outside it are ``Rule.UNREGISTERED``: a
    keyframe no verified edge reaches is reported, never placed by a motion model.
 """
@@ -79,6 +81,17 @@ def build_chains(n: int, edges: dict[Pair, np.ndarray]) -> Chains:
     return Chains(label, poses)
 
 
+def links_chain(d: EdgeDecision, r: PairResult, conf: GraphConfig) -> bool:
+    """Whether an accepted odometry or bridge edge joins its frames into a chain unchecked.
+    Odometry does. A bridge spans a pair whose odometry already failed, so its frames share even
+    less; there a handful of matches can agree on a wrong pose (the room seen 180 degrees off), and
+    a chain built on it would misjudge every check made against it: a bridge with fewer keypoint
+    inliers than a lone join needs (and no object support) is checked as a loop closure is."""
+    if d.kind == "odometry" or r.used_objects:
+        return True
+    return r.inliers.get("keypoints", 0) >= conf.join_single_min_inliers
+
+
 @dataclass
 class Resolution:
     decisions: dict[Pair, EdgeDecision]
@@ -136,11 +149,10 @@ def _orient(p: Pair, chains: Chains, a: int) -> Pair:
 def resolve(n: int, results: dict[Pair, PairResult], gated: dict[Pair, EdgeDecision], conf: GraphConfig) -> Resolution:
     """Chains, chain checks and joins over the gated decisions; see the module docstring."""
     decisions = dict(gated)
-    chain_edges = {p: results[p].T_ij for p, d in decisions.items() if d.accepted and d.kind in CHAIN_KINDS}
-    chains = build_chains(n, chain_edges)
-    pending = sorted(
-        (p for p, d in decisions.items() if d.accepted and d.kind not in CHAIN_KINDS), key=lambda p: (p[1], p[0])
-    )
+    accepted = {p: d for p, d in decisions.items() if d.accepted}
+    links = {p for p, d in accepted.items() if d.kind in CHAIN_KINDS and links_chain(d, results[p], conf)}
+    chains = build_chains(n, {p: results[p].T_ij for p in links})
+    pending = sorted((p for p in accepted if p not in links), key=lambda p: (p[1], p[0]))
     while True:
         travel = chains.travel()
         between: list[Pair] = []
