@@ -28,6 +28,7 @@ def main():
     ap.add_argument("--lengths", default="50,100,200,500")
     ap.add_argument("--matcher", default="sift")
     ap.add_argument("--work", type=Path, default=Path("/tmp/omslam-scaling"))
+    ap.add_argument("--label", default="", help="suffix of the results file (scaling-<matcher><label>.json)")
     args = ap.parse_args()
     seq = args.work / "walk"
     if not (seq / "groundtruth.txt").is_file():
@@ -62,7 +63,9 @@ def main():
         )
         print(json.dumps(rows[-1]), flush=True)
     out = {"date": str(date.today()), "cpus": os.cpu_count(), "matcher": args.matcher, "rows": rows}
-    (Path(__file__).parent / "results" / f"scaling-{args.matcher}.json").write_text(json.dumps(out, indent=2))
+    (Path(__file__).parent / "results" / f"scaling-{args.matcher}{args.label}.json").write_text(
+        json.dumps(out, indent=2)
+    )
 
 
 if __name__ == "__main__":
