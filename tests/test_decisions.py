@@ -107,3 +107,22 @@ def test_a_weak_wrong_bridge_is_checked_not_trusted():
     # a strong bridge still links its chains directly, as odometry does
     _, strong = _bridged(40, GraphConfig(min_fitness_ratio=0))
     assert strong.decisions[(3, 5)].accepted and strong.decisions[(3, 5)].rule is Rule.LOOP_ROBUST
+
+
+def test_a_keyframe_whose_edges_the_back_end_all_turned_down_is_unregistered():
+    """The 500-keyframe walk's last error: keyframe 472 joined by four weak edges that agreed, GNC
+    then weighed all four 0, and the optimizer left the keyframe 3.5 m off in the trajectory."""
+    from dataclasses import replace
+
+    from omslam.graph.consensus import after_backend
+
+    P = _poses(6)
+    _, res = _case({(k, 5): relative(P[k], P[5]) for k in (1, 2, 3)})
+    assert 5 in res.registered
+    cut = {p: replace(res.decisions[p], accepted=False, rule=Rule.GNC) for p in ((1, 5), (2, 5), (3, 5))}
+    after = after_backend(res, cut)
+    assert after.registered == [0, 1, 2, 3, 4]
+    assert all(after.decisions[p].rule is Rule.GNC for p in cut)
+    # one edge left is enough to keep it
+    kept = after_backend(res, {p: cut[p] for p in ((1, 5), (2, 5))})
+    assert kept.registered == [0, 1, 2, 3, 4, 5]

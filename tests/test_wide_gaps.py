@@ -147,3 +147,25 @@ def test_failed_odometry_in_the_middle_does_not_gate_loop_closures(tmp_path, mon
     outside = set(range(11)) | set(range(16, len(seq)))
     assert {0, len(seq) - 1} <= registered and len(outside & registered) >= 20
     assert evaluate_result(result, groundtruth(seq)).ate.stats.rmse < 0.05
+
+
+def test_a_keyframe_the_back_end_cuts_off_is_not_in_the_trajectory(sweep, tmp_path, monkeypatch):
+    """Wiring of graph.consensus.after_backend: the back end's weights are replaced (a test double:
+    on this clean sweep real GNC turns nothing down) so that every edge of the last keyframe is
+    rejected; the keyframe must then be reported unregistered, not kept where it drifted."""
+    from omslam.graph.posegraph import optimize
+
+    seq = open_sequence(sweep)
+    last = len(seq) - 1
+
+    def rejecting(frames, edges, conf, initial=None):
+        graph = optimize(frames, edges, conf, initial)
+        graph.weights.update({(e.i, e.j): 0.0 for e in edges if last in (e.i, e.j)})
+        return graph
+
+    monkeypatch.setattr(run_mod, "optimize", rejecting)
+    result = run(sift_conf(), seq, tmp_path / "r")
+    assert last not in result.graph.frames and len(result.trajectory) == len(seq) - 1
+    assert result.summary.unregistered == [seq.records[last].name]
+    theirs = [d for (i, j), d in result.decisions.items() if last in (i, j)]
+    assert any(d.rule is Rule.GNC for d in theirs) and not any(d.accepted for d in theirs)

@@ -11,7 +11,8 @@
    Two chains joined by one edge alone need that edge to be strong (``join_single_min_inliers``,
    the same bar as a bridge's that links a chain: both are edges nothing else checks).
 4. The registered keyframes are the largest chain. Edges outside it are ``Rule.UNREGISTERED``: a
-   keyframe no verified edge reaches is reported, never placed by a motion model.
+   keyframe no verified edge reaches is reported, never placed by a motion model. After the back
+   end, so is one whose edges it all turned down (``after_backend``).
 """
 
 from __future__ import annotations
@@ -187,16 +188,37 @@ def resolve(n: int, results: dict[Pair, PairResult], gated: dict[Pair, EdgeDecis
         chains.label[moved] = a
         joined = set(group)
         pending = [p for p in between if p not in joined]
-    labels, counts = np.unique(chains.label, return_counts=True)
-    main = int(labels[np.argmax(counts)])  # ties: the chain of the earliest frame
-    registered = [int(k) for k in np.flatnonzero(chains.label == main)]
+    registered = _largest(chains.label, range(n))
+    return Resolution(_outside_unregistered(decisions, registered), registered, chains.poses.copy(), chains)
+
+
+def _largest(label: np.ndarray, among) -> list[int]:
+    """The keyframes of the chain with most members among ``among`` (ties: the earliest frame's)."""
+    among = np.array(sorted(among), dtype=int)
+    labels, counts = np.unique(label[among], return_counts=True)
+    main = int(labels[np.argmax(counts)])
+    return [int(k) for k in among[label[among] == main]]
+
+
+def _outside_unregistered(decisions: dict[Pair, EdgeDecision], registered: list[int]) -> dict[Pair, EdgeDecision]:
     inside = set(registered)
+    out = dict(decisions)
     for p, d in decisions.items():
         if d.accepted and not (p[0] in inside and p[1] in inside):
-            decisions[p] = replace(
-                d, accepted=False, certain=False, rule=Rule.UNREGISTERED, message="outside the registered keyframes"
-            )
-    return Resolution(decisions, registered, chains.poses.copy(), chains)
+            message = "outside the registered keyframes"
+            out[p] = replace(d, accepted=False, certain=False, rule=Rule.UNREGISTERED, message=message)
+    return out
+
+
+def after_backend(resolution: Resolution, overturned: dict[Pair, EdgeDecision]) -> Resolution:
+    """The resolution once the back end turned ``overturned`` down. A keyframe whose remaining
+    edges no longer reach the largest chain is unregistered, like one no edge reached: left in, the
+    optimizer would report it wherever its zero-weight edges let it drift."""
+    decisions = {**resolution.decisions, **overturned}
+    n = len(resolution.chains.label)
+    kept = {p: np.eye(4) for p, d in decisions.items() if d.accepted}  # only which frames connect matters
+    registered = _largest(build_chains(n, kept).label, resolution.registered)
+    return replace(resolution, decisions=_outside_unregistered(decisions, registered), registered=registered)
 
 
 def _best_join(

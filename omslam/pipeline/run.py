@@ -21,7 +21,7 @@ import numpy as np
 from ..config import FeatureConfig, GraphConfig, RegistrationConfig, RunConfig
 from ..data.frame import Sequence
 from ..errors import ConfigError, InputError
-from ..graph.consensus import CHAIN_KINDS, Chains, Resolution, build_chains, resolve
+from ..graph.consensus import CHAIN_KINDS, Chains, Resolution, after_backend, build_chains, resolve
 from ..graph.filters import EdgeDecision, Rule, gate, rejected_by_gnc
 from ..graph.information import edge_information
 from ..graph.pairs import (
@@ -350,7 +350,11 @@ def run(
         summary.relocalization_pairs = len(relocalized)
     with _timed(timings, "graph"):
         graph, overturned = optimize_graph(resolution, reg.results, conf.graph)
-    decisions = {**resolution.decisions, **overturned}
+        kept = after_backend(resolution, overturned)
+        while len(kept.registered) < len(graph.frames):  # keyframes cut off: optimize without them
+            graph, overturned = optimize_graph(kept, reg.results, conf.graph)
+            kept = after_backend(kept, overturned)
+    decisions = kept.decisions
     count(summary, seq, reg, decisions, graph.frames)
     summary.odometry_failed, summary.loop_candidates = len(failed), len(candidates)
     trajectory = Trajectory.from_poses(seq.timestamps[graph.frames], graph.poses)
