@@ -30,3 +30,14 @@ def demo_run(tmp_path_factory):
     res = CliRunner().invoke(app, ["demo", "--out", str(out)])
     assert res.exit_code == 0, res.output
     return out, res.output
+
+
+def pytest_collection_modifyitems(config, items):
+    """Spread the suite over pytest-xdist's workers well: the tests that read the shared ``omslam
+    demo`` run all go to one worker (``--dist loadgroup``), so it runs once, not once per worker;
+    and the heaviest tests (``@pytest.mark.heavy``) start first, so that no worker is left running
+    a long one alone at the end."""
+    for item in items:
+        if "demo_run" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("demo"))
+    items.sort(key=lambda item: item.get_closest_marker("heavy") is None)  # stable: otherwise as collected

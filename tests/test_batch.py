@@ -45,6 +45,7 @@ def rows(path):
     return {r["name"]: r for r in csv.DictReader(path.open())}
 
 
+@pytest.mark.heavy
 def test_batch_runs_skips_and_reports(manifest, tmp_path):
     out = tmp_path / "out"
     res = runner.invoke(app, ["batch", str(manifest), "--out", str(out), "--jobs", "2"])

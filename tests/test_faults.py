@@ -90,6 +90,7 @@ def uninterrupted(tmp_path_factory):
     return (out / "trajectory.txt").read_bytes()
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("point", ["features", "odometry", "loops", "outputs"])
 def test_sigkill_at_any_stage_resumes_to_the_identical_trajectory(point, uninterrupted, tmp_path):
     out = tmp_path / "r"

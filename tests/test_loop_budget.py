@@ -4,6 +4,7 @@ has enough loop closures stops trying more."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import FR1
 
 from omslam.config import preset
@@ -33,6 +34,7 @@ def test_screened_order_puts_the_most_similar_partner_first(rng):
     assert order[3][0] == (1, 3) and sorted(order[3]) == [(0, 3), (1, 3), (2, 3)]
 
 
+@pytest.mark.heavy
 def test_a_keyframe_with_enough_loop_closures_tries_no_more(tmp_path):
     conf = preset("tum")
     conf.stride, conf.mesh = 1, False

@@ -131,6 +131,7 @@ def test_pixel_grid_are_cell_centres():
 # ------------------------------------------------------------------------------------- released files
 
 
+@pytest.mark.heavy
 def test_release_noc_checkpoint_loads_completely_and_every_tensor_lands_where_it_should(tmp_path, release_net):
     rows = tsv("nocpred_model_sym.tsv")
     assert len(rows) == 904
@@ -392,6 +393,7 @@ def tiny_synth(tmp_path_factory):
     return root
 
 
+@pytest.mark.heavy
 def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
     from omslam.objects.dataset import open_dataset
     from omslam.objects.training import TrainConfig, train
@@ -412,6 +414,7 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
     assert np.allclose([h["loss"] for h in cont["history"] if "loss" in h], losses[:8], rtol=1e-4)
 
 
+@pytest.mark.heavy
 def test_objectid_training_lowers_the_triplet_loss(tiny_synth, tmp_path):
     from omslam.objects.dataset import open_dataset
     from omslam.objects.training import TrainConfig, train

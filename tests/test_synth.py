@@ -145,3 +145,16 @@ def test_unwritable_output(tmp_path):
     f.write_text("x")
     res = CliRunner().invoke(app, ["synth", str(f / "o"), "--frames", "1"])
     assert res.exit_code == 2 and "not writable" in res.output
+
+
+def test_exposure_is_pulled_back_over_a_long_sequence():
+    """A random walk of the gain (the generator before 2026-12-13) darkened a 1000-frame walk to a
+    sixth of its brightness; auto-exposure's pull keeps it near 1."""
+    from omslam.synth.sensor import SensorModel, exposure_gains
+
+    steps = np.random.default_rng(7).normal(scale=SensorModel().exposure, size=1000)
+    walk = exposure_gains(steps, 1.0)
+    np.testing.assert_allclose(walk, np.exp(np.cumsum(steps)))
+    assert walk.min() < 0.1
+    pulled = exposure_gains(steps, SensorModel().exposure_memory)
+    assert 0.6 < pulled.min() and pulled.max() < 1.6

@@ -24,7 +24,13 @@ from omslam.trajectory import read_tum
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "sweep"
-    generate(SynthConfig(scene_seed=3, frames=15, fps=1.0, speed=2.0, path="sweep", width=320, height=240), out)
+    # The exposure of the sequence these tests were designed on (a random walk, exposure_memory 1):
+    # with today's mean-reverting default keyframe 7's two edges (13 inliers each) disagree by more
+    # than the join allows, and it is unregistered.
+    conf = SynthConfig(
+        scene_seed=3, frames=15, fps=1.0, speed=2.0, path="sweep", width=320, height=240, exposure_memory=1.0
+    )
+    generate(conf, out)
     return out
 
 
@@ -119,6 +125,7 @@ def test_a_keyframe_that_matches_nothing_is_reported_not_guessed(sweep, tmp_path
     assert len(traj) == len(seq) - 1 and seq.records[7].timestamp not in traj.stamps
 
 
+@pytest.mark.heavy
 def test_failed_odometry_in_the_middle_does_not_gate_loop_closures(tmp_path, monkeypatch):
     """The 500-keyframe failure's mechanism: a run of failed odometry pairs mid-sequence. The loop
     closures across it must still be accepted (they join the two chains), and no wrong one."""

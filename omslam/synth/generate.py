@@ -16,7 +16,7 @@ from .camera import PATHS, trajectory
 from .overlap import sample_pairs
 from .render import Renderer
 from .scene import make_room
-from .sensor import SensorModel, apply_color, apply_depth
+from .sensor import SensorModel, apply_color, apply_depth, exposure_gains
 
 LAYOUTS = ("tum", "scannet", "open3d", "7scenes", "folder")
 # Depth units per metre each layout is written in (depth_units overrides).
@@ -40,6 +40,7 @@ class SynthConfig:
     pairs: int = 0  # pairs per overlap bin (pair mode)
     clean: bool = False
     depth_units: float = 0.0  # depth units per metre in the files; 0: the layout's own (LAYOUT_DEPTH_UNITS)
+    exposure_memory: float = 0.95  # auto-exposure's pull on the gain (synth/sensor.py); 1: a pure random walk
 
     def check(self) -> None:
         if self.frames < 1:
@@ -57,6 +58,8 @@ class SynthConfig:
             raise ConfigError("layout", f"unknown layout {self.layout!r}; choose {', '.join(LAYOUTS)}")
         if not (math.isfinite(self.depth_units) and self.depth_units >= 0):
             raise ConfigError("depth_units", f"must be a finite number >= 0, got {self.depth_units}")
+        if not (0.0 <= self.exposure_memory <= 1.0):
+            raise ConfigError("exposure_memory", f"must be between 0 and 1, got {self.exposure_memory}")
         if self.path not in PATHS:
             raise ConfigError("path", f"unknown path {self.path!r}; choose {', '.join(PATHS)}")
         if self.width < 16 or self.height < 16:
@@ -152,9 +155,9 @@ def generate(conf: SynthConfig, out: Path, progress=None) -> dict:
     rng = np.random.default_rng(conf.scene_seed)
     room = make_room(conf.scene_seed)
     poses = trajectory(room, conf.path, conf.frames, conf.fps, conf.speed, np.random.default_rng(conf.scene_seed + 1))
-    sensor = SensorModel.clean() if conf.clean else SensorModel()
+    sensor = SensorModel.clean() if conf.clean else SensorModel(exposure_memory=conf.exposure_memory)
     gains = (
-        np.exp(np.cumsum(rng.normal(scale=sensor.exposure, size=conf.frames)))
+        exposure_gains(rng.normal(scale=sensor.exposure, size=conf.frames), sensor.exposure_memory)
         if sensor.exposure
         else np.ones(conf.frames)
     )

@@ -15,11 +15,23 @@ class SensorModel:
     min_depth: float = 0.3
     max_depth: float = 6.0  # range limit
     color_noise: float = 2.0  # sigma in 8-bit levels
-    exposure: float = 0.03  # per-frame gain random walk step
+    exposure: float = 0.03  # per-frame step of the log gain
+    # Auto-exposure pulls the gain back: log gain_k = memory x log gain_(k-1) + step (stationary
+    # spread 0.03 / sqrt(1 - 0.95^2), about +-20 %). A pure random walk (1.0, before 2026-12-13)
+    # left a 1000-frame walk at a sixth of its brightness by the end, too dark for any feature.
+    exposure_memory: float = 0.95
 
     @classmethod
     def clean(cls) -> SensorModel:
         return cls(False, 0.0, 0.0, 0.0, np.inf, 0.0, 0.0)
+
+
+def exposure_gains(steps: np.ndarray, memory: float) -> np.ndarray:
+    """[N] per-frame colour gains from [N] steps of the log gain, pulled back by ``memory``."""
+    log_gain = np.zeros(len(steps))
+    for k, step in enumerate(steps):
+        log_gain[k] = (memory * log_gain[k - 1] if k else 0.0) + step
+    return np.exp(log_gain)
 
 
 def apply_depth(depth: np.ndarray, normal_dot: np.ndarray, m: SensorModel, rng: np.random.Generator) -> np.ndarray:
