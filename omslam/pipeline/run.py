@@ -270,6 +270,19 @@ def optimize_graph(
     return graph, overturned
 
 
+def optimize_registered(
+    resolution: Resolution, results: dict[Pair, PairResult], conf: GraphConfig
+) -> tuple[GraphResult, dict[Pair, EdgeDecision]]:
+    """The back end over the registered keyframes, again without any it cut off (every edge of
+    theirs turned down), until none is; returns the graph and the final decisions."""
+    graph, overturned = optimize_graph(resolution, results, conf)
+    kept = after_backend(resolution, overturned)
+    while len(kept.registered) < len(graph.frames):
+        graph, overturned = optimize_graph(kept, results, conf)
+        kept = after_backend(kept, overturned)
+    return graph, kept.decisions
+
+
 # ----------------------------------------------------------------------------------------------- wiring
 
 
@@ -349,12 +362,7 @@ def run(
                 resolution = decide_edges(n, reg, kinds, conf.graph)
         summary.relocalization_pairs = len(relocalized)
     with _timed(timings, "graph"):
-        graph, overturned = optimize_graph(resolution, reg.results, conf.graph)
-        kept = after_backend(resolution, overturned)
-        while len(kept.registered) < len(graph.frames):  # keyframes cut off: optimize without them
-            graph, overturned = optimize_graph(kept, reg.results, conf.graph)
-            kept = after_backend(kept, overturned)
-    decisions = kept.decisions
+        graph, decisions = optimize_registered(resolution, reg.results, conf.graph)
     count(summary, seq, reg, decisions, graph.frames)
     summary.odometry_failed, summary.loop_candidates = len(failed), len(candidates)
     trajectory = Trajectory.from_poses(seq.timestamps[graph.frames], graph.poses)
