@@ -40,7 +40,7 @@ class SynthConfig:
     pairs: int = 0  # pairs per overlap bin (pair mode)
     clean: bool = False
     depth_units: float = 0.0  # depth units per metre in the files; 0: the layout's own (LAYOUT_DEPTH_UNITS)
-    exposure_memory: float = 0.95  # auto-exposure's pull on the gain (synth/sensor.py); 1: a pure random walk
+    exposure_memory: float = SensorModel.exposure_memory  # auto-exposure's pull on the gain; 1: a random walk
 
     def check(self) -> None:
         if self.frames < 1:
