@@ -399,19 +399,31 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
     from omslam.objects.training import TrainConfig, train
 
     ds = open_dataset([tiny_synth])
-    conf = TrainConfig(iterations=16, batch=2, lr=1e-3, warmup=4, save_every=8, val_every=1000, seed=1)
+    # 32 sampled regions per image instead of the preset's 128: the same training loop at a third
+    # of the cost (this test checks the loop, the losses and resuming, not the preset's capacity).
+    conf = TrainConfig(
+        iterations=12,
+        batch=2,
+        lr=1e-3,
+        warmup=4,
+        save_every=100,  # only the final checkpoint: each save writes 600 MB (2 s)
+        val_every=1000,
+        seed=1,
+        network_overrides={"roi_batch_per_image": 32},
+    )
     res = train(conf, ds, tmp_path / "noc")
     losses = [h["loss"] for h in res["history"] if "loss" in h]
-    assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])
+    assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])  # measured: 0.57
     for f in ("model.pth", "last.pth", "train.json", "loss.png", "train_config.yaml"):
         assert (tmp_path / "noc" / f).is_file()
-    # resume: a run stopped at 4 steps and continued to 8 gives the same history as the first 8
-    # steps of the uninterrupted run (every step is seeded by (seed, step))
-    half = train(dataclasses.replace(conf, iterations=4), ds, tmp_path / "noc2")
-    assert [h["loss"] for h in half["history"]] == losses[:4]
-    cont = train(dataclasses.replace(conf, iterations=8), ds, tmp_path / "noc2", resume=True)
-    assert cont["step"] == 8
-    assert np.allclose([h["loss"] for h in cont["history"] if "loss" in h], losses[:8], rtol=1e-4)
+    # resume: a run stopped after 2 steps (inside the warm-up, with Adam's moments saved) and
+    # continued to 4 gives the same history as the first 4 steps of the uninterrupted run (every
+    # step is seeded by (seed, step))
+    half = train(dataclasses.replace(conf, iterations=2), ds, tmp_path / "noc2")
+    assert [h["loss"] for h in half["history"]] == losses[:2]
+    cont = train(dataclasses.replace(conf, iterations=4), ds, tmp_path / "noc2", resume=True)
+    assert cont["step"] == 4
+    assert np.allclose([h["loss"] for h in cont["history"] if "loss" in h], losses[:4], rtol=1e-4)
 
 
 @pytest.mark.heavy
@@ -420,8 +432,19 @@ def test_objectid_training_lowers_the_triplet_loss(tiny_synth, tmp_path):
     from omslam.objects.training import TrainConfig, train
 
     ds = open_dataset([tiny_synth])
+    # Without the background branches (the release's all_5 has them; their loading is tested
+    # above): the colour and depth branches train as in the preset, at half the cost.
     conf = TrainConfig(
-        network="objectid", iterations=10, batch=3, lr=1e-3, warmup=2, save_every=100, val_every=10, min_gap=2, seed=0
+        network="objectid",
+        iterations=10,
+        batch=3,
+        lr=1e-3,
+        warmup=2,
+        save_every=100,
+        val_every=10,
+        min_gap=2,
+        seed=0,
+        network_overrides={"background": False},
     )
     res = train(conf, ds, tmp_path / "id", val=ds)
     losses = [h["loss"] for h in res["history"] if "loss" in h]
