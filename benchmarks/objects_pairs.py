@@ -2,9 +2,13 @@
 keypoints + objects and objects only, with ground-truth and with perturbed object observations.
 
     python3 benchmarks/objects_pairs.py --scenes 4 --pairs-per-bin 10 --matcher aliked
+    python3 benchmarks/objects_pairs.py --furniture furnished --seed 200 --label -furnished ...
 
-Scenes are rendered with ``omslam synth`` (walk, 2 fps, noise on) into --work; results go to
-benchmarks/results/objects_pairs-<matcher>.json.
+Scenes are rendered with ``omslam synth`` (walk, 2 fps, noise on; rooms ``--seed`` onwards, 100 by
+default, the rooms every setting was chosen on) into --work; results go to
+benchmarks/results/objects_pairs-<matcher>[-init-zero]<label>.json. Per overlap bin, each variant
+also counts the pairs whose registration used an object: for "objects only" that is the number of
+pairs that share a usable object (seen by both frames, not rotationally symmetric, enough points).
 """
 
 from __future__ import annotations
@@ -38,15 +42,24 @@ def main():
     ap.add_argument("--work", type=Path, default=Path("/tmp/omslam-objects-bench"))
     ap.add_argument("--init", default="procrustes", help="registration.object_init: procrustes or zero")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma list of the variants to run")
+    ap.add_argument("--furniture", default="scattered", help="synth furniture: scattered or furnished")
+    ap.add_argument("--seed", type=int, default=100, help="scene seed of the first room")
+    ap.add_argument("--label", default="", help="suffix of the results file")
     args = ap.parse_args()
     scenes = []
     t0 = time.perf_counter()
     for s in range(args.scenes):
-        root = args.work / f"scene{s}"
+        root = args.work / f"{args.furniture}-{args.seed + s}"
         if not (root / "pairs.txt").is_file():
-            generate(
-                SynthConfig(scene_seed=100 + s, frames=args.frames, fps=2.0, speed=0.4, pairs=args.pairs_per_bin), root
+            conf = SynthConfig(
+                scene_seed=args.seed + s,
+                frames=args.frames,
+                fps=2.0,
+                speed=0.4,
+                pairs=args.pairs_per_bin,
+                furniture=args.furniture,
             )
+            generate(conf, root)
         specs = []
         for line in (root / "pairs.txt").read_text().splitlines():
             if line and not line.startswith("#"):
@@ -60,6 +73,8 @@ def main():
         "scenes": args.scenes,
         "render_s": render_s,
         "perturbation": PERTURBED,
+        "furniture": args.furniture,
+        "seeds": [args.seed + s for s in range(args.scenes)],
         "variants": {},
     }
     out["object_init"] = args.init
@@ -80,10 +95,14 @@ def main():
             "recall": recall(records),
             "seconds": time.perf_counter() - t1,
             "used_objects": sum(r["used_objects"] for r in records),
+            "used_objects_by_bin": {
+                b: sum(r["used_objects"] for r in records if r.get("overlap_bin") == b)
+                for b in sorted({r.get("overlap_bin") for r in records} - {None})
+            },
             "pairs": len(records),
         }
         print(name, json.dumps(out["variants"][name]["recall"]), flush=True)
-    suffix = "" if args.init == "procrustes" else f"-init-{args.init}"
+    suffix = ("" if args.init == "procrustes" else f"-init-{args.init}") + args.label
     dst = Path(__file__).parent / "results" / f"objects_pairs-{args.matcher}{suffix}.json"
     dst.write_text(json.dumps(out, indent=2))
     print("wrote", dst)

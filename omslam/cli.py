@@ -72,6 +72,7 @@ FLAGS = {
     "fps": "--fps",
     "layout": "--layout",
     "path": "--path",
+    "furniture": "--furniture",
     "size": "--width/--height",
     "speed": "--speed",
     "depth_units": "--depth-units",
@@ -795,6 +796,11 @@ def synth_cmd(
     pairs: int = typer.Option(0, help="Pair mode: sample N pairs per overlap bin into pairs.txt."),
     clean: bool = typer.Option(False, help="Turn every noise source off (exact data)."),
     depth_units: float = typer.Option(0.0, help="Depth units per metre in the files (0: the layout's own)."),
+    furniture: str = typer.Option(
+        "scattered",
+        help="scattered (6-10 pieces anywhere) or furnished (as dense as ScanNet rooms: walls lined, "
+        "tables with chairs round them).",
+    ),
 ):
     """Render a synthetic RGB-D room with furniture: exact poses, instance masks, NOCs, objects.json.
 
@@ -803,7 +809,18 @@ def synth_cmd(
     from .synth.generate import SynthConfig, generate
 
     conf = SynthConfig(
-        scene_seed, frames, fps, speed, path, layout, width, height, pairs=pairs, clean=clean, depth_units=depth_units
+        scene_seed,
+        frames,
+        fps,
+        speed,
+        path,
+        layout,
+        width,
+        height,
+        pairs=pairs,
+        clean=clean,
+        depth_units=depth_units,
+        furniture=furniture,
     )
     with _progress() as progress:
         info = generate(conf, out, progress)

@@ -158,3 +158,46 @@ def test_exposure_is_pulled_back_over_a_long_sequence():
     assert walk.min() < 0.1
     pulled = exposure_gains(steps, SensorModel().exposure_memory)
     assert 0.6 < pulled.min() and pulled.max() < 1.6
+
+
+def _floor_rect(o) -> np.ndarray:
+    """World floor rectangle of an object from its 9-DoF pose (xmin, xmax, ymin, ymax)."""
+    corners = np.array([[sx * o.extent[0] / 2, 0, sz * o.extent[2] / 2] for sx in (-1, 1) for sz in (-1, 1)])
+    xy = o.to_world(corners)[:, :2]
+    return np.array([xy[:, 0].min(), xy[:, 0].max(), xy[:, 1].min(), xy[:, 1].max()])
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_a_furnished_room_is_dense_lined_along_its_walls_and_leaves_the_walk_free(seed):
+    room = make_room(seed, furniture="furnished")
+    X, Y = room.size[:2]
+    assert len(room.objects) >= 2 * len(make_room(seed).objects) or len(room.objects) >= 12
+    rects = [_floor_rect(o) for o in room.objects]
+    for k, (o, r) in enumerate(zip(room.objects, rects)):
+        assert o.id == k + 1 and abs(o.translation[2] - o.extent[1] / 2) < 1e-9  # standing on the floor
+        assert r[0] >= -X / 2 and r[1] <= X / 2 and r[2] >= -Y / 2 and r[3] <= Y / 2  # inside the room
+        for other in rects[:k]:  # no two pieces in the same floor space
+            apart_x = r[1] <= other[0] + 1e-6 or other[1] <= r[0] + 1e-6
+            apart_y = r[3] <= other[2] + 1e-6 or other[3] <= r[2] + 1e-6
+            assert apart_x or apart_y
+        # nothing on the camera's walk (an ellipse at 0.22 of the room's size, synth.camera)
+        xs, ys = np.meshgrid(np.linspace(r[0], r[1], 7), np.linspace(r[2], r[3], 7))
+        assert ((xs / (0.22 * X)) ** 2 + (ys / (0.22 * Y)) ** 2 > 1.0).all()
+    classes = [o.cls for o in room.objects]
+    # Chairs stand at tables and face them: the table's centre is in front of each chair.
+    for o in room.objects:
+        if o.cls == "chair":
+            front = o.rotation @ np.array([0, 0, 1.0])
+            tables = [t for t in room.objects if t.cls == "table"]
+            assert tables and any(
+                np.dot(front[:2], (t.translation - o.translation)[:2]) > 0
+                and np.linalg.norm((t.translation - o.translation)[:2]) < 1.2
+                for t in tables
+            )
+    assert len(set(classes)) >= 3
+
+
+def test_furniture_is_a_synth_option_named_on_error(tmp_path):
+    res = CliRunner().invoke(app, ["synth", str(tmp_path / "r"), "--furniture", "dense", "--frames", "2"])
+    assert res.exit_code == 2 and "--furniture: unknown furniture 'dense'" in res.output, res.output
+    assert not (tmp_path / "r").exists()

@@ -15,7 +15,7 @@ from ..trajectory import Trajectory, format_tum
 from .camera import PATHS, trajectory
 from .overlap import sample_pairs
 from .render import Renderer
-from .scene import make_room
+from .scene import FURNITURE, make_room
 from .sensor import SensorModel, apply_color, apply_depth, exposure_gains
 
 LAYOUTS = ("tum", "scannet", "open3d", "7scenes", "folder")
@@ -41,6 +41,7 @@ class SynthConfig:
     clean: bool = False
     depth_units: float = 0.0  # depth units per metre in the files; 0: the layout's own (LAYOUT_DEPTH_UNITS)
     exposure_memory: float = SensorModel.exposure_memory  # auto-exposure's pull on the gain; 1: a random walk
+    furniture: str = "scattered"  # scattered (anywhere, random yaw) | furnished (walls lined, tables with chairs)
 
     def check(self) -> None:
         if self.frames < 1:
@@ -60,6 +61,8 @@ class SynthConfig:
             raise ConfigError("depth_units", f"must be a finite number >= 0, got {self.depth_units}")
         if not (0.0 <= self.exposure_memory <= 1.0):
             raise ConfigError("exposure_memory", f"must be between 0 and 1, got {self.exposure_memory}")
+        if self.furniture not in FURNITURE:
+            raise ConfigError("furniture", f"unknown furniture {self.furniture!r}; choose {', '.join(FURNITURE)}")
         if self.path not in PATHS:
             raise ConfigError("path", f"unknown path {self.path!r}; choose {', '.join(PATHS)}")
         if self.width < 16 or self.height < 16:
@@ -153,7 +156,7 @@ def generate(conf: SynthConfig, out: Path, progress=None) -> dict:
     conf.check()
     out = ensure_writable_dir(out)
     rng = np.random.default_rng(conf.scene_seed)
-    room = make_room(conf.scene_seed)
+    room = make_room(conf.scene_seed, furniture=conf.furniture)
     poses = trajectory(room, conf.path, conf.frames, conf.fps, conf.speed, np.random.default_rng(conf.scene_seed + 1))
     sensor = SensorModel.clean() if conf.clean else SensorModel(exposure_memory=conf.exposure_memory)
     gains = (

@@ -213,8 +213,23 @@ def room_meshes(room: Room) -> list[tuple[str, o3d.geometry.TriangleMesh]]:
     return out
 
 
-def make_room(seed: int, n_objects: tuple[int, int] = (6, 10)) -> Room:
-    """A random room with furniture placed on the floor without overlap (random yaw)."""
+FURNITURE = ("scattered", "furnished")
+# The walk path is an ellipse at 0.22 of the room's size (synth.camera); furnished rooms keep this
+# much floor free inside it, so that the camera never passes through furniture.
+PATH_CLEARANCE_M = 0.3
+# What stands along the walls of a furnished room, by weight (ScanNet's living rooms, bedrooms and
+# offices: storage along the walls, a sofa or bed, a table with chairs round it).
+WALL_ITEMS = {"cabinet": 3, "bookcase": 2, "sofa": 1, "bed": 1, "display": 1, "bin": 1, "dining": 2}
+
+
+def make_room(seed: int, n_objects: tuple[int, int] = (6, 10), furniture: str = "scattered") -> Room:
+    """A random room. ``scattered``: ``n_objects`` pieces placed anywhere on the floor without
+    overlap (random yaw). ``furnished``: as dense as ScanNet rooms, every wall lined with furniture
+    backed against it and facing the room, tables with chairs round them (``n_objects`` unused)."""
+    if furniture not in FURNITURE:
+        raise ValueError(f"furniture must be one of {FURNITURE}, got {furniture!r}")
+    if furniture == "furnished":
+        return furnished_room(seed)
     rng = np.random.default_rng(seed)
     size = np.array([rng.uniform(4.0, 6.5), rng.uniform(4.0, 6.5), rng.uniform(2.6, 3.0)])
     count = int(rng.integers(n_objects[0], n_objects[1] + 1))
@@ -239,11 +254,125 @@ def make_room(seed: int, n_objects: tuple[int, int] = (6, 10)) -> Room:
                 obj.translation = np.array([xy[0], xy[1], extent[1] / 2])
                 placed.append(obj)
                 break
-    X, Y = size[:2]
-    door = (
+    door = _doors(rng, *size[:2])
+    for k, o in enumerate(placed, start=1):
+        o.id = k
+    return Room(size, placed, door)
+
+
+def _doors(rng: np.random.Generator, X: float, Y: float) -> tuple:
+    return (
         (rng.uniform(-X / 2 + 0.6, X / 2 - 0.6), Y / 2 - 0.011),
         (rng.uniform(-X / 2 + 0.8, X / 2 - 0.8), -Y / 2 + 0.011),
     )
+
+
+def _facing(obj: SceneObject, front: np.ndarray, centre_xy: np.ndarray) -> None:
+    """Stand ``obj`` on the floor at ``centre_xy`` with its front (canonical +z) along ``front``."""
+    yaw = np.arctan2(front[0], -front[1])  # canonical +z maps to world -y at yaw 0
+    c, s = np.cos(yaw), np.sin(yaw)
+    obj.rotation = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ Y_UP_TO_Z_UP
+    obj.translation = np.array([centre_xy[0], centre_xy[1], obj.extent[1] / 2])
+
+
+def _footprint(obj: SceneObject) -> np.ndarray:
+    """Axis-aligned floor rectangle (xmin, xmax, ymin, ymax) of an object turned by a multiple of 90 deg."""
+    corners = np.array([[sx * obj.extent[0] / 2, 0, sz * obj.extent[2] / 2] for sx in (-1, 1) for sz in (-1, 1)])
+    xy = obj.to_world(corners)[:, :2]
+    return np.array([xy[:, 0].min(), xy[:, 0].max(), xy[:, 1].min(), xy[:, 1].max()])
+
+
+def _overlaps(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
+    return bool(a[0] < b[1] + margin and b[0] < a[1] + margin and a[2] < b[3] + margin and b[2] < a[3] + margin)
+
+
+@dataclass
+class WallPiece:
+    """One piece of a wall item: ``offset`` along the wall from the item's middle, ``out`` its
+    distance from the wall, and which way its front faces: the room, the wall, or along the wall
+    towards the item's middle (a chair at the end of a table)."""
+
+    obj: SceneObject
+    offset: float = 0.0
+    out: float = 0.0
+    faces: str = "room"  # room | wall | middle
+
+    @property
+    def depth(self) -> float:
+        """How far it reaches out from the wall, from ``out`` on."""
+        return float(self.obj.extent[0] if self.faces == "middle" else self.obj.extent[2])
+
+
+def _wall_group(cls: str, rng: np.random.Generator) -> list[WallPiece]:
+    """The pieces of one wall item; a dining group is a table against the wall with a chair at each
+    end and one or two facing it from the room."""
+
+    def piece(c: str) -> SceneObject:
+        parts, sym = build_object(c, rng)
+        parts, extent = _centred(parts)
+        return SceneObject(0, c, sym, parts, extent)
+
+    if cls != "dining":
+        return [WallPiece(piece(cls))]
+    table = piece("table")
+    while table.symmetry == "infinite":  # a round table cannot stand flush against a wall
+        table = piece("table")
+    w, d = table.extent[0], table.extent[2]
+    group = [WallPiece(table)]
+    for side in (-1, 1):
+        group.append(WallPiece(piece("chair"), side * (w / 2 + 0.3), d / 2 - 0.25, "middle"))
+    for offset in (-w / 4, w / 4) if w > 0.9 else (0.0,):
+        group.append(WallPiece(piece("chair"), offset, d + 0.1, "wall"))
+    return group
+
+
+def furnished_room(seed: int) -> Room:
+    """A room as densely furnished as ScanNet's (see ``make_room``); deterministic in ``seed``."""
+    rng = np.random.default_rng([seed, 1])
+    size = np.array([rng.uniform(5.0, 7.0), rng.uniform(5.0, 7.0), rng.uniform(2.6, 3.0)])
+    X, Y = size[:2]
+    door = _doors(rng, X, Y)
+    names, weights = list(WALL_ITEMS), np.array(list(WALL_ITEMS.values()), float)
+    placed: list[SceneObject] = []
+    rects: list[np.ndarray] = []
+    # (inward normal, along-wall direction, wall centre, length, depth free before the walk path)
+    walls = [
+        (np.array([-1.0, 0]), np.array([0, 1.0]), np.array([X / 2, 0]), Y, 0.28 * X - PATH_CLEARANCE_M),
+        (np.array([1.0, 0]), np.array([0, -1.0]), np.array([-X / 2, 0]), Y, 0.28 * X - PATH_CLEARANCE_M),
+        (np.array([0, -1.0]), np.array([-1.0, 0]), np.array([0, Y / 2]), X, 0.28 * Y - PATH_CLEARANCE_M),
+        (np.array([0, 1.0]), np.array([1.0, 0]), np.array([0, -Y / 2]), X, 0.28 * Y - PATH_CLEARANCE_M),
+    ]
+    door_xy = np.array(door[0])
+    for inward, along, centre, length, depth in walls:
+        cursor = -length / 2 + 0.05
+        while cursor < length / 2 - 0.3:
+            group = _wall_group(str(rng.choice(names, p=weights / weights.sum())), rng)
+            first = group[0].obj
+            sideways = first.cls == "bed" and first.extent[2] > depth  # too long head-on: its side to the wall
+            if sideways:
+                width, reach = first.extent[2], first.extent[0]
+            else:
+                width = 2 * max(p.obj.extent[0] / 2 + abs(p.offset) for p in group)
+                reach = max(p.out + p.depth for p in group)
+            mid = cursor + width / 2
+            fits = reach <= depth and mid + width / 2 <= length / 2 - 0.05
+            if fits and np.linalg.norm(centre + mid * along - door_xy) < width / 2 + 0.6:  # keep the door free
+                fits = False
+            if fits:
+                for p in group:
+                    if sideways:
+                        front, reach_p = along, p.obj.extent[0]
+                    else:
+                        front = {"room": inward, "wall": -inward, "middle": -np.sign(p.offset) * along}[p.faces]
+                        reach_p = p.depth
+                    _facing(p.obj, front, centre + (mid + p.offset) * along + (p.out + reach_p / 2 + 0.02) * inward)
+                boxes = [_footprint(p.obj) for p in group]
+                if not any(_overlaps(b, r, 0.05) for b in boxes for r in rects):
+                    placed += [p.obj for p in group]
+                    rects += boxes
+                    cursor += width + rng.uniform(0.05, 0.4)
+                    continue
+            cursor += 0.3
     for k, o in enumerate(placed, start=1):
         o.id = k
     return Room(size, placed, door)
