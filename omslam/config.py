@@ -16,6 +16,7 @@ from .errors import ConfigError, InputError
 Extractor = Literal["aliked", "disk", "sift"]
 Robust = Literal["gnc", "cauchy", "huber", "dcs", "none"]
 Backend = Literal["gtsam", "open3d"]
+EdgeWeighting = Literal["inliers", "fixed"]
 Rotation = Literal["euler", "lie"]
 ObjectInit = Literal["procrustes", "zero"]
 ObjectSource = Literal["none", "gt", "network"]
@@ -96,7 +97,13 @@ class GraphConfig:
     huber_k: float = 1.345
     dcs_phi: float = 1.0
     gnc_min_weight: float = 0.5  # an uncertain edge GNC weighs below this is reported as rejected
-    edge_sigma_t: float = 0.05  # m, translation tolerance of a registered edge (sets its information scale)
+    edge_sigma_t: float = 0.05  # m, translation tolerance of an edge (of one with edge_inliers_ref inliers)
+    # inliers: an edge's information grows with its inlier count, edge_sigma_t at edge_inliers_ref
+    # (400 inliers weigh 4 times as much, 25 a quarter; the scale itself hardly matters, measured
+    # at 50, 100 and 200); fixed: every edge edge_sigma_t, however many matches carry it.
+    edge_weighting: EdgeWeighting = "inliers"
+    edge_inliers_ref: int = 100
+    edge_object_inliers: int = 20  # keypoint inliers one matched object counts as
     max_all_pairs: int = 300  # register every pair while the count stays below this
     candidates_per_frame: int = 6  # beyond that budget: loop candidates per frame
     # A keyframe stops trying loop candidates (most mutual nearest neighbours first) once this many
@@ -254,6 +261,8 @@ MINIMUMS = {
     "graph.loop_enough": 0,
     "graph.relocalization_pairs": 0,
     "graph.join_single_min_inliers": 0,
+    "graph.edge_inliers_ref": 1,
+    "graph.edge_object_inliers": 0,
     "mesh_depth_max": 0.1,
 }
 

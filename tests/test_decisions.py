@@ -126,3 +126,37 @@ def test_a_keyframe_whose_edges_the_back_end_all_turned_down_is_unregistered():
     # one edge left is enough to keep it
     kept = after_backend(res, {p: cut[p] for p in ((1, 5), (2, 5))})
     assert kept.registered == [0, 1, 2, 3, 4, 5]
+
+
+def _two_routes(conf: GraphConfig, strong: int, weak: int):
+    """Frame 2 reached two ways that disagree by 10 cm: directly (``weak`` inliers) and through
+    frame 1 (two edges of ``strong`` inliers). Returns frame 2's optimized translation."""
+    from omslam.graph.filters import EdgeDecision
+    from omslam.graph.posegraph import optimize
+    from omslam.pipeline.run import edge_of
+
+    def result(i, j, x, n):
+        r = PairResult(i, j, make_pose(np.eye(3), [x, 0, 0]), True, inliers={"keypoints": n})
+        r.information = np.diag([100.0] * 3 + [float(n)] * 3)
+        return r
+
+    pairs = {(0, 1): result(0, 1, 0.5, strong), (1, 2): result(1, 2, 0.5, strong), (0, 2): result(0, 2, 1.1, weak)}
+    edges = [
+        edge_of(EdgeDecision(i, j, "odometry", True, True, Rule.ODOMETRY, ""), r, conf) for (i, j), r in pairs.items()
+    ]
+    return optimize([0, 1, 2], edges, conf).poses[2][0, 3]
+
+
+def test_an_edge_weighs_as_many_inliers_as_carry_it():
+    conf = GraphConfig(robust="none")
+    # Inverse-variance weights: the route through frame 1 has two edges of 400 inliers (variance
+    # 2/400), the direct edge 25 (1/25), so frame 2 lands at (1.0 * 200 + 1.1 * 25) / 225 = 1.011 m ...
+    assert abs(_two_routes(conf, 400, 25) - 1.0111) < 1e-3
+    assert abs(_two_routes(conf, 25, 400) - 1.0970) < 1e-3  # (1.0 * 12.5 + 1.1 * 400) / 412.5
+    # ... where a fixed tolerance per edge gave 1.067 m (weights 1/2 and 1) whatever the counts.
+    fixed = GraphConfig(robust="none", edge_weighting="fixed")
+    assert abs(_two_routes(fixed, 400, 25) - 1.0667) < 1e-3
+    # The scale cancels: only the ratio of the counts matters.
+    assert (
+        abs(_two_routes(GraphConfig(robust="none", edge_inliers_ref=10), 400, 25) - _two_routes(conf, 400, 25)) < 1e-6
+    )

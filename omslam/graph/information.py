@@ -5,6 +5,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from ..config import GraphConfig
+
 
 def edge_information(info_left: np.ndarray, T_ij: np.ndarray, sigma_t: float) -> np.ndarray:
     """Information of a BetweenFactor on T_ij from an information in the frame of i (Open3D's, left).
@@ -21,3 +23,16 @@ def edge_information(info_left: np.ndarray, T_ij: np.ndarray, sigma_t: float) ->
         return np.diag([1 / 0.05**2] * 3 + [1 / sigma_t**2] * 3)
     info = info * (3.0 / (sigma_t**2 * tt))
     return info + 1e-6 * np.eye(6)
+
+
+def inlier_weight(keypoints: int, objects: int, conf: GraphConfig) -> float:
+    """Factor on an edge's information for ``conf.edge_weighting`` "inliers": its inliers (each
+    matched object counting as ``edge_object_inliers``) over ``edge_inliers_ref``.
+
+    ``edge_information`` fixes every edge's translation variance, so an edge carried by 15 matches
+    weighed as much as one carried by 400; on fr3_cabinet58 their errors differ by that much
+    (BENCHMARKS.md). Linear, as for independent points; the matches of one pair are correlated, which
+    the tolerance ``edge_sigma_t`` (not the points' own noise) already stands for."""
+    if conf.edge_weighting == "fixed":
+        return 1.0
+    return max(keypoints + conf.edge_object_inliers * objects, 1) / conf.edge_inliers_ref

@@ -23,7 +23,7 @@ from ..data.frame import Sequence
 from ..errors import ConfigError, InputError
 from ..graph.consensus import CHAIN_KINDS, Chains, Resolution, after_backend, build_chains, resolve
 from ..graph.filters import EdgeDecision, Rule, gate, rejected_by_gnc
-from ..graph.information import edge_information
+from ..graph.information import edge_information, inlier_weight
 from ..graph.pairs import (
     Appearance,
     loop_candidates,
@@ -208,6 +208,7 @@ def register_loops(
 def edge_of(d: EdgeDecision, r: PairResult, conf: GraphConfig) -> Edge:
     """The pose-graph edge of an accepted decision."""
     info = edge_information(r.information, r.T_ij, conf.edge_sigma_t) * conf.information_scale
+    info = info * inlier_weight(r.inliers.get("keypoints", 0), len(r.objects), conf)
     return Edge(d.i, d.j, r.T_ij, info, d.certain, d.kind)
 
 
