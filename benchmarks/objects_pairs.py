@@ -45,6 +45,9 @@ def main():
     ap.add_argument("--furniture", default="scattered", help="synth furniture: scattered or furnished")
     ap.add_argument("--seed", type=int, default=100, help="scene seed of the first room")
     ap.add_argument("--label", default="", help="suffix of the results file")
+    ap.add_argument(
+        "--joint-only", action="store_true", help="registration.object_alone_alternative off (the joint solution only)"
+    )
     args = ap.parse_args()
     scenes = []
     t0 = time.perf_counter()
@@ -78,10 +81,12 @@ def main():
         "variants": {},
     }
     out["object_init"] = args.init
+    out["object_alone_alternative"] = not args.joint_only
     for name in args.variants.split(","):
         v = VARIANTS[name]
         conf = preset("tum")
         conf.registration.object_init = args.init
+        conf.registration.object_alone_alternative = not args.joint_only
         conf.features.extractor = args.matcher
         conf.objects.source = v["objects"]
         conf.registration.use_keypoints = v["keypoints"]

@@ -73,6 +73,10 @@ class RegistrationConfig:
     # procrustes: camera from Kabsch (or an object match), objects from their per-frame fit;
     # zero: everything at zero as the release (camera and objects at the identity, scales 1)
     object_init: ObjectInit = "procrustes"
+    # With keypoints and objects both matched, the objects are also solved alone; their pose replaces
+    # the joint one where the free-space check contradicts it by object_alone_margin (a fraction) less.
+    object_alone_alternative: bool = True
+    object_alone_margin: float = 0.05
     # Embedding thresholds tried in turn when keypoints give nothing (those above the context's own).
     object_threshold_widening: tuple = (0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0)
 
@@ -262,6 +266,7 @@ MINIMUMS = {
     "graph.relocalization_pairs": 0,
     "graph.join_single_min_inliers": 0,
     "graph.edge_inliers_ref": 1,
+    "registration.object_alone_margin": 0.0,
     "graph.edge_object_inliers": 0,
     "mesh_depth_max": 0.1,
 }

@@ -213,3 +213,28 @@ def test_zero_initialization_starts_everything_at_zero_as_the_release(orbit):
         results[init] = register_pair(a, b, FeatureConfig("sift"), conf)
     dt, dr = pose_error(results["zero"].T_ij, results["procrustes"].T_ij)
     assert results["zero"].success and dt < 1.0 and dr < 1.0, (dt, dr)
+
+
+def test_objects_alone_replace_a_joint_pose_that_wrong_keypoints_pulled_away(orbit, monkeypatch):
+    """Frames 0 and 7 share nothing but the sofa. A test double stands in for keypoint matching:
+    twelve matches that agree with each other on a camera that did not move (what a few wrong
+    matches on repeated texture look like). They outweigh every object point in the joint energy;
+    the objects solved alone give the right pose, and the free-space check says which to keep: the
+    still camera puts 60 % of frame 7's points in space frame 0 saw empty."""
+    from dataclasses import replace
+
+    from omslam.registration import pairwise
+
+    seq, src, conf = open_sequence(orbit), SynthTruth(orbit), RegistrationConfig()
+    a, b = prepared(seq, src, 0, conf), prepared(seq, src, 7, conf)
+    truth = relative(a.frame.pose, b.frame.pose)
+    p_i = p_j = np.random.default_rng(0).uniform([-1, -0.5, 1.5], [1, 0.5, 3.0], (12, 3))
+    monkeypatch.setattr(pairwise, "match", lambda *_: (np.stack([np.arange(12)] * 2, 1), np.ones(12)))
+    monkeypatch.setattr(pairwise, "lift_matches", lambda *_: (p_i, p_j, np.arange(12)))
+    joint = register_pair(a, b, FeatureConfig("sift"), replace(conf, object_alone_alternative=False))
+    assert joint.inliers["keypoints"] == 12
+    assert not joint.success or pose_error(joint.T_ij, truth)[0] > 30  # the wrong matches won
+    r = register_pair(a, b, FeatureConfig("sift"), conf)
+    assert r.success and r.used_objects and r.inliers["keypoints"] == 0
+    dt, dr = pose_error(r.T_ij, truth)
+    assert dt < 5.0 and dr < 3.0, (dt, dr)

@@ -175,6 +175,23 @@ def _joint_problem(a: FrameData, b: FrameData, p_i, p_j, kab, obj_matches: list,
     return problem, kp, obj_blocks
 
 
+def _solved(a: FrameData, b: FrameData, p_i, p_j, kab, obj_matches: list, conf: RegistrationConfig):
+    """The joint problem, solved with the residual-rejection schedule (``kab`` None: objects alone)."""
+    problem, kp, obj_blocks = _joint_problem(a, b, p_i, p_j, kab, obj_matches, conf)
+    problem.solve_robust(tuple(conf.gn_reject), min_active=conf.min_inliers, iterations=conf.gn_iterations)
+    return problem, kp, obj_blocks
+
+
+def _objects_alone_if_better(joint, alone, a: FrameData, b: FrameData, conf: RegistrationConfig):
+    """The joint solution (started from Kabsch), or the objects' alone where the other frame's free
+    space contradicts that pose by ``object_alone_margin`` less. At low overlap a handful of wrong
+    keypoint matches outweigh every object point (each term sums to its weight, the keypoints' 100
+    times the objects'), and the joint pose follows them (BENCHMARKS.md, furnished rooms)."""
+    T1, T2 = (s[0].variables["camera"].matrix for s in (joint, alone))
+    v1, v2 = (check_pose(T, a.frame.depth, b.frame.depth, a.frame.K, conf.max_depth).violating for T in (T1, T2))
+    return alone if v2 < v1 - conf.object_alone_margin else joint
+
+
 def _object_summaries(problem: Problem, obj_blocks: list, T: np.ndarray) -> list[dict]:
     """Per matched object: class, optimized extent and depth in each frame (for the paper's filters)."""
     out = []
@@ -254,8 +271,10 @@ def register_pair(
             i, j, reason, context, timings, n_matches=n_matches, n_valid_depth=n_valid, inliers={"keypoints": n_kp}
         )
     t0 = time.perf_counter()
-    problem, kp, obj_blocks = _joint_problem(a, b, p_i, p_j, kab, obj_matches, conf)
-    problem.solve_robust(tuple(conf.gn_reject), min_active=conf.min_inliers, iterations=conf.gn_iterations)
+    solved = _solved(a, b, p_i, p_j, kab, obj_matches, conf)
+    if kp_ok and obj_matches and conf.object_alone_alternative:
+        solved = _objects_alone_if_better(solved, _solved(a, b, p_i, p_j, None, obj_matches, conf), a, b, conf)
+    problem, kp, obj_blocks = solved
     T = problem.variables["camera"].matrix
     timings["gn"] = time.perf_counter() - t0
     inliers = {"keypoints": kp.n_active if kp else 0}
