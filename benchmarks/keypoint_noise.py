@@ -13,6 +13,10 @@ term weighs every 3D residual alike, so this script tries, on the same pairs and
 - ``no depth edges``: matches dropped where the 5 x 5 depth range exceeds 3 % of the depth.
 
     python3 benchmarks/keypoint_noise.py ../shared/data/tum/fr3_cabinet58
+    python3 benchmarks/keypoint_noise.py --variant anisotropic -- run DATA --stride 1 --no-mesh --out COPY
+
+The second form runs ``omslam run`` (any of its arguments after ``--``) with a variant installed,
+for a whole sequence (delete ``COPY/cache/pairs`` first, or the cached pairs are reused).
 
 Only the keypoint term changes (ICP off); the variants are installed by replacing functions of
 ``registration.pairwise`` inside this process. Results: benchmarks/results/keypoint_noise.json.
@@ -98,10 +102,34 @@ def lift_variant(subpixel: bool, drop_depth_edges: bool):
     return lift
 
 
+def whitened_problem(anisotropic: bool):
+    """``registration.pairwise._joint_problem`` with the keypoint term whitened."""
+    real = pairwise._joint_problem
+
+    def joint_problem(a, b, p_i, p_j, kab, obj, c):
+        problem, kp, blocks = real(a, b, p_i, p_j, kab, obj, c)
+        if kp is not None:
+            w = WhitenedKeypoints(kp, kab.T[:3, :3], float(a.frame.K[0, 0]), anisotropic)
+            problem.blocks[problem.blocks.index(kp)] = w
+            kp = w
+        return problem, kp, blocks
+
+    return joint_problem
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("fr3", type=Path)
+    ap.add_argument("fr3", type=Path, nargs="?")
+    ap.add_argument("--variant", choices=["axial", "anisotropic"], help="with omslam arguments after --")
+    ap.add_argument("omslam", nargs=argparse.REMAINDER)
     args = ap.parse_args()
+    if args.variant:
+        from omslam.cli import app
+
+        pairwise._joint_problem = whitened_problem(args.variant == "anisotropic")
+        head = [str(args.fr3)] if args.fr3 else []  # argparse gives the first word after -- to fr3
+        app(head + [a for a in args.omslam if a != "--"])
+        return
     conf = replace(RegistrationConfig(max_free_space_violation=1.0), icp=False)
     fr3 = open_sequence(args.fr3)
     sets = {
@@ -119,22 +147,10 @@ def main():
         ),
     }
     real_problem, real_lift = pairwise._joint_problem, pairwise.lift_matches
-
-    def weighted(anisotropic: bool):
-        def joint_problem(a, b, p_i, p_j, kab, obj, c):
-            problem, kp, blocks = real_problem(a, b, p_i, p_j, kab, obj, c)
-            if kp is not None:
-                w = WhitenedKeypoints(kp, kab.T[:3, :3], float(a.frame.K[0, 0]), anisotropic)
-                problem.blocks[problem.blocks.index(kp)] = w
-                kp = w
-            return problem, kp, blocks
-
-        return joint_problem
-
     variants = {
         "isotropic (default)": (real_problem, real_lift),
-        "axial weight": (weighted(False), real_lift),
-        "anisotropic": (weighted(True), real_lift),
+        "axial weight": (whitened_problem(False), real_lift),
+        "anisotropic": (whitened_problem(True), real_lift),
         "subpixel": (real_problem, lift_variant(True, False)),
         "no depth edges": (real_problem, lift_variant(False, True)),
     }
