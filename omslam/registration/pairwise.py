@@ -182,14 +182,23 @@ def _solved(a: FrameData, b: FrameData, p_i, p_j, kab, obj_matches: list, conf: 
     return problem, kp, obj_blocks
 
 
-def _objects_alone_if_better(joint, alone, a: FrameData, b: FrameData, conf: RegistrationConfig):
-    """The joint solution (started from Kabsch), or the objects' alone where the other frame's free
-    space contradicts that pose by ``object_alone_margin`` less. At low overlap a handful of wrong
-    keypoint matches outweigh every object point (each term sums to its weight, the keypoints' 100
-    times the objects'), and the joint pose follows them (BENCHMARKS.md, furnished rooms)."""
-    T1, T2 = (s[0].variables["camera"].matrix for s in (joint, alone))
-    v1, v2 = (check_pose(T, a.frame.depth, b.frame.depth, a.frame.K, conf.max_depth).violating for T in (T1, T2))
-    return alone if v2 < v1 - conf.object_alone_margin else joint
+def _objects_alone_if_better(joint, solve_alone, a: FrameData, b: FrameData, conf: RegistrationConfig):
+    """The joint solution (started from Kabsch), or the objects' alone (``solve_alone()``) where the
+    other frame's free space contradicts that pose by ``object_alone_margin`` less. At low overlap a
+    handful of wrong keypoint matches outweigh every object point (each term sums to its weight, the
+    keypoints' 100 times the objects'), and the joint pose follows them (BENCHMARKS.md, furnished
+    rooms). Solved alone only where the joint pose is contradicted by more than the margin: nothing
+    can beat it by the margin otherwise, and the second solve would double the energy's cost."""
+
+    def violating(solved) -> float:
+        T = solved[0].variables["camera"].matrix
+        return check_pose(T, a.frame.depth, b.frame.depth, a.frame.K, conf.max_depth).violating
+
+    v_joint = violating(joint)
+    if v_joint <= conf.object_alone_margin:
+        return joint
+    alone = solve_alone()
+    return alone if violating(alone) < v_joint - conf.object_alone_margin else joint
 
 
 def _object_summaries(problem: Problem, obj_blocks: list, T: np.ndarray) -> list[dict]:
@@ -273,7 +282,7 @@ def register_pair(
     t0 = time.perf_counter()
     solved = _solved(a, b, p_i, p_j, kab, obj_matches, conf)
     if kp_ok and obj_matches and conf.object_alone_alternative:
-        solved = _objects_alone_if_better(solved, _solved(a, b, p_i, p_j, None, obj_matches, conf), a, b, conf)
+        solved = _objects_alone_if_better(solved, lambda: _solved(a, b, p_i, p_j, None, obj_matches, conf), a, b, conf)
     problem, kp, obj_blocks = solved
     T = problem.variables["camera"].matrix
     timings["gn"] = time.perf_counter() - t0
