@@ -7,6 +7,7 @@ object's bounding box centred at the origin, so NOC = p_object / extent lies in 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import open3d as o3d
@@ -255,9 +256,14 @@ def make_room(seed: int, n_objects: tuple[int, int] = (6, 10), furniture: str = 
                 placed.append(obj)
                 break
     door = _doors(rng, *size[:2])
-    for k, o in enumerate(placed, start=1):
+    return _numbered(Room(size, placed, door))
+
+
+def _numbered(room: Room) -> Room:
+    """Object ids 1..N in placement order (the instance masks' values)."""
+    for k, o in enumerate(room.objects, start=1):
         o.id = k
-    return Room(size, placed, door)
+    return room
 
 
 def _doors(rng: np.random.Generator, X: float, Y: float) -> tuple:
@@ -295,7 +301,7 @@ class WallPiece:
     obj: SceneObject
     offset: float = 0.0
     out: float = 0.0
-    faces: str = "room"  # room | wall | middle
+    faces: Literal["room", "wall", "middle"] = "room"
 
     @property
     def depth(self) -> float:
@@ -373,6 +379,4 @@ def furnished_room(seed: int) -> Room:
                     cursor += width + rng.uniform(0.05, 0.4)
                     continue
             cursor += 0.3
-    for k, o in enumerate(placed, start=1):
-        o.id = k
-    return Room(size, placed, door)
+    return _numbered(Room(size, placed, door))
