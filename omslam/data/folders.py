@@ -95,7 +95,7 @@ def _per_frame_poses(files: Iterable[tuple[int, Path]]) -> dict[int, np.ndarray]
     return poses
 
 
-def _stamped_poses(path: Path, stamps: list[float]) -> list[np.ndarray | None]:
+def stamped_poses(path: Path, stamps: list[float]) -> list[np.ndarray | None]:
     gt = read_tum(path)
     poses = gt.poses()
     out: list[np.ndarray | None] = []
@@ -148,7 +148,7 @@ def _poses(root: Path, pairs: list[tuple[Path, Path]], stamps: list[float], pose
     """Ground truth: a TUM file (``--poses`` or groundtruth.txt, matched by stamp), else pose/<N>.txt."""
     path = poses_file or (root / "groundtruth.txt" if (root / "groundtruth.txt").is_file() else None)
     if path is not None:
-        return _stamped_poses(path, stamps), path
+        return stamped_poses(path, stamps), path
     if (root / "pose").is_dir():
         files = [(k, root / "pose" / f"{c.name.split('.')[0]}.txt") for k, (c, _) in enumerate(pairs)]
         found = _per_frame_poses((k, p) for k, p in files if p.is_file())

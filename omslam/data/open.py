@@ -9,18 +9,21 @@ import numpy as np
 from ..errors import OmslamError
 from .folders import COLOR_DIRS, OPEN3D_INTRINSICS, open_image_folder, open_open3d_folder, open_seven_scenes
 from .frame import Sequence
+from .rsbag import open_realsense_bag
 from .scannet import open_scannet_export, open_sens
 from .tum import open_tum
 
-LAYOUTS = ("tum", "7scenes", "scannet", "open3d", "sens", "folder")
+LAYOUTS = ("tum", "7scenes", "scannet", "open3d", "sens", "realsense", "folder")
 
 
 def detect_layout(path: Path) -> str:
     """The first layout whose marker the path holds, in the order of LAYOUTS (data/README.md)."""
     if path.is_file() and path.suffix == ".sens":
         return "sens"
+    if path.is_file() and path.suffix == ".bag":
+        return "realsense"
     if not path.is_dir():
-        raise OmslamError(path, "does not exist" if not path.exists() else "not a folder or .sens file")
+        raise OmslamError(path, "does not exist" if not path.exists() else "not a folder, .sens or .bag file")
     has = {d for d in ("color", "depth", "intrinsic", *COLOR_DIRS) if (path / d).is_dir()}
     if (path / "rgb.txt").exists():
         return "tum"
@@ -34,13 +37,15 @@ def detect_layout(path: Path) -> str:
         return "open3d"
     if len(sorted(path.glob("*.sens"))) == 1:
         return "sens"
+    if len(sorted(path.glob("*.bag"))) == 1:
+        return "realsense"
     if "depth" in has and has & set(COLOR_DIRS):
         return "folder"
     raise OmslamError(
         path,
         "not a sequence folder: expected rgb.txt (TUM), frame-*.color.png (7-Scenes), color/ + depth/ + "
         "intrinsic/ (ScanNet export), color/ + depth/ + camera_intrinsic.json (Open3D recorder), one .sens "
-        "file, or a colour folder (color/, rgb/, image/) beside depth/",
+        "or RealSense .bag file, or a colour folder (color/, rgb/, image/) beside depth/",
     )
 
 
@@ -62,6 +67,11 @@ def open_sequence(
     if layout in ("tum", "scannet", "sens") and (fps is not None or poses_file is not None):
         what = "--fps" if fps is not None else "--poses"
         raise OmslamError(path, f"{what} is for layouts without timestamps or poses; this {layout} sequence has them")
+    if layout == "realsense":
+        if fps is not None:
+            raise OmslamError(path, "--fps is for layouts without timestamps; a RealSense bag has them")
+        bag = path if path.is_file() else sorted(path.glob("*.bag"))[0]
+        return open_realsense_bag(bag, K, depth_scale, poses_file)
     if layout == "tum":
         return open_tum(path, K, depth_scale)
     if layout == "7scenes":

@@ -127,9 +127,9 @@ def reopen(out: Path, K: np.ndarray | None = None) -> Sequence:
     if K is None and record.get("intrinsics"):
         K = np.asarray(record["intrinsics"], float)
     layout = detect_layout(data)
-    stamped = layout in ("tum", "scannet", "sens")  # these hold their own stamps and poses
     units = None if layout in ("scannet", "sens") else record.get("depth_units_per_metre")
-    fps, poses = (None, None) if stamped else (record.get("fps"), record.get("poses"))
+    fps = None if layout in ("tum", "scannet", "sens", "realsense") else record.get("fps")  # own stamps
+    poses = None if layout in ("tum", "scannet", "sens") else record.get("poses")  # own poses
     return open_sequence(data, K, units, fps, poses)
 
 
