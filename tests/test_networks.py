@@ -399,8 +399,9 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
     from omslam.objects.training import TrainConfig, train
 
     ds = open_dataset([tiny_synth])
-    # 32 sampled regions per image instead of the preset's 128: the same training loop at a third
-    # of the cost (this test checks the loop, the losses and resuming, not the preset's capacity).
+    # 32 sampled regions per image instead of the preset's 128, and the colour branch alone (training
+    # with depth and normals runs in test_cli_train_noc_runs): the same training loop at a sixth of
+    # the cost, checkpoints a third the size (this test checks the loop, the losses and resuming).
     conf = TrainConfig(
         iterations=12,
         batch=2,
@@ -409,11 +410,11 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
         save_every=100,  # only the final checkpoint: each save writes 600 MB (2 s)
         val_every=1000,
         seed=1,
-        network_overrides={"roi_batch_per_image": 32},
+        network_overrides={"roi_batch_per_image": 32, "modalities": ("color",)},
     )
     res = train(conf, ds, tmp_path / "noc")
     losses = [h["loss"] for h in res["history"] if "loss" in h]
-    assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])  # measured: 0.57
+    assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])  # measured: 0.52
     for f in ("model.pth", "last.pth", "train.json", "loss.png", "train_config.yaml"):
         assert (tmp_path / "noc" / f).is_file()
     # resume: a run stopped after 2 steps (inside the warm-up, with Adam's moments saved) and
@@ -756,7 +757,10 @@ def test_training_on_scannet_layout_with_scan2cad_annotations(tmp_path):
     _, obs = frame_truth(ds, ds.items[0])
     assert obs
     res = runner.invoke(
-        app, ["train", "noc", str(root), "--scan2cad", str(ann), "--out", str(tmp_path / "t"), "--iterations", "2"]
+        app,
+        # the colour branch alone: this checks where supervision comes from (a third of the checkpoint)
+        ["train", "noc", str(root), "--scan2cad", str(ann), "--out", str(tmp_path / "t"), "--iterations", "2"]
+        + ["--modalities", "color"],
     )
     assert res.exit_code == 0, res.output
 
