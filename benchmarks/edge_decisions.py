@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from omslam.data import open_sequence
 from omslam.data.frame import groundtruth
 from omslam.fusion.interpolate import interpolate_poses
 from omslam.geometry import pose_error, relative
+from omslam.pipeline.folder import reopen
 
 MAX_T_CM, MAX_R_DEG = 30.0, 15.0
 
@@ -38,9 +38,8 @@ def rule_of(row: dict) -> str:
 
 
 def table(run: Path) -> dict:
-    info = json.loads((run / "run.json").read_text())
     conf = yaml.safe_load((run / "config.yaml").read_text())
-    full = open_sequence(info["data"], None if info.get("intrinsics") is None else np.array(info["intrinsics"]))
+    full = reopen(run)  # as the run read it: intrinsics, depth unit, frame rate, poses file
     seq = full.subsample(conf["stride"], conf["start"], conf["end"], conf["max_frames"])
     gt = groundtruth(full)
     G, ok = interpolate_poses(gt, seq.timestamps, 0.1)

@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from omslam.cli import app
-from omslam.trajectory import read_tum
+from omslam.trajectory import Trajectory, read_tum, write_tum
 
 rr = pytest.importorskip("rerun", reason="the viewer extra (rerun-sdk) is part of the test install")
 from rerun.chunk import RrdReader  # noqa: E402
@@ -76,17 +76,23 @@ def test_view_command_and_its_errors(demo_run, tmp_path):
     assert res.exit_code == 2 and "not a complete omslam run folder" in res.output
 
 
-def test_view_and_fuse_reopen_a_generic_folder_as_the_run_read_it(tmp_path):
+def test_view_and_fuse_reopen_a_generic_folder_as_the_run_read_it(tmp_path, monkeypatch):
     from omslam.synth.generate import SynthConfig, generate
 
     data = tmp_path / "capture"  # a generic folder: no depth unit of its own, only --depth-scale
     generate(
         SynthConfig(scene_seed=2, frames=4, fps=3.0, width=320, height=240, fx=262.5, fy=262.5, layout="folder"), data
     )
+    # the poses given as --poses, a TUM file named by a relative path, instead of pose/<frame>.txt
+    poses = [np.loadtxt(p) for p in sorted((data / "pose").glob("*.txt"))]
+    write_tum(tmp_path / "poses.txt", Trajectory.from_poses(np.arange(len(poses)) / 3.0, poses))
+    shutil.rmtree(data / "pose")
+    monkeypatch.chdir(tmp_path)
     out = tmp_path / "run"
     args = ["run", str(data), "--depth-scale", "0.001", "--fps", "3", "--stride", "1", "--matcher", "sift"]
-    res = runner.invoke(app, [*args, "--no-mesh", "--out", str(out)])
+    res = runner.invoke(app, [*args, "--poses", "poses.txt", "--no-mesh", "--out", str(out)])
     assert res.exit_code == 0, res.output
+    monkeypatch.chdir(data)  # view and fuse started elsewhere still find the run's poses file
     res = runner.invoke(app, ["view", str(out)])
     assert res.exit_code == 0, res.output
     ent = entities(out / "run.rrd")

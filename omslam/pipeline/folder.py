@@ -54,7 +54,8 @@ def identity(conf: RunConfig, keyframes: Sequence, K: np.ndarray | None) -> dict
         "intrinsics": np.asarray(keyframes.K if K is None else K).tolist(),
         "depth_units_per_metre": float(keyframes.depth_scale),
         "fps": keyframes.source.fps,
-        "poses": keyframes.source.poses_file,
+        # absolute, as the data: `omslam fuse/view RUN` reopen it from wherever they are started
+        "poses": None if keyframes.source.poses_file is None else str(Path(keyframes.source.poses_file).resolve()),
         "keyframes": len(keyframes),
         "keyframes_digest": digest(frames),
         "keyframe_names": [r.name for r in keyframes.records],
