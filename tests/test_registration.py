@@ -78,6 +78,52 @@ def test_gauss_newton_converges_from_perturbed_start(rotation):
     assert dt < 0.3 and dr < 0.1
 
 
+def test_keypoint_tightening_removes_matches_a_few_centimetres_off_and_leaves_object_points():
+    """A quarter of the matches 3.5 cm off in one direction (a repeated texture, a keypoint on an
+    edge): under the shared 5 cm cut they pull the pose; the keypoint-only 3 and 2 cm steps remove
+    them, while an object's NOC residuals (imperfect predictions, 2-5 cm) keep the shared cut."""
+    from omslam.registration.energy import ObjectBlock, ObjectVariable
+
+    rng = np.random.default_rng(7)
+    T = random_pose(8, angle=15, shift=0.3)
+    p_j = scene_points(160)
+    p_i = p_j @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.003, size=p_j.shape)
+    p_i[:40] += [0.035, 0.0, 0.0]
+    noc = rng.uniform(-0.5, 0.5, (60, 3))
+    P_o, scale = make_pose(np.eye(3), [0.2, 0.1, 2.0]), np.array([0.8, 0.6, 0.9])
+    d_i = (noc * scale) @ P_o[:3, :3].T + P_o[:3, 3] + rng.normal(scale=0.02, size=noc.shape).clip(-0.04, 0.04)
+    d_j = (d_i - T[:3, 3]) @ T[:3, :3]
+
+    def solved(tighter, with_object):
+        prob = Problem()
+        prob.add_variable("camera", PoseVariable(T, "euler"))
+        kp = KeypointBlock(p_i, p_j)
+        prob.add_block(kp)
+        obj = None
+        if with_object:
+            prob.add_variable("object0", ObjectVariable(P_o, scale, "euler"))
+            obj = ObjectBlock(noc, d_i, noc, d_j, "object0")
+            prob.add_block(obj)
+        prob.solve_robust((0.15, 0.10, 0.05), tighter=tighter)
+        return prob, kp, obj
+
+    loose, kp_loose, _ = solved({}, False)
+    tight, kp_tight, _ = solved({"keypoints": (0.03, 0.02)}, False)
+    assert kp_loose.active.all() and not kp_tight.active[:40].any() and kp_tight.active[40:].float().mean() > 0.95
+    (dt_loose, dr_loose), (dt_tight, dr_tight) = (pose_error(p.variables["camera"].matrix, T) for p in (loose, tight))
+    assert dt_loose > 1.5 * dt_tight and dr_loose > 3 * dr_tight, (dt_loose, dr_loose, dt_tight, dr_tight)
+    few = Problem()  # with few matches left a step is not applied: dropping one moves the pose too much
+    few.add_variable("camera", PoseVariable(T, "euler"))
+    few_kp = KeypointBlock(p_i[30:42], p_j[30:42])  # 10 matches 3.5 cm off, 2 right
+    few.add_block(few_kp)
+    few.solve_robust((0.15, 0.10, 0.05), tighter={"keypoints": (0.03, 0.02)}, tighter_min_active=15)
+    assert few_kp.active.all()
+    prob, kp, obj = solved({"keypoints": (0.03, 0.02)}, True)
+    e = obj.errors(prob.current_values())
+    assert not kp.active[:40].any()
+    assert int(((e > 0.02) & obj.active).sum()) > 20  # object points 2-5 cm off are still in
+
+
 @pytest.fixture(scope="module")
 def fr1():
     return open_sequence(FR1)

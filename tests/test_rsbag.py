@@ -91,10 +91,16 @@ def test_bad_bags_give_one_line_errors(tmp_path):
         (["info", str(garbage)], "garbage.bag: not a readable ROS 1 bag"),
         (["info", str(_without_colour(tmp_path))], "no colour stream in the bag"),
         (["info", str(BAG), "--fps", "5"], "--fps is for layouts without timestamps"),
+        (["info", str(_touch(tmp_path / "rs2.db3"))], "rs2.db3: a ROS 2 recording (.db3"),
     ]
     for argv, message in cases:
         res = runner.invoke(app, argv)
         assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output, (argv, res.output)
+
+
+def _touch(path: Path) -> Path:
+    path.write_bytes(b"SQLite format 3\x00")
+    return path
 
 
 def _without_colour(tmp_path: Path) -> Path:

@@ -22,6 +22,12 @@ def detect_layout(path: Path) -> str:
         return "sens"
     if path.is_file() and path.suffix == ".bag":
         return "realsense"
+    if path.suffix == ".db3" or (path.is_dir() and next(path.glob("*.db3"), None) is not None):
+        raise OmslamError(
+            path,
+            "a ROS 2 recording (.db3, what librealsense 2.57 and later record): omslam reads ROS 1 .bag files "
+            "(librealsense 2.56 and earlier, the RealSense Viewer's .bag); see data/README.md",
+        )
     if not path.is_dir():
         raise OmslamError(path, "does not exist" if not path.exists() else "not a folder, .sens or .bag file")
     has = {d for d in ("color", "depth", "intrinsic", *COLOR_DIRS) if (path / d).is_dir()}

@@ -301,9 +301,19 @@ class Problem:
                 lam *= 10.0
         return SolveReport(it, cost0, cost, converged=converged)
 
-    def solve_robust(self, reject_schedule=(0.15,), rounds: int = 3, min_active: int = 5, **kw) -> SolveReport:
+    def solve_robust(
+        self,
+        reject_schedule=(0.15,),
+        rounds: int = 3,
+        min_active: int = 5,
+        tighter: dict | None = None,
+        tighter_min_active: int = 5,
+        **kw,
+    ) -> SolveReport:
         """Solve, then for each distance of ``reject_schedule`` (metres, decreasing) deactivate the
-        correspondences whose error exceeds it and re-solve.
+        correspondences whose error exceeds it and re-solve; then the same for the distances
+        ``tighter`` names for some blocks only (block name -> distances), the others unchanged,
+        where a step leaves at least ``tighter_min_active`` correspondences in the block.
 
         A schedule, not one distance: admitting matches at 30 cm and keeping all under 15 cm (the
         paper) left TUM fr3/cabinet pairs 14 cm off on average; tightening in steps to 5 cm brought them
@@ -312,17 +322,23 @@ class Problem:
         ``min_active`` correspondences in a block is not applied to it.
         """
         report = self.solve(**kw)
-        for distance in reject_schedule:
+        steps = [(d, None) for d in reject_schedule]
+        steps += [(d, name) for name, distances in (tighter or {}).items() for d in distances]
+        for distance, only in steps:
             for _ in range(rounds):
                 values = self.current_values()
-                keeps = [b.errors(values) <= distance for b in self.blocks]
+                keeps = [
+                    b.errors(values) <= distance if only in (None, b.name) else b.active.clone() for b in self.blocks
+                ]
                 # A block with too few consistent correspondences left (a wrong object match) is
-                # dropped whole, as long as another block still constrains the problem.
-                viable = [int(k.sum()) >= min_active for k in keeps]
+                # dropped whole, as long as another block still constrains the problem; a tightening
+                # step only for some blocks is not applied to a block it would leave too few.
+                viable = [int(k.sum()) >= (min_active if only is None else tighter_min_active) for k in keeps]
                 changed = False
                 for b, keep, ok in zip(self.blocks, keeps, viable):
                     if not ok:
-                        if any(v for v, other in zip(viable, self.blocks) if other is not b) and b.n_active:
+                        others = any(v for v, other in zip(viable, self.blocks) if other is not b)
+                        if only is None and others and b.n_active:
                             keep = torch.zeros_like(keep)
                         else:
                             continue

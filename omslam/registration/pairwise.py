@@ -6,6 +6,7 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+import torch
 
 from ..config import FeatureConfig, RegistrationConfig
 from ..data.frame import Frame
@@ -57,7 +58,7 @@ class PairResult:
     context: str = "pair"
     n_matches: int = 0
     n_valid_depth: int = 0
-    inliers: dict = field(default_factory=dict)  # per energy term
+    inliers: dict = field(default_factory=dict)  # per energy term (keypoints: _support's count)
     icp_fitness: float = 0.0
     icp_rmse: float = float("inf")
     icp_used: bool = False
@@ -178,8 +179,25 @@ def _joint_problem(a: FrameData, b: FrameData, p_i, p_j, kab, obj_matches: list,
 def _solved(a: FrameData, b: FrameData, p_i, p_j, kab, obj_matches: list, conf: RegistrationConfig):
     """The joint problem, solved with the residual-rejection schedule (``kab`` None: objects alone)."""
     problem, kp, obj_blocks = _joint_problem(a, b, p_i, p_j, kab, obj_matches, conf)
-    problem.solve_robust(tuple(conf.gn_reject), min_active=conf.min_inliers, iterations=conf.gn_iterations)
+    problem.solve_robust(
+        tuple(conf.gn_reject),
+        min_active=conf.min_inliers,
+        tighter={KeypointBlock.name: tuple(conf.gn_reject_keypoints)},
+        tighter_min_active=conf.gn_reject_keypoints_min,
+        iterations=conf.gn_iterations,
+    )
     return problem, kp, obj_blocks
+
+
+def _support(problem: Problem, kp: KeypointBlock, conf: RegistrationConfig) -> torch.Tensor:
+    """[N] bool: the keypoint matches the final pose explains within the shared cut (gn_reject's
+    last distance), the evidence an edge's weight, the graph's inlier thresholds and ICP's
+    confidence test count. The keypoint-only tightening removes matches from the solve, not from
+    the evidence: counted from the trimmed set, ICP's confidence region shrank and good ICP poses
+    were refused (BENCHMARKS.md, 2026-12-14)."""
+    if not conf.gn_reject or not conf.gn_reject_keypoints:
+        return kp.active
+    return kp.active | (kp.errors(problem.current_values()) <= min(conf.gn_reject))
 
 
 def _objects_alone_if_better(joint, solve_alone, a: FrameData, b: FrameData, conf: RegistrationConfig):
@@ -222,7 +240,7 @@ def _object_summaries(problem: Problem, obj_blocks: list, T: np.ndarray) -> list
     return out
 
 
-def _refine_with_icp(result: PairResult, a: FrameData, b: FrameData, kp, conf: RegistrationConfig) -> None:
+def _refine_with_icp(result: PairResult, a: FrameData, b: FrameData, kp, support, conf: RegistrationConfig) -> None:
     T = result.T_ij
     r = icp(b.cloud, a.cloud, T, conf.icp_max_correspondence)
     dt_cm, dr = pose_error(r.T, T)
@@ -233,7 +251,7 @@ def _refine_with_icp(result: PairResult, a: FrameData, b: FrameData, kp, conf: R
     # average away from ground truth (BENCHMARKS.md). Its pose is kept only inside the keypoint
     # pose's 95 % confidence region, so it refines pairs with few or noisy keypoints.
     agrees = kp is None or _within_confidence(
-        kp.p_j[kp.active].numpy(), kp.p_i[kp.active].numpy(), T, r.T, conf.icp_keypoint_noise
+        kp.p_j[support].numpy(), kp.p_i[support].numpy(), T, r.T, conf.icp_keypoint_noise
     )
     if r.fitness >= conf.icp_min_fitness and dt_cm <= conf.icp_max_shift_m * 100 and dr <= conf.icp_max_shift_deg:
         if agrees:
@@ -286,7 +304,8 @@ def register_pair(
     problem, kp, obj_blocks = solved
     T = problem.variables["camera"].matrix
     timings["gn"] = time.perf_counter() - t0
-    inliers = {"keypoints": kp.n_active if kp else 0}
+    support = _support(problem, kp, conf) if kp else None
+    inliers = {"keypoints": int(support.sum()) if support is not None else 0}
     obj_blocks = [(blk, oa) for blk, oa in obj_blocks if blk.n_active > 0]  # dropped: contradicted by the rest
     if obj_blocks:
         inliers["objects"] = sum(blk.n_active for blk, _ in obj_blocks)
@@ -312,7 +331,7 @@ def register_pair(
     result.objects = _object_summaries(problem, obj_blocks, T)
     if conf.icp:
         t0 = time.perf_counter()
-        _refine_with_icp(result, a, b, kp, conf)
+        _refine_with_icp(result, a, b, kp, support, conf)
         timings["icp"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     _verify(result, a, b, conf)
