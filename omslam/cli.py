@@ -288,7 +288,9 @@ PartialOpt = typer.Option(
 @cli_errors
 def run_cmd(
     data: Path = typer.Argument(
-        ..., help="A sequence: TUM, ScanNet export or .sens, Open3D recorder, 7-Scenes, or a colour + depth folder."
+        ...,
+        help="A sequence: TUM, ScanNet export or .sens, Open3D recorder, RealSense .bag, 7-Scenes, "
+        "or a colour + depth folder.",
     ),
     out: Path | None = typer.Option(None, help="Run folder (default runs/<sequence>-<stride>)."),
     preset_name: str | None = typer.Option(None, "--preset", help="tum or scannet (default: from the data)."),
