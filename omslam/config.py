@@ -50,7 +50,7 @@ class RegistrationConfig:
     gn_rotation: Rotation = "euler"  # euler (the paper's) | lie
     gn_reject: tuple = (0.15, 0.10, 0.05)  # m, residuals above each are removed in turn while optimizing
     # m, then keypoint residuals only (object NOC residuals stay at gn_reject's last): matches a few
-    # centimetres off bias the pose (BENCHMARKS.md, 2026-12-14: fr3_cabinet58 3.25 -> 2.39 cm).
+    # centimetres off bias the pose (BENCHMARKS.md, 2026-12-14: fr3_cabinet58 3.25 -> 2.48 cm).
     gn_reject_keypoints: tuple = (0.03, 0.02)
     # ... each applied only where it leaves this many matches: with fewer, dropping one moves the
     # pose more than the bias it removes (a 7-match pair went 3.8 -> 33 cm off at 6).

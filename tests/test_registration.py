@@ -1,5 +1,8 @@
+import dataclasses
+
 import numpy as np
 import pytest
+import torch
 from conftest import FR1, FR3
 from scipy.spatial.transform import Rotation
 
@@ -118,6 +121,12 @@ def test_keypoint_tightening_removes_matches_a_few_centimetres_off_and_leaves_ob
     few.add_block(few_kp)
     few.solve_robust((0.15, 0.10, 0.05), tighter={"keypoints": (0.03, 0.02)}, tighter_min_active=15)
     assert few_kp.active.all()
+    # The edge's evidence still counts the matches within the shared 5 cm of the final pose.
+    from omslam.registration.pairwise import _support
+
+    conf = RegistrationConfig()
+    assert int(_support(tight, kp_tight, conf).sum()) == len(p_i) > kp_tight.n_active
+    assert torch.equal(_support(loose, kp_loose, dataclasses.replace(conf, gn_reject_keypoints=())), kp_loose.active)
     prob, kp, obj = solved({"keypoints": (0.03, 0.02)}, True)
     e = obj.errors(prob.current_values())
     assert not kp.active[:40].any()

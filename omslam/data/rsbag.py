@@ -73,11 +73,11 @@ class ImageMessage:
     stamp: float
 
 
-def parse_image(raw: bytes, where: str) -> tuple[int, int, str, int, memoryview, int]:
-    """The fields of a ROS 1 sensor_msgs/Image: (height, width, encoding, step, data, seq).
+def parse_image(raw: bytes, where: str) -> tuple[int, int, str, int, memoryview]:
+    """The fields of a ROS 1 sensor_msgs/Image: (height, width, encoding, step, data).
     librealsense appends bytes after the data, so the length is checked from below only."""
     try:
-        seq, _, _, n_frame = struct.unpack_from("<IIII", raw, 0)
+        n_frame = struct.unpack_from("<I", raw, 12)[0]  # after the header's seq and stamp
         o = 16 + n_frame
         height, width, n_enc = struct.unpack_from("<III", raw, o)
         o += 12
@@ -89,7 +89,7 @@ def parse_image(raw: bytes, where: str) -> tuple[int, int, str, int, memoryview,
         raise OmslamError(where, "image message is truncated or not a sensor_msgs/Image") from None
     if n_data < height * step or len(raw) < o + n_data:
         raise OmslamError(where, f"image message holds {len(raw) - o} bytes, its header says {height} x {step}")
-    return height, width, encoding, step, memoryview(raw)[o : o + height * step], seq
+    return height, width, encoding, step, memoryview(raw)[o : o + height * step]
 
 
 def image_stamp(raw: bytes) -> tuple[int, float]:
@@ -99,7 +99,7 @@ def image_stamp(raw: bytes) -> tuple[int, float]:
 
 
 def decode_depth(raw: bytes, units_per_metre: float, where: str) -> np.ndarray:
-    h, w, encoding, step, data, _ = parse_image(raw, where)
+    h, w, encoding, step, data = parse_image(raw, where)
     if encoding not in DEPTH_ENCODINGS:
         raise OmslamError(where, f"depth encoding {encoding!r} is not 16-bit depth ({', '.join(DEPTH_ENCODINGS)})")
     img = np.frombuffer(data, np.uint8).reshape(h, step)[:, : 2 * w].copy().view("<u2")
@@ -108,7 +108,7 @@ def decode_depth(raw: bytes, units_per_metre: float, where: str) -> np.ndarray:
 
 def decode_color(raw: bytes, where: str) -> np.ndarray:
     """[H x W x 3] uint8 RGB."""
-    h, w, encoding, step, data, _ = parse_image(raw, where)
+    h, w, encoding, step, data = parse_image(raw, where)
     if encoding == "mono8":
         img = np.frombuffer(data, np.uint8).reshape(h, step)[:, :w]
         return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_GRAY2RGB)

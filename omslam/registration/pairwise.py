@@ -240,7 +240,9 @@ def _object_summaries(problem: Problem, obj_blocks: list, T: np.ndarray) -> list
     return out
 
 
-def _refine_with_icp(result: PairResult, a: FrameData, b: FrameData, kp, support, conf: RegistrationConfig) -> None:
+def _refine_with_icp(
+    result: PairResult, a: FrameData, b: FrameData, kp, support: torch.Tensor | None, conf: RegistrationConfig
+) -> None:
     T = result.T_ij
     r = icp(b.cloud, a.cloud, T, conf.icp_max_correspondence)
     dt_cm, dr = pose_error(r.T, T)
