@@ -54,6 +54,7 @@ FLAGS = {
     "graph.robust": "--robust",
     "graph.loop_enough": "--loop-enough",
     "graph.backend": "--backend",
+    "graph.refine": "--refine",
     "objects.source": "--objects",
     "objects.device": "--device",
     "objects.noc_weights": "--noc-weights",
@@ -305,6 +306,11 @@ def run_cmd(
     backend: str | None = typer.Option(
         None, help="Pose graph: gtsam (default) or open3d (the paper's global_optimization, line process)."
     ),
+    refine: bool | None = typer.Option(
+        None,
+        "--refine/--no-refine",
+        help="Refine every pose over the keypoint tracks of the accepted edges after the pose graph.",
+    ),
     loop_enough: int | None = typer.Option(
         None,
         "--loop-enough",
@@ -351,7 +357,7 @@ def run_cmd(
             stride, start, end, max_frames, matcher, max_keypoints, robust, loop_filters, objects, mesh, scan2cad
         ),
         **_network_settings(noc_weights, id_weights, device, trust_checkpoint, partial_load),
-        **{"graph.loop_enough": loop_enough, "graph.backend": backend},
+        **{"graph.loop_enough": loop_enough, "graph.backend": backend, "graph.refine": refine},
     )
     full, K = _open_data(data, intrinsics, depth_scale, fps, poses)
     from .data.inspect import describe

@@ -138,6 +138,20 @@ class GraphConfig:
     # links frames into a chain (a weaker bridge is verified as loop closures are; odometry and
     # object-supported edges link regardless; 0 trusts every edge).
     join_single_min_inliers: int = 20
+    # Global refinement after the pose graph (graph.refine): every pose and a landmark per keypoint
+    # track over the matches behind the accepted edges, each observation robust (Huber, in units of
+    # its noise): pixel noise on u, v; depth noise refine_depth_sigma at 1 m, growing with depth^2.
+    refine: bool = False
+    refine_pixel_sigma: float = 1.0  # px
+    refine_depth_sigma: float = 0.02  # m at 1 m depth
+    refine_huber_k: float = 1.345
+    refine_iterations: int = 50
+    refine_min_observations: int = 20  # a keyframe with fewer keeps its pose-graph edges
+    # Rounds that re-estimate the pixel and depth noise from the residuals (robustly) and solve
+    # again, so the sigmas above are only where the first round starts. One: later rounds drift on
+    # fr3_cabinet58 (the group weighted more fits closer, so its noise looks smaller each round;
+    # BENCHMARKS.md, 2026-12-17).
+    refine_noise_rounds: int = 1
 
 
 @dataclass

@@ -197,7 +197,8 @@ def test_zero_initialization_starts_everything_at_zero_as_the_release(orbit):
     for init in ("procrustes", "zero"):
         conf = dataclasses.replace(RegistrationConfig(), object_init=init)
         a, b = prepared(seq, src, 0, conf), prepared(seq, src, 1, conf)
-        p_i, p_j, kab, *_ = pairwise._keypoints(a, b, FeatureConfig("sift"), conf, "pair", {})
+        km = pairwise._keypoints(a, b, FeatureConfig("sift"), conf, "pair", {})
+        p_i, p_j, kab = km.p_i, km.p_j, km.kab
         matches = pairwise._object_matches(a, b, conf, "pair", kab is not None and kab.success)
         problem, _, blocks = pairwise._joint_problem(a, b, p_i, p_j, kab, matches, conf)
         camera, objects = problem.variables["camera"].matrix, [problem.variables[blk.variable] for blk, _ in blocks]

@@ -30,9 +30,10 @@ class CacheWarning(UserWarning):
     """A cache entry that does not load (a truncated or foreign file): it is recomputed."""
 
 
-# Bumped whenever what a cached PairResult holds changes (2: the overlap the pose predicts), so a
-# cache written by an older omslam is never read as if it held the new fields.
-PAIR_FORMAT = 2
+# Bumped whenever what a cached PairResult holds changes (2: the overlap the pose predicts; 3: the
+# keypoint matches behind the pose), so a cache written by an older omslam is never read as if it
+# held the new fields.
+PAIR_FORMAT = 3
 
 
 def calibration_key(seq: Sequence) -> str:

@@ -213,5 +213,11 @@ def summary_rows(s: RunSummary) -> list[tuple[str, str]]:
         ("loop closures rejected", rej),
         ("ATE rmse", ate_text(s)),
     ]
+    if s.refinement is not None:
+        r = s.refinement
+        text = f"{r['tracks']} keypoint tracks, {r['observations']} observations, {r['between']} edges kept"
+        rows.insert(
+            -1, ("global refinement", f"failed, the pose graph's poses kept: {r['failed']}" if r["failed"] else text)
+        )
     rows += [(f"time {k}", f"{v:.1f} s") for k, v in s.timings.items()]
     return rows

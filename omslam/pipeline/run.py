@@ -3,7 +3,8 @@
 Each stage is a function from its config and inputs to a result, in the order ``run()`` wires them:
 ``extract_features`` -> ``register_odometry`` -> ``register_bridges`` -> ``select_loop_candidates``
 -> ``register_loops`` -> ``decide_edges`` (gates, verified chains and joins: ``graph.consensus``)
--> ``relocalize`` (keyframes nothing verified reaches) -> ``optimize_graph``. No keyframe is placed
+-> ``relocalize`` (keyframes nothing verified reaches) -> ``optimize_graph`` -> with ``graph.refine``,
+``refine_globally`` (every pose over the keypoint tracks, ``graph.refine``). No keyframe is placed
 by a motion model: one that no verified edge reaches is reported as unregistered.
 ``run()`` returns a ``RunResult``; writing the run folder, evaluation and fusion take that result
 (``pipeline.outputs``).
@@ -13,7 +14,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,8 @@ from ..graph.pairs import (
     screened_order,
 )
 from ..graph.posegraph import Edge, GraphResult, optimize
+from ..graph.refine import Refinement, build_tracks, refine
+from ..registration.lifting import depth_at
 from ..registration.pairwise import PairResult
 from ..trajectory import Trajectory
 from . import folder
@@ -67,6 +70,7 @@ class RunSummary:
     loops_skipped: int = 0  # candidates not registered: their keyframe had graph.loop_enough already
     loops_kept: int = 0
     loops_rejected: dict = field(default_factory=dict)
+    refinement: dict | None = None  # graph.refine.Refinement of the global refinement (None: off)
     ate_rmse_m: float | None = None
     ate_count: int = 0
     timings: dict = field(default_factory=dict)
@@ -284,6 +288,29 @@ def optimize_registered(
     return graph, kept.decisions
 
 
+def refine_globally(
+    graph: GraphResult,
+    decisions: dict[Pair, EdgeDecision],
+    results: dict[Pair, PairResult],
+    frames: FrameProvider,
+    conf: RunConfig,
+) -> tuple[GraphResult, Refinement]:
+    """The pose graph's poses refined over the keypoint matches of every accepted edge between
+    registered keyframes (``graph.refine``, ``graph.refine.refine``)."""
+    inside = set(graph.frames)
+    accepted = sorted(p for p, d in decisions.items() if d.accepted and p[0] in inside and p[1] in inside)
+    matches = {p: np.asarray(results[p].keypoint_pairs, int).reshape(-1, 3)[:, :2] for p in accepted}
+    edges = [edge_of(decisions[p], results[p], conf.graph) for p in accepted]
+    pixels, depths = {}, {}
+    for k in graph.frames:
+        pixels[k] = frames.features_of(k).keypoints
+        depth = frames.seq[k].depth
+        depths[k] = depth_at(np.where(depth < conf.registration.max_depth, depth, 0), pixels[k])
+    K = frames.seq[graph.frames[0]].K
+    matched = {p for p in accepted if len(matches[p])}
+    return refine(graph, build_tracks(matches), pixels, depths, K, edges, matched, conf.graph)
+
+
 # ----------------------------------------------------------------------------------------------- wiring
 
 
@@ -364,6 +391,10 @@ def run(
         summary.relocalization_pairs = len(relocalized)
     with _timed(timings, "graph"):
         graph, decisions = optimize_registered(resolution, reg.results, conf.graph)
+    if conf.graph.refine:
+        with _timed(timings, "refine"):
+            graph, refinement = refine_globally(graph, decisions, reg.results, frames, conf)
+        summary.refinement = asdict(refinement)
     count(summary, seq, reg, decisions, graph.frames)
     summary.odometry_failed, summary.loop_candidates = len(failed), len(candidates)
     trajectory = Trajectory.from_poses(seq.timestamps[graph.frames], graph.poses)

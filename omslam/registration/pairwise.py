@@ -12,7 +12,7 @@ from ..config import FeatureConfig, RegistrationConfig
 from ..data.frame import Frame
 from ..features import Features, match
 from ..geometry import pose_error
-from ..geometry.kabsch import kabsch_filter
+from ..geometry.kabsch import KabschResult, kabsch_filter
 from .energy import KeypointBlock, ObjectBlock, ObjectVariable, PoseVariable, Problem
 from .icp import frame_cloud, icp
 from .information import point_information
@@ -67,6 +67,9 @@ class PairResult:
     free_space: float = 0.0  # fraction of points violating the other frame's free space
     overlap: float = 0.0  # fraction of points the pose puts on the other frame's observed depth
     objects: list = field(default_factory=list)  # per matched object: class, extent, depth in each frame
+    # The matches behind the pose, for the global refinement: [keypoint in i, keypoint in j, 1 if the
+    # solve used it (else 0: within the evidence cut only)] per match of _support.
+    keypoint_pairs: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
 
     @property
@@ -97,32 +100,54 @@ def _fail(i, j, reason, context, timings, **kw) -> PairResult:
     return PairResult(i, j, np.eye(4), False, reason, context, timings=timings, **kw)
 
 
+@dataclass
+class KeypointMatches:
+    """Matched keypoints lifted to 3D: ``p_i``/``p_j`` [M x 3] of the matches with valid depth,
+    ``pairs`` [M x 2] their keypoint indices in frame i and j, and the Kabsch filter's result
+    (None when nothing was matched)."""
+
+    p_i: np.ndarray | None = None
+    p_j: np.ndarray | None = None
+    pairs: np.ndarray | None = None
+    kab: KabschResult | None = None
+    n_matches: int = 0
+    reason: str = ""
+
+    @property
+    def n_valid(self) -> int:
+        return 0 if self.p_i is None else len(self.p_i)
+
+    @property
+    def ok(self) -> bool:
+        return self.kab is not None and self.kab.success
+
+
 def _keypoints(
     a: FrameData, b: FrameData, feat_conf: FeatureConfig, conf: RegistrationConfig, context: str, timings: dict
-):
-    """Matched, lifted and Kabsch-filtered keypoints: (p_i, p_j, KabschResult or None, n_matches, n_valid, reason)."""
+) -> KeypointMatches:
+    """Matched, lifted and Kabsch-filtered keypoints."""
     if not conf.use_keypoints:
-        return None, None, None, 0, 0, "keypoints disabled"
+        return KeypointMatches(reason="keypoints disabled")
     if len(a.features) == 0 or len(b.features) == 0:
-        return None, None, None, 0, 0, "no keypoints in one of the images (no texture?)"
+        return KeypointMatches(reason="no keypoints in one of the images (no texture?)")
     t0 = time.perf_counter()
     matches, _ = match(a.features, b.features, feat_conf)
     timings["match"] = time.perf_counter() - t0
     n_matches = len(matches)
     if n_matches < conf.min_inliers:
-        return None, None, None, n_matches, 0, f"{n_matches} keypoint matches, {conf.min_inliers} needed"
+        return KeypointMatches(n_matches=n_matches, reason=f"{n_matches} keypoint matches, {conf.min_inliers} needed")
     t0 = time.perf_counter()
     da = np.where(a.frame.depth < conf.max_depth, a.frame.depth, 0)
     db = np.where(b.frame.depth < conf.max_depth, b.frame.depth, 0)
-    p_i, p_j, _ = lift_matches(a.features.keypoints, b.features.keypoints, matches, da, db, a.frame.K)
+    p_i, p_j, valid = lift_matches(a.features.keypoints, b.features.keypoints, matches, da, db, a.frame.K)
     kab = kabsch_filter(
         p_j, p_i, kabsch_threshold(conf, context), conf.min_inliers, conf.degenerate_ratio, conf.min_spread
     )
     timings["filter"] = time.perf_counter() - t0
+    reason = ""
     if not kab.success:
         reason = "no valid depth at the matches" if len(p_i) == 0 else f"Kabsch filter: {kab.reason}"
-        return p_i, p_j, kab, n_matches, len(p_i), reason
-    return p_i, p_j, kab, n_matches, len(p_i), ""
+    return KeypointMatches(p_i, p_j, np.asarray(matches)[valid], kab, n_matches, reason)
 
 
 def _object_matches(a: FrameData, b: FrameData, conf: RegistrationConfig, context: str, keypoints_ok: bool):
@@ -287,8 +312,9 @@ def register_pair(
     i = a.frame.index if i is None else i
     j = b.frame.index if j is None else j
     timings: dict[str, float] = {}
-    p_i, p_j, kab, n_matches, n_valid, kp_reason = _keypoints(a, b, feat_conf, conf, context, timings)
-    kp_ok = kab is not None and kab.success
+    km = _keypoints(a, b, feat_conf, conf, context, timings)
+    p_i, p_j, kab, n_matches, n_valid, kp_reason = km.p_i, km.p_j, km.kab, km.n_matches, km.n_valid, km.reason
+    kp_ok = km.ok
     t0 = time.perf_counter()
     obj_matches = _object_matches(a, b, conf, context, kp_ok)
     if obj_matches:
@@ -331,6 +357,12 @@ def register_pair(
         used_objects=bool(obj_blocks),
     )
     result.objects = _object_summaries(problem, obj_blocks, T)
+    if kp is not None and support is not None:
+        assert km.pairs is not None and kab is not None
+        used = km.pairs[kab.inliers]
+        result.keypoint_pairs = [
+            [int(u), int(v), int(act)] for (u, v), sup, act in zip(used, support.tolist(), kp.active.tolist()) if sup
+        ]
     if conf.icp:
         t0 = time.perf_counter()
         _refine_with_icp(result, a, b, kp, support, conf)

@@ -1,0 +1,105 @@
+"""Pose graph alone vs + global refinement (`--refine`) vs the Open3D back end, on exactly the same
+registered pairs and edge decisions (issue #17's table).
+
+    python3 benchmarks/refinement.py --work /tmp/omslam-refine [--reuse DIR] [--only cab58-s1,...]
+
+Per sequence the pose-graph run goes first into a fresh folder (or a copy of ``--reuse``/<name>, a
+finished run of the same sequence with the defaults, whose pairs are then cached); the refined and
+the Open3D runs go into copies of it, so all three see the same pairs. Results:
+benchmarks/results/refinement.json (ATE, the back end's own time, keypoint tracks).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+from datetime import date
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from wide_gaps import CAB58, SEQUENCES  # noqa: E402
+
+FR1 = Path(__file__).resolve().parents[1] / "data" / "tum" / "fr1_desk9"
+# name -> (omslam synth options or None (fr3_cabinet58 / fr1_desk9), stride, extra run options)
+ALL = {
+    **{k: (synth, stride, []) for k, (synth, stride) in SEQUENCES.items()},
+    "fr1_desk9-s1": (None, 1, []),
+    "orbit-gt": (
+        [
+            "--path",
+            "orbit",
+            "--speed",
+            "0.3",
+            "--fps",
+            "1",
+            "--frames",
+            "30",
+            "--scene-seed",
+            "7",
+            "--furniture",
+            "furnished",
+        ],
+        1,
+        ["--objects", "gt"],
+    ),
+}
+MODES = {"graph": [], "refine": ["--refine"], "open3d": ["--backend", "open3d"]}
+
+
+def data_for(name: str, work: Path) -> Path:
+    synth = ALL[name][0]
+    if synth is None:
+        return FR1 if name.startswith("fr1_desk9") else CAB58
+    out = work / "data" / name
+    if not (out / "rgb.txt").is_file():
+        subprocess.run([sys.executable, "-m", "omslam", "synth", str(out), *synth], check=True, capture_output=True)
+    return out
+
+
+def run(data: Path, stride: int, out: Path, options: list[str]) -> dict:
+    cmd = [sys.executable, "-m", "omslam", "run", str(data), "--stride", str(stride), "--no-mesh", "--out", str(out)]
+    subprocess.run([*cmd, *options], check=True, capture_output=True, text=True)
+    s = json.loads((out / "report.json").read_text())["summary"]
+    return {
+        "ate_cm": None if s["ate_rmse_m"] is None else round(100 * s["ate_rmse_m"], 3),
+        "registered": s["registered"],
+        "keyframes": s["frames"],
+        "loops_kept": s["loops_kept"],
+        "graph_s": round(s["timings"]["graph"], 2),
+        "refine_s": round(s["timings"].get("refine", 0.0), 2),
+        "tracks": (s.get("refinement") or {}).get("tracks"),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--work", type=Path, default=Path("/tmp/omslam-refine"))
+    ap.add_argument("--reuse", type=Path, default=None)
+    ap.add_argument("--only", default="cab58-s1,cab58-s2,cab58-s3,fr1_desk9-s1,walk-1hz,sweep-1hz,orbit-gt")
+    args = ap.parse_args()
+    rows = []
+    for name in args.only.split(","):
+        synth, stride, extra = ALL[name]
+        data = data_for(name, args.work)
+        first = args.work / name / "graph"
+        shutil.rmtree(first, ignore_errors=True)
+        if args.reuse is not None and (args.reuse / name / "cache").is_dir():
+            shutil.copytree(args.reuse / name, first)
+        for mode, options in MODES.items():
+            out = args.work / name / mode
+            if mode != "graph":
+                shutil.rmtree(out, ignore_errors=True)
+                shutil.copytree(first, out)
+            rows.append({"sequence": name, "mode": mode, **run(data, stride, out, [*extra, *options])})
+            print(json.dumps(rows[-1]), flush=True)
+    dst = Path(__file__).parent / "results" / "refinement.json"
+    dst.write_text(json.dumps({"date": str(date.today()), "cpus": os.cpu_count(), "rows": rows}, indent=2))
+    print("wrote", dst)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,231 @@
+"""Global refinement after the pose graph: every keyframe pose and a 3D point per keypoint track,
+over all the keypoint matches behind the accepted edges, in one sparse problem (GTSAM).
+
+The pose graph summarizes each edge as one relative pose and an information matrix, fixed once the
+pair is registered. Here the matches themselves stay in the problem: a keypoint matched across
+several keyframes is one landmark (a track, joined over every accepted edge), observed in each
+keyframe as a pixel and a depth. That observation is GTSAM's RGB-D model, a stereo measurement
+(u, u - f b / z, v) on a virtual baseline ``b`` (``GenericStereoFactor3D``): pixel noise on u and v,
+and a disparity noise that makes depth noise grow with the square of the depth, as a structured-
+light or stereo sensor's does. Each observation is robust (Huber), so a match the pairwise
+registration kept but the whole sequence contradicts loses its weight instead of bending the poses.
+Edges without keypoint matches (objects alone) stay in as their pose-graph between factors, as do
+the edges of a keyframe that too few observations hold.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from ..config import GraphConfig
+from .posegraph import PRIOR_SIGMA, Edge, GraphResult
+
+# The virtual stereo baseline (m) that turns a depth into a disparity; only its product with the
+# disparity noise matters, that product is set from graph.refine_depth_sigma.
+VIRTUAL_BASELINE = 0.1
+NOISE_FLOOR = 0.05  # px: an estimated noise never goes below this (exact synthetic data has none)
+
+Observation = tuple[int, int]  # (keyframe, keypoint index in it)
+
+
+@dataclass
+class Tracks:
+    """Keypoint tracks: ``members[t]`` the (keyframe, keypoint) observations of track t."""
+
+    members: list[list[Observation]]
+    refused: int = 0  # matches that would have put two keypoints of one keyframe in one track
+
+
+def build_tracks(matches: dict[tuple[int, int], np.ndarray]) -> Tracks:
+    """Joins pairwise keypoint matches (``(i, j) -> [M x 2]`` keypoint indices in i and j) into
+    tracks, edge by edge in order. A match that would give a track two keypoints of one keyframe is
+    refused (one of the matches is wrong, and a track cannot say which), the rest of both tracks
+    kept."""
+    pairs = [
+        (i, j, int(a), int(b)) for (i, j), m in sorted(matches.items()) for a, b in np.asarray(m, int).reshape(-1, 2)
+    ]
+    track_of: dict[Observation, int] = {}
+    members: list[list[Observation]] = []
+    frames_of: list[set[int]] = []
+    refused = 0
+    for i, j, a, b in pairs:
+        x, y = (i, a), (j, b)
+        tx, ty = track_of.get(x), track_of.get(y)
+        if tx is None and ty is None:
+            track_of[x] = track_of[y] = len(members)
+            members.append([x, y])
+            frames_of.append({i, j})
+        elif tx is not None and ty is not None:
+            if tx == ty:
+                continue
+            if frames_of[tx] & frames_of[ty]:
+                refused += 1
+                continue
+            if len(members[tx]) < len(members[ty]):
+                tx, ty = ty, tx
+            for o in members[ty]:
+                track_of[o] = tx
+            members[tx] += members[ty]
+            frames_of[tx] |= frames_of[ty]
+            members[ty], frames_of[ty] = [], set()
+        else:
+            t, new = (tx, y) if tx is not None else (ty, x)
+            assert t is not None
+            if new[0] in frames_of[t]:
+                refused += 1
+                continue
+            track_of[new] = t
+            members[t].append(new)
+            frames_of[t].add(new[0])
+    return Tracks([sorted(t) for t in members if t], refused)
+
+
+def stereo_noise(pixel_sigma: float, disparity_sigma: float, huber_k: float) -> gtsam.noiseModel.Base:
+    """The (u_left, u_right, v) noise: pixel noise shared by u_left and u_right (the same pixel),
+    a disparity noise on u_right alone (a constant disparity noise is a depth noise that grows with
+    the square of the depth), robust (Huber)."""
+    sp, sd = pixel_sigma, disparity_sigma
+    cov = np.array([[sp**2, sp**2, 0.0], [sp**2, sp**2 + sd**2, 0.0], [0.0, 0.0, sp**2]])
+    gauss = gtsam.noiseModel.Gaussian.Covariance(cov)
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), gauss)
+
+
+def robust_sigmas(errors: np.ndarray) -> tuple[float, float]:
+    """Pixel and disparity noise (px) from stereo residuals ``errors`` [N x 3] (u_left, u_right, v):
+    1.4826 x the median absolute residual, the normal distribution's sigma that outliers do not
+    inflate."""
+    pixel = np.concatenate([errors[:, 0], errors[:, 2]])
+    disparity = errors[:, 0] - errors[:, 1]
+    return float(1.4826 * np.median(np.abs(pixel))), float(1.4826 * np.median(np.abs(disparity)))
+
+
+def _landmark_key(t: int) -> int:
+    return gtsam.symbol("l", t)
+
+
+@dataclass
+class Refinement:
+    """What the refinement used and did. ``failed``: why it kept the pose graph's poses ("" if it
+    did not)."""
+
+    tracks: int = 0  # tracks with at least two registered observations
+    observations: int = 0
+    refused: int = 0  # matches refused while joining tracks
+    between: int = 0  # edges kept as between factors
+    iterations: int = 0
+    pixel_sigma: float = 0.0  # px, the noise of the last round
+    depth_sigma: float = 0.0  # m at 1 m depth, the noise of the last round
+    failed: str = ""
+
+
+def _observed(tracks: Tracks, frames: set[int], depths: dict[int, np.ndarray]) -> list[list[Observation]]:
+    """Each track's observations in ``frames`` with a depth; tracks left with two or more."""
+    out = []
+    for obs in tracks.members:
+        kept = [(k, n) for k, n in obs if k in frames and depths[k][n] > 0]
+        if len(kept) >= 2:
+            out.append(kept)
+    return out
+
+
+def _counts(observed: list[list[Observation]], frames: list[int]) -> dict[int, int]:
+    per_frame = dict.fromkeys(frames, 0)
+    for obs in observed:
+        for k, _ in obs:
+            per_frame[k] += 1
+    return per_frame
+
+
+def _problem(frames, pose_of, observed, pixels, depths, K, between):
+    """Initial values (poses, each landmark at the mean of its observations in the world), the
+    stereo measurements [(keyframe, landmark key, StereoPoint2)] and the fixed factors (the gauge
+    and the between factors)."""
+    fb = K[0, 0] * VIRTUAL_BASELINE
+    Kinv = np.linalg.inv(K)
+    values = gtsam.Values()
+    for k in frames:
+        values.insert(k, gtsam.Pose3(pose_of[k]))
+    measurements = []
+    for t, obs in enumerate(observed):
+        world = []
+        for k, n in obs:
+            (u, v), z = pixels[k][n], float(depths[k][n])
+            measurements.append((k, _landmark_key(t), gtsam.StereoPoint2(float(u), float(u) - fb / z, float(v))))
+            p_cam = z * (Kinv @ np.array([u, v, 1.0]))
+            world.append(pose_of[k][:3, :3] @ p_cam + pose_of[k][:3, 3])
+        values.insert(_landmark_key(t), gtsam.Point3(*np.mean(world, axis=0)))
+    fixed = gtsam.NonlinearFactorGraph()
+    gauge = gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA)
+    fixed.add(gtsam.PriorFactorPose3(frames[0], gtsam.Pose3(pose_of[frames[0]]), gauge))
+    for e in between:
+        model = gtsam.noiseModel.Gaussian.Information(e.information)
+        fixed.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(e.T_ij), model))
+    return values, measurements, fixed
+
+
+def _solve(values, measurements, fixed, K: np.ndarray, conf: GraphConfig, stats: Refinement):
+    """Levenberg-Marquardt, then ``refine_noise_rounds`` times the noise re-estimated from the
+    residuals and solved again from where the last round ended. Returns the values (None: GTSAM
+    refused the system, ``stats.failed`` says why)."""
+    fb = K[0, 0] * VIRTUAL_BASELINE
+    cal = gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], VIRTUAL_BASELINE)
+    pixel_sigma, disparity_sigma = conf.refine_pixel_sigma, conf.refine_depth_sigma * fb
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(conf.refine_iterations)
+    result, errors = values, np.zeros((0, 3))
+    for round_ in range(1 + conf.refine_noise_rounds):
+        if round_ > 0:
+            pixel_sigma, disparity_sigma = (max(x, NOISE_FLOOR) for x in robust_sigmas(errors))
+        noise = stereo_noise(pixel_sigma, disparity_sigma, conf.refine_huber_k)
+        factors = gtsam.NonlinearFactorGraph(fixed)
+        stereo = [gtsam.GenericStereoFactor3D(m, noise, k, key, cal) for k, key, m in measurements]
+        for f in stereo:
+            factors.add(f)
+        try:
+            lm = gtsam.LevenbergMarquardtOptimizer(factors, result, params)
+            result = lm.optimize()
+        except RuntimeError as exc:  # an indeterminant system: keep the pose graph rather than lose the run
+            stats.failed = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            return None
+        stats.iterations += lm.iterations()
+        errors = np.array([f.unwhitenedError(result) for f in stereo]).reshape(-1, 3)
+    stats.pixel_sigma, stats.depth_sigma = pixel_sigma, disparity_sigma / fb
+    return result
+
+
+def refine(
+    graph: GraphResult,
+    tracks: Tracks,
+    pixels: dict[int, np.ndarray],
+    depths: dict[int, np.ndarray],
+    K: np.ndarray,
+    edges: list[Edge],
+    matched: set[tuple[int, int]],
+    conf: GraphConfig,
+) -> tuple[GraphResult, Refinement]:
+    """The poses of ``graph`` refined over ``tracks``. ``pixels[k]`` [N_k x 2] are keyframe k's
+    keypoints (x, y), ``depths[k]`` [N_k] their depths (0: none). ``edges`` are the accepted edges;
+    those not in ``matched`` (no keypoint matches: objects alone) stay between factors, and so do
+    the edges of a keyframe with fewer than ``refine_min_observations`` observations, whose
+    observations are left out. Returns the refined GraphResult (the first keyframe at the
+    identity; the pose graph's weights and factor graph) and what was done; a system GTSAM
+    refuses keeps the pose graph's poses and says why."""
+    frames = graph.frames
+    pose_of = {k: P for k, P in zip(frames, graph.poses)}
+    observed = _observed(tracks, set(frames), depths)
+    weak = {k for k, c in _counts(observed, frames).items() if c < conf.refine_min_observations}
+    if weak:  # held by their pose-graph edges alone: a handful of observations is no evidence
+        observed = _observed(Tracks(observed), set(frames) - weak, depths)
+    between = [e for e in edges if (e.i, e.j) not in matched or e.i in weak or e.j in weak]
+    stats = Refinement(len(observed), sum(_counts(observed, frames).values()), tracks.refused, len(between))
+    values, measurements, fixed = _problem(frames, pose_of, observed, pixels, depths, K, between)
+    result = _solve(values, measurements, fixed, K, conf, stats)
+    if result is None:
+        return graph, stats
+    poses = np.stack([result.atPose3(k).matrix() for k in frames])
+    poses = np.linalg.inv(poses[0]) @ poses
+    # graph/values stay the pose graph's: pose_graph.g2o is the pose graph the refinement started from.
+    return GraphResult(poses, list(frames), graph.weights, graph.iterations, graph.graph, graph.values), stats
