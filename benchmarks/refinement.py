@@ -72,6 +72,11 @@ def run(data: Path, stride: int, out: Path, options: list[str]) -> dict:
         "graph_s": round(s["timings"]["graph"], 2),
         "refine_s": round(s["timings"].get("refine", 0.0), 2),
         "tracks": (s.get("refinement") or {}).get("tracks"),
+        "observations": (s.get("refinement") or {}).get("observations"),
+        "noise": None
+        if not s.get("refinement")
+        else [round(s["refinement"]["pixel_sigma"], 2), round(1000 * s["refinement"]["depth_sigma"], 1)],
+        "total_s": round(s["timings"]["total"], 1),
     }
 
 

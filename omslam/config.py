@@ -16,6 +16,7 @@ from .errors import ConfigError, InputError
 Extractor = Literal["aliked", "disk", "sift"]
 Robust = Literal["gnc", "cauchy", "huber", "dcs", "none"]
 Backend = Literal["gtsam", "open3d"]
+RefineKernel = Literal["tukey", "huber"]
 EdgeWeighting = Literal["inliers", "fixed"]
 Rotation = Literal["euler", "lie"]
 ObjectInit = Literal["procrustes", "zero"]
@@ -139,12 +140,16 @@ class GraphConfig:
     # object-supported edges link regardless; 0 trusts every edge).
     join_single_min_inliers: int = 20
     # Global refinement after the pose graph (graph.refine): every pose and a landmark per keypoint
-    # track over the matches behind the accepted edges, each observation robust (Huber, in units of
-    # its noise): pixel noise on u, v; depth noise refine_depth_sigma at 1 m, growing with depth^2.
+    # track over the matches behind the accepted edges, each observation robust: pixel noise on u, v;
+    # depth noise refine_depth_sigma at 1 m, growing with depth^2. The first solve is Huber (from
+    # these sigmas), the refine_noise_rounds after it refine_kernel (width refine_kernel_k, in units
+    # of the noise the residuals show). Tukey (redescending: an observation far off weighs nothing)
+    # there beat Huber on fr3_cabinet58 (BENCHMARKS.md, 2026-12-17).
     refine: bool = False
     refine_pixel_sigma: float = 1.0  # px
     refine_depth_sigma: float = 0.02  # m at 1 m depth
-    refine_huber_k: float = 1.345
+    refine_kernel: RefineKernel = "tukey"
+    refine_kernel_k: float = 4.685  # Tukey's usual width (95 % efficiency); Huber's is 1.345
     refine_iterations: int = 50
     refine_min_observations: int = 20  # a keyframe with fewer keeps its pose-graph edges
     # Rounds that re-estimate the pixel and depth noise from the residuals (robustly) and solve

@@ -43,6 +43,10 @@ def _scene(rng, n_frames=5, n_points=400):
     return np.stack(poses), pixels, depths
 
 
+def _chain_matches(n, points=400):
+    return {(i, i + 1): np.column_stack([np.arange(points), np.arange(points)]) for i in range(n - 1)}
+
+
 def _error_cm(poses, truth):
     return float(np.abs(poses[:, :3, 3] - truth[:, :3, 3]).max() * 100)
 
@@ -50,7 +54,7 @@ def _error_cm(poses, truth):
 def test_refinement_pulls_perturbed_poses_back_to_the_truth(rng):
     truth, pixels, depths = _scene(rng)
     n = len(truth)
-    matches = {(i, i + 1): np.column_stack([np.arange(400), np.arange(400)]) for i in range(n - 1)}
+    matches = _chain_matches(n)
     perturbed = truth.copy()
     for k in range(1, n):  # the pose graph's answer, off by a few centimetres and a degree
         perturbed[k] = (
@@ -65,25 +69,20 @@ def test_refinement_pulls_perturbed_poses_back_to_the_truth(rng):
 
 
 def test_a_wrong_match_does_not_bend_the_poses(rng):
-    """Observations are robust: matches the pairwise step kept but that are 30 cm off move the
-    refined poses by less than a millimetre."""
+    """Observations are robust: 20 matches the pairwise step kept but that are 30 cm off move the
+    refined poses by less than 0.01 mm once the Tukey round has run; the first (Huber) round alone
+    still leans on them."""
     truth, pixels, depths = _scene(rng)
     n = len(truth)
-    matches = {(i, i + 1): np.column_stack([np.arange(400), np.arange(400)]) for i in range(n - 1)}
-    for k in range(n):
-        pixels[k] = pixels[k].copy()
-    wrong = rng.choice(400, 20, replace=False)
-    pixels[2][wrong] += 80  # 20 matches into frame 2 land 80 px (about 30 cm) away
+    matches = _chain_matches(n)
+    pixels[2] = pixels[2].copy()
+    pixels[2][rng.choice(400, 20, replace=False)] += 80  # 80 px, about 30 cm away
     graph = GraphResult(truth.copy(), list(range(n)))
-    robust, _ = refine(graph, build_tracks(matches), pixels, depths, K, [], set(), GraphConfig())
-    assert _error_cm(robust.poses, truth) < 0.1, _error_cm(robust.poses, truth)
-    plain = dataclasses.replace(GraphConfig(), refine_huber_k=1e6)  # Huber that never bends: Gaussian
-    gaussian, _ = refine(graph, build_tracks(matches), pixels, depths, K, [], set(), plain)
-    assert _error_cm(gaussian.poses, truth) > 3 * _error_cm(robust.poses, truth)
-
-
-def _chain_matches(n, points=400):
-    return {(i, i + 1): np.column_stack([np.arange(points), np.arange(points)]) for i in range(n - 1)}
+    robust, stats = refine(graph, build_tracks(matches), pixels, depths, K, [], set(), GraphConfig())
+    assert _error_cm(robust.poses, truth) < 1e-3, _error_cm(robust.poses, truth)
+    huber_only = dataclasses.replace(GraphConfig(), refine_noise_rounds=0)
+    leaning, _ = refine(graph, build_tracks(matches), pixels, depths, K, [], set(), huber_only)
+    assert _error_cm(leaning.poses, truth) > 0.02, _error_cm(leaning.poses, truth)
 
 
 def test_a_keyframe_few_observations_hold_keeps_its_pose_graph_edges(rng):

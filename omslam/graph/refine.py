@@ -7,8 +7,9 @@ several keyframes is one landmark (a track, joined over every accepted edge), ob
 keyframe as a pixel and a depth. That observation is GTSAM's RGB-D model, a stereo measurement
 (u, u - f b / z, v) on a virtual baseline ``b`` (``GenericStereoFactor3D``): pixel noise on u and v,
 and a disparity noise that makes depth noise grow with the square of the depth, as a structured-
-light or stereo sensor's does. Each observation is robust (Huber), so a match the pairwise
-registration kept but the whole sequence contradicts loses its weight instead of bending the poses.
+light or stereo sensor's does. Each observation is robust (Tukey by default), so a match the
+pairwise registration kept but the whole sequence contradicts loses its weight instead of bending
+the poses.
 Edges without keypoint matches (objects alone) stay in as their pose-graph between factors, as do
 the edges of a keyframe that too few observations hold.
 """
@@ -26,6 +27,7 @@ from .posegraph import PRIOR_SIGMA, Edge, GraphResult
 # The virtual stereo baseline (m) that turns a depth into a disparity; only its product with the
 # disparity noise matters, that product is set from graph.refine_depth_sigma.
 VIRTUAL_BASELINE = 0.1
+HUBER_K = 1.345  # Huber's usual width (95 % efficiency), in units of the noise
 NOISE_FLOOR = 0.05  # px: an estimated noise never goes below this (exact synthetic data has none)
 
 Observation = tuple[int, int]  # (keyframe, keypoint index in it)
@@ -83,14 +85,15 @@ def build_tracks(matches: dict[tuple[int, int], np.ndarray]) -> Tracks:
     return Tracks([sorted(t) for t in members if t], refused)
 
 
-def stereo_noise(pixel_sigma: float, disparity_sigma: float, huber_k: float) -> gtsam.noiseModel.Base:
+def stereo_noise(pixel_sigma: float, disparity_sigma: float, kernel: str, k: float) -> gtsam.noiseModel.Base:
     """The (u_left, u_right, v) noise: pixel noise shared by u_left and u_right (the same pixel),
     a disparity noise on u_right alone (a constant disparity noise is a depth noise that grows with
-    the square of the depth), robust (Huber)."""
+    the square of the depth), robust (``kernel`` of width ``k``)."""
     sp, sd = pixel_sigma, disparity_sigma
     cov = np.array([[sp**2, sp**2, 0.0], [sp**2, sp**2 + sd**2, 0.0], [0.0, 0.0, sp**2]])
     gauss = gtsam.noiseModel.Gaussian.Covariance(cov)
-    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), gauss)
+    m = gtsam.noiseModel.mEstimator
+    return gtsam.noiseModel.Robust.Create({"tukey": m.Tukey, "huber": m.Huber}[kernel].Create(k), gauss)
 
 
 def robust_sigmas(errors: np.ndarray) -> tuple[float, float]:
@@ -179,7 +182,10 @@ def _solve(values, measurements, fixed, K: np.ndarray, conf: GraphConfig, stats:
     for round_ in range(1 + conf.refine_noise_rounds):
         if round_ > 0:
             pixel_sigma, disparity_sigma = (max(x, NOISE_FLOOR) for x in robust_sigmas(errors))
-        noise = stereo_noise(pixel_sigma, disparity_sigma, conf.refine_huber_k)
+        # The first round Huber (convex: it converges from a pose graph some pixels off), the later
+        # ones refine_kernel at the noise the residuals show.
+        kernel, k = ("huber", HUBER_K) if round_ == 0 else (conf.refine_kernel, conf.refine_kernel_k)
+        noise = stereo_noise(pixel_sigma, disparity_sigma, kernel, k)
         factors = gtsam.NonlinearFactorGraph(fixed)
         stereo = [gtsam.GenericStereoFactor3D(m, noise, k, key, cal) for k, key, m in measurements]
         for f in stereo:

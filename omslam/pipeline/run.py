@@ -352,10 +352,9 @@ def run(
     t_start = time.perf_counter()
     seq = select_keyframes(sequence, conf)
     out = folder.start(conf, seq, out, K, force)
-    n = len(seq)
+    n, cache = len(seq), out / "cache"
     summary = RunSummary(out, n)
     timings = summary.timings
-    cache = out / "cache"
     from ..objects.sources import source_for
 
     objects = source_for(conf.objects, seq, out / "objects")
