@@ -7,11 +7,12 @@ several keyframes is one landmark (a track, joined over every accepted edge), ob
 keyframe as a pixel and a depth. That observation is GTSAM's RGB-D model, a stereo measurement
 (u, u - f b / z, v) on a virtual baseline ``b`` (``GenericStereoFactor3D``): pixel noise on u and v,
 and a disparity noise that makes depth noise grow with the square of the depth, as a structured-
-light or stereo sensor's does. Each observation is robust (Tukey by default), so a match the
-pairwise registration kept but the whole sequence contradicts loses its weight instead of bending
-the poses.
-Edges without keypoint matches (objects alone) stay in as their pose-graph between factors, as do
-the edges of a keyframe that too few observations hold.
+light or stereo sensor's does. Each observation is robust (Huber, then Tukey at the noise the
+residuals show), so a match the pairwise registration kept but the whole sequence contradicts
+loses its weight instead of bending the poses. Edges without keypoint matches (objects alone) stay
+in as their pose-graph between factors, as do the edges of a keyframe that too few observations
+hold. There is no dense term: the edges ICP refined enter through their keypoints only (why:
+BENCHMARKS.md, 2026-12-17).
 """
 
 from __future__ import annotations
@@ -93,7 +94,8 @@ def stereo_noise(pixel_sigma: float, disparity_sigma: float, kernel: str, k: flo
     cov = np.array([[sp**2, sp**2, 0.0], [sp**2, sp**2 + sd**2, 0.0], [0.0, 0.0, sp**2]])
     gauss = gtsam.noiseModel.Gaussian.Covariance(cov)
     m = gtsam.noiseModel.mEstimator
-    return gtsam.noiseModel.Robust.Create({"tukey": m.Tukey, "huber": m.Huber}[kernel].Create(k), gauss)
+    robust = m.Tukey.Create(k) if kernel == "tukey" else m.Huber.Create(k)
+    return gtsam.noiseModel.Robust.Create(robust, gauss)
 
 
 def robust_sigmas(errors: np.ndarray) -> tuple[float, float]:
