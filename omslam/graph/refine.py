@@ -200,7 +200,7 @@ def _solve(values, measurements, fixed, K: np.ndarray, conf: GraphConfig, stats:
             return None
         stats.iterations += lm.iterations()
         errors = np.array([f.unwhitenedError(result) for f in stereo]).reshape(-1, 3)
-    stats.pixel_sigma, stats.depth_sigma = pixel_sigma, disparity_sigma / fb
+    stats.pixel_sigma, stats.depth_sigma = float(pixel_sigma), float(disparity_sigma / fb)
     return result
 
 
