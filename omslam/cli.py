@@ -309,7 +309,8 @@ def run_cmd(
     refine: bool | None = typer.Option(
         None,
         "--refine/--no-refine",
-        help="Refine every pose over the keypoint tracks of the accepted edges after the pose graph.",
+        help="After the pose graph, refine every pose over the keypoint tracks of the accepted edges "
+        "(off by default: it helps on some sequences and hurts on others, BENCHMARKS.md).",
     ),
     loop_enough: int | None = typer.Option(
         None,

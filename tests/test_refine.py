@@ -143,3 +143,18 @@ def test_refine_flag_reruns_a_finished_run_from_its_cache(demo_run, tmp_path):
         pair = json.loads(entry.read_text())
         if pair["success"]:
             assert len(pair["keypoint_pairs"]) == pair["inliers"]["keypoints"] > 0, entry.name
+
+
+def test_noise_estimate_recovers_pixel_and_disparity_noise_despite_outliers(rng):
+    """robust_sigmas: 1.4826 x the median absolute residual, per group; 10 % gross outliers move it
+    by about 13 % (a standard deviation would be many times too large)."""
+    from omslam.graph.refine import robust_sigmas
+
+    n = 20000
+    u_left, v = rng.normal(0, 0.8, n), rng.normal(0, 0.8, n)
+    disparity = rng.normal(0, 0.3, n)
+    errors = np.column_stack([u_left, u_left - disparity, v])
+    errors[: n // 10] += rng.uniform(-50, 50, (n // 10, 3))
+    pixel, disp = robust_sigmas(errors)
+    assert abs(pixel / 0.8 - 1) < 0.15 and abs(disp / 0.3 - 1) < 0.15, (pixel, disp)
+    assert np.std(errors[:, 0]) > 5 * pixel

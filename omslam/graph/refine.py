@@ -23,6 +23,7 @@ import gtsam
 import numpy as np
 
 from ..config import GraphConfig
+from ..geometry import backproject
 from .posegraph import PRIOR_SIGMA, Edge, GraphResult
 
 # The virtual stereo baseline (m) that turns a depth into a disparity; only its product with the
@@ -149,19 +150,26 @@ def _problem(frames, pose_of, observed, pixels, depths, K, between):
     stereo measurements [(keyframe, landmark key, StereoPoint2)] and the fixed factors (the gauge
     and the between factors)."""
     fb = K[0, 0] * VIRTUAL_BASELINE
-    Kinv = np.linalg.inv(K)
     values = gtsam.Values()
     for k in frames:
         values.insert(k, gtsam.Pose3(pose_of[k]))
-    measurements = []
-    for t, obs in enumerate(observed):
-        world = []
-        for k, n in obs:
-            (u, v), z = pixels[k][n], float(depths[k][n])
-            measurements.append((k, _landmark_key(t), gtsam.StereoPoint2(float(u), float(u) - fb / z, float(v))))
-            p_cam = z * (Kinv @ np.array([u, v, 1.0]))
-            world.append(pose_of[k][:3, :3] @ p_cam + pose_of[k][:3, 3])
-        values.insert(_landmark_key(t), gtsam.Point3(*np.mean(world, axis=0)))
+    frame_of = np.array([k for obs in observed for k, _ in obs], int)
+    track_of = np.array([t for t, obs in enumerate(observed) for _ in obs], int)
+    uv = np.array([pixels[k][n] for obs in observed for k, n in obs], float).reshape(-1, 2)
+    z = np.array([depths[k][n] for obs in observed for k, n in obs], float)
+    world = np.zeros((len(z), 3))
+    for k in frames:  # each observation in the world, through its keyframe's pose-graph pose
+        at = frame_of == k
+        world[at] = backproject(uv[at, 0], uv[at, 1], z[at], K) @ pose_of[k][:3, :3].T + pose_of[k][:3, 3]
+    centre = np.zeros((len(observed), 3))
+    np.add.at(centre, track_of, world)
+    centre /= np.bincount(track_of, minlength=len(observed))[:, None].clip(min=1)
+    for t, c in enumerate(centre):
+        values.insert(_landmark_key(t), gtsam.Point3(*c))
+    measurements = [
+        (int(k), _landmark_key(int(t)), gtsam.StereoPoint2(u, u - fb / d, v))
+        for k, t, (u, v), d in zip(frame_of, track_of, uv.tolist(), z.tolist())
+    ]
     fixed = gtsam.NonlinearFactorGraph()
     gauge = gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA)
     fixed.add(gtsam.PriorFactorPose3(frames[0], gtsam.Pose3(pose_of[frames[0]]), gauge))
@@ -186,8 +194,8 @@ def _solve(values, measurements, fixed, K: np.ndarray, conf: GraphConfig, stats:
             pixel_sigma, disparity_sigma = (max(x, NOISE_FLOOR) for x in robust_sigmas(errors))
         # The first round Huber (convex: it converges from a pose graph some pixels off), the later
         # ones refine_kernel at the noise the residuals show.
-        kernel, k = ("huber", HUBER_K) if round_ == 0 else (conf.refine_kernel, conf.refine_kernel_k)
-        noise = stereo_noise(pixel_sigma, disparity_sigma, kernel, k)
+        kernel, width = ("huber", HUBER_K) if round_ == 0 else (conf.refine_kernel, conf.refine_kernel_k)
+        noise = stereo_noise(pixel_sigma, disparity_sigma, kernel, width)
         factors = gtsam.NonlinearFactorGraph(fixed)
         stereo = [gtsam.GenericStereoFactor3D(m, noise, k, key, cal) for k, key, m in measurements]
         for f in stereo:

@@ -150,6 +150,10 @@ class FrameProvider:
             return self.features.get(rec.name, lambda: self.seq[k].color)
         return self[k].features
 
+    def depth_of(self, k: int) -> np.ndarray:
+        """Keyframe k's depth image, from the frame cache when it holds the frame (else decoded)."""
+        return self._lru[k].frame.depth if k in self._lru else self.seq[k].depth
+
     def __getitem__(self, k: int) -> FrameData:
         if k in self._lru:
             self._lru.move_to_end(k)

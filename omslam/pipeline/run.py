@@ -34,7 +34,7 @@ from ..graph.pairs import (
 )
 from ..graph.posegraph import Edge, GraphResult, optimize
 from ..graph.refine import Refinement, build_tracks, refine
-from ..registration.lifting import depth_at
+from ..registration.lifting import depth_at, within_range
 from ..registration.pairwise import PairResult
 from ..trajectory import Trajectory
 from . import folder
@@ -299,13 +299,12 @@ def refine_globally(
     registered keyframes (``graph.refine``, ``graph.refine.refine``)."""
     inside = set(graph.frames)
     accepted = sorted(p for p, d in decisions.items() if d.accepted and p[0] in inside and p[1] in inside)
-    matches = {p: np.asarray(results[p].keypoint_pairs, int).reshape(-1, 3)[:, :2] for p in accepted}
+    matches = {p: np.asarray(results[p].keypoint_pairs, int).reshape(-1, 2) for p in accepted}
     edges = [edge_of(decisions[p], results[p], conf.graph) for p in accepted]
     pixels, depths = {}, {}
     for k in graph.frames:
         pixels[k] = frames.features_of(k).keypoints
-        depth = frames.seq[k].depth
-        depths[k] = depth_at(np.where(depth < conf.registration.max_depth, depth, 0), pixels[k])
+        depths[k] = depth_at(within_range(frames.depth_of(k), conf.registration.max_depth), pixels[k])
     K = frames.seq[graph.frames[0]].K
     matched = {p for p in accepted if len(matches[p])}
     return refine(graph, build_tracks(matches), pixels, depths, K, edges, matched, conf.graph)

@@ -7,6 +7,11 @@ import numpy as np
 from ..geometry import backproject
 
 
+def within_range(depth: np.ndarray, max_depth: float) -> np.ndarray:
+    """The depth image with depth at or beyond ``max_depth`` set invalid (0)."""
+    return np.where(depth < max_depth, depth, 0)
+
+
 def depth_at(depth: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Depth at keypoints [N x 2] (x, y) by nearest lookup at (int(x), int(y)), as ObjectMatch does.
 

@@ -16,7 +16,7 @@ from ..geometry.kabsch import KabschResult, kabsch_filter
 from .energy import KeypointBlock, ObjectBlock, ObjectVariable, PoseVariable, Problem
 from .icp import frame_cloud, icp
 from .information import point_information
-from .lifting import lift_matches
+from .lifting import lift_matches, within_range
 from .verify import check_pose
 
 CONTEXTS = ("pair", "odometry", "loop")
@@ -67,8 +67,7 @@ class PairResult:
     free_space: float = 0.0  # fraction of points violating the other frame's free space
     overlap: float = 0.0  # fraction of points the pose puts on the other frame's observed depth
     objects: list = field(default_factory=list)  # per matched object: class, extent, depth in each frame
-    # The matches behind the pose, for the global refinement: [keypoint in i, keypoint in j, 1 if the
-    # solve used it (else 0: within the evidence cut only)] per match of _support.
+    # The matches behind the pose (_support's), for the global refinement: [keypoint in i, in j].
     keypoint_pairs: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
 
@@ -137,8 +136,7 @@ def _keypoints(
     if n_matches < conf.min_inliers:
         return KeypointMatches(n_matches=n_matches, reason=f"{n_matches} keypoint matches, {conf.min_inliers} needed")
     t0 = time.perf_counter()
-    da = np.where(a.frame.depth < conf.max_depth, a.frame.depth, 0)
-    db = np.where(b.frame.depth < conf.max_depth, b.frame.depth, 0)
+    da, db = within_range(a.frame.depth, conf.max_depth), within_range(b.frame.depth, conf.max_depth)
     p_i, p_j, valid = lift_matches(a.features.keypoints, b.features.keypoints, matches, da, db, a.frame.K)
     kab = kabsch_filter(
         p_j, p_i, kabsch_threshold(conf, context), conf.min_inliers, conf.degenerate_ratio, conf.min_spread
@@ -223,6 +221,13 @@ def _support(problem: Problem, kp: KeypointBlock, conf: RegistrationConfig) -> t
     if not conf.gn_reject or not conf.gn_reject_keypoints:
         return kp.active
     return kp.active | (kp.errors(problem.current_values()) <= min(conf.gn_reject))
+
+
+def _support_pairs(km: KeypointMatches, support: torch.Tensor) -> list[list[int]]:
+    """The keypoint indices [[in i, in j], ...] of the support matches (the keypoint block holds
+    the Kabsch inliers, in order)."""
+    assert km.pairs is not None and km.kab is not None
+    return km.pairs[km.kab.inliers][support.numpy()].astype(int).tolist()
 
 
 def _objects_alone_if_better(joint, solve_alone, a: FrameData, b: FrameData, conf: RegistrationConfig):
@@ -357,12 +362,8 @@ def register_pair(
         used_objects=bool(obj_blocks),
     )
     result.objects = _object_summaries(problem, obj_blocks, T)
-    if kp is not None and support is not None:
-        assert km.pairs is not None and kab is not None
-        used = km.pairs[kab.inliers]
-        result.keypoint_pairs = [
-            [int(u), int(v), int(act)] for (u, v), sup, act in zip(used, support.tolist(), kp.active.tolist()) if sup
-        ]
+    if support is not None:
+        result.keypoint_pairs = _support_pairs(km, support)
     if conf.icp:
         t0 = time.perf_counter()
         _refine_with_icp(result, a, b, kp, support, conf)
