@@ -25,11 +25,11 @@ REPO = Path(__file__).resolve().parents[1]
 FEATURES = FeatureConfig("aliked")
 
 
-def evaluate(seq, feats, pairs, conf) -> dict:
+def evaluate(seq, feats, pairs, conf, features: FeatureConfig = FEATURES) -> dict:
     fds = {k: prepare_frame(seq[k], feats[k], conf) for k in sorted({k for p in pairs for k in p})}
     errs, correct, wrong = [], 0, 0
     for a, b in pairs:
-        r = register_pair(fds[a], fds[b], FEATURES, conf)
+        r = register_pair(fds[a], fds[b], features, conf)
         if r.success:
             dt, dr = pose_error(r.T_ij, relative(fds[a].frame.pose, fds[b].frame.pose))
             errs.append(dt)

@@ -21,12 +21,14 @@ from datetime import date
 from pathlib import Path
 
 import torch
+from objects_pairs import read_pairs  # benchmarks/ is on sys.path when run
 
 from omslam.config import preset
 from omslam.objects import checkpoints
+from omslam.objects.dataset import open_dataset
 from omslam.objects.evaluate import evaluate_id, evaluate_noc
-from omslam.objects.training import TRAIN_PRESETS, open_dataset, train
-from omslam.pipeline.pairs import PairSpec, recall, run_pairs
+from omslam.objects.training import TRAIN_PRESETS, train
+from omslam.pipeline.pairs import recall, run_pairs
 from omslam.synth.generate import SynthConfig, generate
 
 
@@ -34,15 +36,6 @@ def render(root: Path, conf: SynthConfig) -> Path:
     if not (root / "synth.json").is_file():
         generate(conf, root)
     return root
-
-
-def pair_specs(root: Path) -> list[PairSpec]:
-    out = []
-    for line in (root / "pairs.txt").read_text().splitlines():
-        if line and not line.startswith("#"):
-            i, j, o = line.split()
-            out.append(PairSpec(None, int(i), int(j), float(o)))
-    return out
 
 
 def main():
@@ -133,7 +126,7 @@ def main():
             conf.objects.id_weights = str(folders["objectid"] / "model.pth")
             records, t1 = [], time.perf_counter()
             for root in test_roots:
-                res = run_pairs(conf, root, pair_specs(root), args.work / "cache" / root.name)
+                res = run_pairs(conf, root, read_pairs(root), args.work / "cache" / root.name)
                 records += res.records
             out["pairs"][name] = {
                 "recall": recall(records),

@@ -33,6 +33,16 @@ VARIANTS = {
 }
 
 
+def read_pairs(root: Path) -> list[PairSpec]:
+    """The pairs ``omslam synth`` listed in ROOT/pairs.txt: i, j and their overlap."""
+    specs = []
+    for line in (root / "pairs.txt").read_text().splitlines():
+        if line and not line.startswith("#"):
+            i, j, o = line.split()
+            specs.append(PairSpec(None, int(i), int(j), float(o)))
+    return specs
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", type=int, default=4)
@@ -63,11 +73,7 @@ def main():
                 furniture=args.furniture,
             )
             generate(conf, root)
-        specs = []
-        for line in (root / "pairs.txt").read_text().splitlines():
-            if line and not line.startswith("#"):
-                i, j, o = line.split()
-                specs.append(PairSpec(None, int(i), int(j), float(o)))
+        specs = read_pairs(root)
         scenes.append((root, specs))
     render_s = time.perf_counter() - t0
     out = {

@@ -20,6 +20,7 @@ RefineKernel = Literal["tukey", "huber"]
 EdgeWeighting = Literal["inliers", "fixed"]
 Rotation = Literal["euler", "lie"]
 ObjectInit = Literal["procrustes", "zero"]
+KabschRemoval = Literal["worst_first", "all_at_once"]
 ObjectSource = Literal["none", "gt", "network"]
 Device = Literal["auto", "cpu", "cuda"]
 PresetName = Literal["tum", "scannet"]
@@ -45,6 +46,9 @@ class RegistrationConfig:
     kabsch_odometry: float = 0.30  # m, consecutive frames of a sequence
     kabsch_loop: float = 0.15  # m, loop-closure candidates
     min_inliers: int = 5
+    # worst_first: a tenth of the violators go per refit (BundleFusion); all_at_once: every violator
+    # (the ObjectMatch release). Measured on the same pairs in BENCHMARKS.md (2026-12-17, deviations).
+    kabsch_removal: KabschRemoval = "worst_first"
     degenerate_ratio: float = 100.0  # covariance eigenvalue ratio above which matches are collinear
     min_spread: float = 0.05  # m, matches must span at least this
     gn_iterations: int = 30
@@ -56,6 +60,8 @@ class RegistrationConfig:
     # ... each applied only where it leaves this many matches: with fewer, dropping one moves the
     # pose more than the bias it removes (a 7-match pair went 3.8 -> 33 cm off at 6).
     gn_reject_keypoints_min: int = 15
+    # m: object NOC residuals are never cut below this (0: every gn_reject step applies to them too).
+    object_reject_floor: float = 0.0
     icp: bool = True
     icp_voxel: float = 0.03
     icp_normal_radius: float = 0.06
@@ -293,6 +299,7 @@ MINIMUMS = {
     "graph.join_single_min_inliers": 0,
     "graph.edge_inliers_ref": 1,
     "registration.object_alone_margin": 0.0,
+    "registration.object_reject_floor": 0.0,
     "graph.edge_object_inliers": 0,
     "mesh_depth_max": 0.1,
 }

@@ -12,7 +12,7 @@ from omslam.data.frame import Frame
 from omslam.features import extract
 from omslam.geometry import make_pose, pose_error, relative
 from omslam.geometry.kabsch import kabsch, kabsch_filter
-from omslam.registration.energy import KeypointBlock, PoseVariable, Problem
+from omslam.registration.energy import KeypointBlock, ObjectBlock, ObjectVariable, PoseVariable, Problem
 from omslam.registration.pairwise import prepare_frame, register_pair
 
 
@@ -53,6 +53,24 @@ def test_kabsch_filter_rejects_outliers():
     assert dt < 0.3 and dr < 0.2
 
 
+def test_worst_first_removal_survives_half_outliers_that_all_at_once_does_not():
+    """registration.kabsch_removal: with half the matches shifted one common way, the first fit is
+    pulled so far that removing every violator at once (the release) drops the good matches too."""
+    from omslam.registration.pairwise import KABSCH_DROP_FRACTION
+
+    rng = np.random.default_rng(0)
+    T = random_pose(3)
+    src = scene_points(200)
+    dst = src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.005, size=src.shape)
+    bad = rng.choice(200, 100, replace=False)
+    dst[bad] += rng.uniform(0.3, 1.0, (100, 3)) * rng.choice([-1, 1], 3)
+    worst = kabsch_filter(src, dst, 0.15, drop_fraction=KABSCH_DROP_FRACTION["worst_first"])
+    at_once = kabsch_filter(src, dst, 0.15, drop_fraction=KABSCH_DROP_FRACTION["all_at_once"])
+    assert worst.success and worst.n_inliers == 100 and not worst.inliers[bad].any()
+    assert pose_error(worst.T, T)[0] < 1.0
+    assert not at_once.success and "agree" in at_once.reason
+
+
 def test_kabsch_filter_degenerate_and_too_few():
     src = np.stack([np.linspace(0, 1, 20), np.zeros(20), np.ones(20) * 2], 1)
     res = kabsch_filter(src, src.copy(), 0.2)
@@ -85,7 +103,6 @@ def test_keypoint_tightening_removes_matches_a_few_centimetres_off_and_leaves_ob
     """A quarter of the matches 3.5 cm off in one direction (a repeated texture, a keypoint on an
     edge): under the shared 5 cm cut they pull the pose; the keypoint-only 3 and 2 cm steps remove
     them, while an object's NOC residuals (imperfect predictions, 2-5 cm) keep the shared cut."""
-    from omslam.registration.energy import ObjectBlock, ObjectVariable
 
     rng = np.random.default_rng(7)
     T = random_pose(8, angle=15, shift=0.3)
@@ -133,6 +150,35 @@ def test_keypoint_tightening_removes_matches_a_few_centimetres_off_and_leaves_ob
     assert int(((e > 0.02) & obj.active).sum()) > 20  # object points 2-5 cm off are still in
 
 
+def test_object_reject_floor_keeps_object_points_the_shared_schedule_would_cut():
+    """registration.object_reject_floor: NOC residuals 5-10 cm off (an imperfect object) survive the
+    schedule's 5 cm step with a 10 cm floor; the keypoints are still cut at 5 cm."""
+    rng = np.random.default_rng(5)
+    T = random_pose(5, angle=20, shift=0.3)
+    p_j = scene_points(100)
+    p_i = p_j @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.002, size=p_j.shape)
+    p_i[:10] += 0.07  # keypoints 7 cm off
+    noc = rng.uniform(-0.5, 0.5, (60, 3))
+    P_o, scale = make_pose(np.eye(3), [0.2, 0.1, 2.0]), np.array([0.8, 0.6, 0.9])
+    d_i = (noc * scale) @ P_o[:3, :3].T + P_o[:3, 3]
+    d_i[:20] += rng.choice([-1, 1], (20, 1)) * 0.07 * np.array([[0.0, 0.0, 1.0]])  # 7 cm off along z
+    d_j = (d_i - T[:3, 3]) @ T[:3, :3]
+    kept = {}
+    for floor in (0.0, 0.10):
+        prob = Problem()
+        prob.add_variable("camera", PoseVariable(T, "euler"))
+        kp = KeypointBlock(p_i, p_j)
+        prob.add_block(kp)
+        prob.add_variable("object0", ObjectVariable(P_o, scale, "euler"))
+        obj = ObjectBlock(noc, d_i, noc, d_j, "object0", reject_floor=floor)
+        prob.add_block(obj)
+        prob.solve_robust((0.15, 0.10, 0.05))
+        assert not kp.active[:10].any() and kp.active[10:].all()
+        kept[floor] = obj.active.clone()
+    assert not kept[0.0][:20].any() and not kept[0.0][60:80].any()
+    assert kept[0.10].all()
+
+
 @pytest.fixture(scope="module")
 def fr1():
     return open_sequence(FR1)
@@ -153,6 +199,20 @@ def test_fr1_desk_pair_matches_ground_truth(fr1, extractor):
     assert r.inliers["keypoints"] >= 50 and r.icp_fitness > 0.5
     assert np.all(np.linalg.eigvalsh(r.information) > 0)
     assert set(r.timings) >= {"match", "filter", "gn", "icp"}
+
+
+def test_kabsch_removal_setting_reaches_the_filter(fr1, monkeypatch):
+    """A spy on the filter (the real one runs): the setting picks how many violators go per refit."""
+    import omslam.registration.pairwise as pairwise
+
+    seen = []
+    real = pairwise.kabsch_filter
+    monkeypatch.setattr(pairwise, "kabsch_filter", lambda *a, **kw: seen.append(kw["drop_fraction"]) or real(*a, **kw))
+    a, b = prepared(fr1[0], "sift"), prepared(fr1[4], "sift")
+    for removal in ("worst_first", "all_at_once"):
+        conf = dataclasses.replace(RegistrationConfig(), kabsch_removal=removal)
+        assert register_pair(a, b, FeatureConfig("sift"), conf).success
+    assert seen == [0.1, 1.0]
 
 
 def test_no_overlap_reports_failure(fr1):

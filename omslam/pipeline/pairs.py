@@ -135,7 +135,10 @@ def run_pairs(
     K=None,
     progress=None,
     pairs_path: str = "--pairs",
+    context: str = "pair",
 ) -> PairsRun:
+    """Register every pair of ``specs`` as ``context`` (an isolated pair by default; "loop" applies a
+    sequence's loop-closure thresholds) and score it against the ground truth."""
     t0 = time.perf_counter()
     seqs: dict[str | None, tuple[Sequence, FrameProvider, PairStore]] = {}
 
@@ -166,7 +169,7 @@ def run_pairs(
         seq, frames, store = scene(spec.scene)
         ia = _index_of(seq, spec.a, spec.scene is not None, pairs_path)
         ib = _index_of(seq, spec.b, spec.scene is not None, pairs_path)
-        r, _ = registered(frames, store, ia, ib, "pair", conf.features, conf.registration)
+        r, _ = registered(frames, store, ia, ib, context, conf.features, conf.registration)
         rec = pair_record(spec, r, seq.records[ia].pose, seq.records[ib].pose)
         out.records.append(rec)
         if progress is not None:

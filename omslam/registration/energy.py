@@ -149,11 +149,23 @@ class ObjectBlock:
 
     Residual per NOC point: c_w (R_o (|s_o| * x_noc) + t_o - p), with p the back-projected depth
     point in frame i (identity) or R_c d_j + t_c for frame j, c_w = 1 / sqrt(points in that frame),
-    times the object residual weight (0.01 in the paper). noc_*, d_*: [K x 3].
+    times the object residual weight (0.01 in the paper). noc_*, d_*: [K x 3]. ``reject_floor``
+    (m): the shared rejection schedule never cuts these residuals below it.
     """
 
-    def __init__(self, noc_i, d_i, noc_j, d_j, variable: str, weight: float = 0.01, camera: str = "camera"):
+    def __init__(
+        self,
+        noc_i,
+        d_i,
+        noc_j,
+        d_j,
+        variable: str,
+        weight: float = 0.01,
+        camera: str = "camera",
+        reject_floor: float = 0.0,
+    ):
         self.name = variable
+        self.reject_floor = reject_floor
         self.x = torch.tensor(np.concatenate([noc_i, noc_j]), dtype=DTYPE)
         self.d = torch.tensor(np.concatenate([d_i, d_j]), dtype=DTYPE)
         self.in_j = torch.zeros(len(self.x), dtype=torch.bool)
@@ -197,6 +209,7 @@ class KeypointBlock:
         self.active = torch.ones(len(p_i), dtype=torch.bool)
         self.weight = weight
         self.camera = camera
+        self.reject_floor = 0.0
 
     def _diff(self, values: dict) -> torch.Tensor:
         R, t = values[self.camera]
@@ -328,7 +341,8 @@ class Problem:
             for _ in range(rounds):
                 values = self.current_values()
                 keeps = [
-                    b.errors(values) <= distance if only in (None, b.name) else b.active.clone() for b in self.blocks
+                    b.errors(values) <= max(distance, b.reject_floor) if only in (None, b.name) else b.active.clone()
+                    for b in self.blocks
                 ]
                 # A block with too few consistent correspondences left (a wrong object match) is
                 # dropped whole, as long as another block still constrains the problem; a tightening

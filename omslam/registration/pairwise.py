@@ -20,6 +20,8 @@ from .lifting import lift_matches, within_range
 from .verify import check_pose
 
 CONTEXTS = ("pair", "odometry", "loop")
+# Fraction of the Kabsch filter's violators dropped per refit, by registration.kabsch_removal.
+KABSCH_DROP_FRACTION = {"worst_first": 0.1, "all_at_once": 1.0}
 
 
 @dataclass
@@ -139,7 +141,13 @@ def _keypoints(
     da, db = within_range(a.frame.depth, conf.max_depth), within_range(b.frame.depth, conf.max_depth)
     p_i, p_j, valid = lift_matches(a.features.keypoints, b.features.keypoints, matches, da, db, a.frame.K)
     kab = kabsch_filter(
-        p_j, p_i, kabsch_threshold(conf, context), conf.min_inliers, conf.degenerate_ratio, conf.min_spread
+        p_j,
+        p_i,
+        kabsch_threshold(conf, context),
+        conf.min_inliers,
+        conf.degenerate_ratio,
+        conf.min_spread,
+        drop_fraction=KABSCH_DROP_FRACTION[conf.kabsch_removal],
     )
     timings["filter"] = time.perf_counter() - t0
     reason = ""
@@ -193,7 +201,15 @@ def _joint_problem(a: FrameData, b: FrameData, p_i, p_j, kab, obj_matches: list,
             problem.add_variable(name, ObjectVariable(np.eye(4), np.ones(3), conf.gn_rotation))
         else:
             problem.add_variable(name, ObjectVariable(oa.pose, np.abs(oa.scale), conf.gn_rotation))
-        blk = ObjectBlock(oa.points_noc, oa.points_cam, ob.points_noc, ob.points_cam, name, conf.object_weight)
+        blk = ObjectBlock(
+            oa.points_noc,
+            oa.points_cam,
+            ob.points_noc,
+            ob.points_cam,
+            name,
+            conf.object_weight,
+            reject_floor=conf.object_reject_floor,
+        )
         problem.add_block(blk)
         obj_blocks.append((blk, oa))
     return problem, kp, obj_blocks
