@@ -26,7 +26,8 @@ def _poses(n):
 
 
 def _case(loops, n=6, inliers=50):
-    """A chain 0..n-2 of odometry edges, keyframe n-1 reached only by ``loops``: pair -> T_ij."""
+    """A chain 0..n-2 of odometry edges, keyframe n-1 reached only by ``loops``: pair -> T_ij;
+    ``inliers`` for all of them, or a dict pair -> inliers."""
     P = _poses(n)
     results = {
         (k, k + 1): PairResult(k, k + 1, relative(P[k], P[k + 1]), True, inliers={"keypoints": 100})
@@ -34,7 +35,8 @@ def _case(loops, n=6, inliers=50):
     }
     results[(n - 2, n - 1)] = PairResult(n - 2, n - 1, np.eye(4), False, "no matches")
     for (i, j), T in loops.items():
-        results[(i, j)] = PairResult(i, j, T, True, inliers={"keypoints": inliers})
+        count = inliers[(i, j)] if isinstance(inliers, dict) else inliers
+        results[(i, j)] = PairResult(i, j, T, True, inliers={"keypoints": count})
     conf = GraphConfig(min_fitness_ratio=0)
     gated = {p: gate(p[0], p[1], r, conf) for p, r in results.items()}
     return P, resolve(n, results, gated, conf)
@@ -65,6 +67,23 @@ def test_a_keyframe_placed_two_ways_is_left_unregistered():
     _, res = _case(loops)
     assert 5 not in res.registered
     assert all(res.decisions[p].rule is Rule.JOIN_AMBIGUOUS and not res.decisions[p].accepted for p in loops)
+
+
+def test_a_rival_placement_with_half_the_edges_but_little_evidence_does_not_block_a_join():
+    """fr3_cabinet58 at stride 3: 4 correct edges (273 inliers) close the loop onto keyframe 0,
+    2 edges (114) see the cabinet from its other side. Counting edges alone called that ambiguous."""
+    P = _poses(8)
+    right = {(k, 7): relative(P[k], P[7]) for k in (0, 1, 2, 3)}
+    flipped = {(k, 7): relative(P[k], P[7]) @ FLIP for k in (4, 5)}
+    strong = {**{p: 70 for p in right}, **{p: 25 for p in flipped}}
+    P, res = _case({**right, **flipped}, n=8, inliers=strong)
+    assert 7 in res.registered
+    assert all(res.decisions[p].accepted and res.decisions[p].rule is Rule.JOIN for p in right)
+    assert all(res.decisions[p].rule is Rule.JOIN_DISAGREES and not res.decisions[p].accepted for p in flipped)
+    # The same two rivals carrying as much evidence as the four: still refused.
+    _, res = _case({**right, **flipped}, n=8, inliers={**strong, **{p: 140 for p in flipped}})
+    assert 7 not in res.registered
+    assert all(res.decisions[p].rule is Rule.JOIN_AMBIGUOUS for p in {**right, **flipped})
 
 
 def test_one_weak_edge_does_not_join_but_one_strong_edge_does():

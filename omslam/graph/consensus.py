@@ -9,7 +9,8 @@
    (``Rule.JOIN_DISAGREES``). Joins repeat, best supported first, until no loop closure links two
    chains; loop closures that a join puts inside one chain are then checked against it.
    Two chains joined by one edge alone need that edge to be strong (``join_single_min_inliers``,
-   the same bar as a bridge's that links a chain: both are edges nothing else checks).
+   the same bar as a bridge's that links a chain: both are edges nothing else checks). Two chains
+   that a rival set of edges places elsewhere with comparable support stay apart (``ambiguous``).
 4. The registered keyframes are the largest chain. Edges outside it are ``Rule.UNREGISTERED``: a
    keyframe no verified edge reaches is reported, never placed by a motion model. After the back
    end, so is one whose edges it all turned down (``after_backend``).
@@ -108,11 +109,11 @@ def _proposal(chains: Chains, i: int, j: int, T_ij: np.ndarray) -> np.ndarray:
 
 def _consensus(
     group: list[Pair], chains: Chains, results: dict[Pair, PairResult], travel: np.ndarray, conf: GraphConfig
-) -> tuple[list[Pair], np.ndarray, int]:
+) -> tuple[list[Pair], np.ndarray, list[Pair]]:
     """The largest set of edges between two chains that agree on where one lies in the other
-    (edges oriented: frame of chain a, frame of chain b), the placement they agree on, and the size
-    of the largest set among the other edges that agrees on a different one (a symmetric object
-    seen from its two sides gives two such sets)."""
+    (edges oriented: frame of chain a, frame of chain b), the placement they agree on, and the
+    largest set among the other edges that agrees on a different one (a symmetric object seen from
+    its two sides gives two such sets)."""
     proposals = [_proposal(chains, i, j, results[(i, j)].T_ij) for i, j in group]
 
     def agreeing(k: int, among: list[int]) -> list[int]:
@@ -140,7 +141,7 @@ def _consensus(
     everything = list(range(len(group)))
     agree, k = largest(everything)
     rival, _ = largest([m for m in everything if m not in agree])
-    return [group[m] for m in agree], proposals[k], len(rival)
+    return [group[m] for m in agree], proposals[k], [group[m] for m in rival]
 
 
 def _orient(p: Pair, chains: Chains, a: int) -> Pair:
@@ -239,8 +240,8 @@ def _best_join(
             weak = conf.join_single_min_inliers
             why = f"no other edge between its two chains agrees, and it has under {weak} inliers"
             unjoined.update({p: (Rule.JOIN_UNVERIFIED, why) for p in group})
-        elif rival >= 2 and 2 * rival >= len(agree):
-            why = f"its two chains are joined two ways ({len(agree)} and {rival} edges agree)"
+        elif ambiguous(agree, rival, results):
+            why = f"its two chains are joined two ways ({len(agree)} and {len(rival)} edges agree)"
             unjoined.update({p: (Rule.JOIN_AMBIGUOUS, why) for p in group})
         else:
             scored.append(((len(agree), -a, -b), (a, b, group, agree, X)))
@@ -249,9 +250,21 @@ def _best_join(
     return max(scored, key=lambda s: s[0])[1], unjoined
 
 
+def ambiguous(agree: list[Pair], rival: list[Pair], results: dict[Pair, PairResult]) -> bool:
+    """Whether a rival placement (several edges agreeing on another one) has support comparable
+    to the chosen one: at least half its edges and at least half its keypoint inliers. Counting
+    edges alone refused fr3_cabinet58's 4 correct edges (273 inliers) closing the loop onto its
+    first keyframe against 2 edges (114) that saw the cabinet from its other side."""
+
+    def inliers(edges: list[Pair]) -> int:
+        return sum(results[p].inliers.get("keypoints", 0) for p in edges)
+
+    return len(rival) >= 2 and 2 * len(rival) >= len(agree) and 2 * inliers(rival) >= inliers(agree)
+
+
 def _consensus_oriented(
     group: list[Pair], a: int, chains: Chains, results: dict[Pair, PairResult], travel: np.ndarray, conf: GraphConfig
-) -> tuple[list[Pair], np.ndarray, int]:
+) -> tuple[list[Pair], np.ndarray, list[Pair]]:
     """``_consensus`` with every edge seen from chain ``a``: an edge stored as (j, i) with i in a is
     used as its inverse, so all proposals say where the other chain lies in chain a."""
     oriented_results = {}
@@ -264,4 +277,4 @@ def _consensus_oriented(
         oriented_group.append(q)
         back[q] = p
     agree, X, rival = _consensus(oriented_group, chains, oriented_results, travel, conf)
-    return [back[q] for q in agree], X, rival
+    return [back[q] for q in agree], X, [back[q] for q in rival]
