@@ -216,6 +216,23 @@ def test_zero_initialization_starts_everything_at_zero_as_the_release(orbit):
     assert results["zero"].success and dt < 1.0 and dr < 1.0, (dt, dr)
 
 
+def test_object_reject_floor_reaches_the_object_blocks(orbit):
+    """registration.object_reject_floor is carried by every object block of the joint problem
+    (the floor's effect on a solve: tests/test_registration.py), and by no keypoint block."""
+    import dataclasses
+
+    from omslam.registration import pairwise
+
+    seq, src = open_sequence(orbit), SynthTruth(orbit)
+    conf = dataclasses.replace(RegistrationConfig(), object_reject_floor=0.1)
+    a, b = prepared(seq, src, 0, conf), prepared(seq, src, 1, conf)
+    km = pairwise._keypoints(a, b, FeatureConfig("sift"), conf, "pair", {})
+    matches = pairwise._object_matches(a, b, conf, "pair", km.kab is not None and km.kab.success)
+    problem, kp, blocks = pairwise._joint_problem(a, b, km.p_i, km.p_j, km.kab, matches, conf)
+    assert blocks and all(blk.reject_floor == 0.1 for blk, _ in blocks)
+    assert kp is None or kp.reject_floor == 0.0
+
+
 def test_objects_alone_replace_a_joint_pose_that_wrong_keypoints_pulled_away(orbit, monkeypatch):
     """Frames 0 and 7 share nothing but the sofa. A test double stands in for keypoint matching:
     twelve matches that agree with each other on a camera that did not move (what a few wrong
