@@ -19,6 +19,7 @@ from ..data import open_sequence
 from ..data.frame import Sequence
 from ..errors import OmslamError
 from ..geometry import pose_error, relative
+from ..registration.pairwise import Context
 from ..synth.overlap import BINS as OVERLAP_BINS
 from ..synth.overlap import bin_of
 from .cache import FeatureStore, FrameProvider, PairStore, calibration_key, registered, registration_key
@@ -135,7 +136,7 @@ def run_pairs(
     K=None,
     progress=None,
     pairs_path: str = "--pairs",
-    context: str = "pair",
+    context: Context = "pair",
 ) -> PairsRun:
     """Register every pair of ``specs`` as ``context`` (an isolated pair by default; "loop" applies a
     sequence's loop-closure thresholds) and score it against the ground truth."""

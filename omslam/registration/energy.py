@@ -202,6 +202,7 @@ class KeypointBlock:
     """
 
     name = "keypoints"
+    reject_floor = 0.0  # the shared rejection schedule applies in full (ObjectBlock's may be raised)
 
     def __init__(self, p_i: np.ndarray, p_j: np.ndarray, weight: float = 1.0, camera: str = "camera"):
         self.p_i = torch.tensor(p_i, dtype=DTYPE)
@@ -209,7 +210,6 @@ class KeypointBlock:
         self.active = torch.ones(len(p_i), dtype=torch.bool)
         self.weight = weight
         self.camera = camera
-        self.reject_floor = 0.0
 
     def _diff(self, values: dict) -> torch.Tensor:
         R, t = values[self.camera]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
@@ -19,7 +20,7 @@ from .information import point_information
 from .lifting import lift_matches, within_range
 from .verify import check_pose
 
-CONTEXTS = ("pair", "odometry", "loop")
+Context = Literal["pair", "odometry", "loop"]  # an isolated pair, consecutive keyframes, a loop closure
 # Fraction of the Kabsch filter's violators dropped per refit, by registration.kabsch_removal.
 KABSCH_DROP_FRACTION = {"worst_first": 0.1, "all_at_once": 1.0}
 
@@ -318,6 +319,41 @@ def _verify(result: PairResult, a: FrameData, b: FrameData, conf: RegistrationCo
         )
 
 
+def _solved_result(i: int, j: int, context: str, km: KeypointMatches, solved, conf: RegistrationConfig, timings):
+    """The PairResult of a solved joint problem (before ICP and the free-space check), with the
+    keypoint block and its support matches ([N] bool, None without keypoints) that ICP needs."""
+    problem, kp, obj_blocks = solved
+    T = problem.variables["camera"].matrix
+    support = _support(problem, kp, conf) if kp else None
+    inliers = {"keypoints": int(support.sum()) if support is not None else 0}
+    obj_blocks = [(blk, oa) for blk, oa in obj_blocks if blk.n_active > 0]  # dropped: contradicted by the rest
+    if obj_blocks:
+        inliers["objects"] = sum(blk.n_active for blk, _ in obj_blocks)
+    info_points = (
+        kp.p_i[kp.active].numpy()
+        if kp
+        else np.concatenate([blk.d[~blk.in_j & blk.active].numpy() for blk, _ in obj_blocks])
+    )
+    result = PairResult(
+        i,
+        j,
+        T,
+        True,
+        "",
+        context,
+        km.n_matches,
+        km.n_valid,
+        inliers,
+        timings=timings,
+        information=point_information(info_points),
+        used_objects=bool(obj_blocks),
+    )
+    result.objects = _object_summaries(problem, obj_blocks, T)
+    if support is not None:
+        result.keypoint_pairs = _support_pairs(km, support)
+    return result, kp, support
+
+
 def register_pair(
     a: FrameData,
     b: FrameData,
@@ -328,8 +364,6 @@ def register_pair(
     j: int | None = None,
 ) -> PairResult:
     """Relative pose of frame b (j) in frame a (i). Never raises on bad images: failures carry a reason."""
-    # Long by design: the paper's order of steps (keypoints, object matches, joint energy, ICP,
-    # verification) read top to bottom; each step is already a function, this only passes results on.
     i = a.frame.index if i is None else i
     j = b.frame.index if j is None else j
     timings: dict[str, float] = {}
@@ -350,36 +384,8 @@ def register_pair(
     solved = _solved(a, b, p_i, p_j, kab, obj_matches, conf)
     if kp_ok and obj_matches and conf.object_alone_alternative:
         solved = _objects_alone_if_better(solved, lambda: _solved(a, b, p_i, p_j, None, obj_matches, conf), a, b, conf)
-    problem, kp, obj_blocks = solved
-    T = problem.variables["camera"].matrix
     timings["gn"] = time.perf_counter() - t0
-    support = _support(problem, kp, conf) if kp else None
-    inliers = {"keypoints": int(support.sum()) if support is not None else 0}
-    obj_blocks = [(blk, oa) for blk, oa in obj_blocks if blk.n_active > 0]  # dropped: contradicted by the rest
-    if obj_blocks:
-        inliers["objects"] = sum(blk.n_active for blk, _ in obj_blocks)
-    info_points = (
-        kp.p_i[kp.active].numpy()
-        if kp
-        else np.concatenate([blk.d[~blk.in_j & blk.active].numpy() for blk, _ in obj_blocks])
-    )
-    result = PairResult(
-        i,
-        j,
-        T,
-        True,
-        "",
-        context,
-        n_matches,
-        n_valid,
-        inliers,
-        timings=timings,
-        information=point_information(info_points),
-        used_objects=bool(obj_blocks),
-    )
-    result.objects = _object_summaries(problem, obj_blocks, T)
-    if support is not None:
-        result.keypoint_pairs = _support_pairs(km, support)
+    result, kp, support = _solved_result(i, j, context, km, solved, conf, timings)
     if conf.icp:
         t0 = time.perf_counter()
         _refine_with_icp(result, a, b, kp, support, conf)
