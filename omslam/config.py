@@ -140,11 +140,39 @@ class GraphConfig:
     information_scale: float = 1.0
     bridge_gap: int = 2  # a failed odometry pair is bridged by trying frames up to this far ahead
     relocalization_pairs: int = 20  # a keyframe no verified edge reaches is tried against this many more
-    # An edge nothing checks must carry at least this many keypoint inliers (wrong low-overlap
-    # poses come from a handful of matches): one that alone joins two chains, and a bridge that
-    # links frames into a chain (a weaker bridge is verified as loop closures are; odometry and
-    # object-supported edges link regardless; 0 trusts every edge).
+    # A loop closure or bridge that alone joins two chains, and a bridge that links its frames into
+    # a chain unchecked, must carry at least this many keypoint inliers (wrong low-overlap poses
+    # come from a handful of matches; 0 trusts every edge).
     join_single_min_inliers: int = 20
+    # Odometry with fewer keypoint inliers (and no objects) is checked as a loop closure is instead
+    # of linking its frames into a chain unchecked (0: all odometry links). bridges_link false
+    # checks every bridge so. Both are off by default: the "wide gaps" settings of BENCHMARKS.md
+    # (2026-12-17, evening) with join_min_share and join_contradicted_share, measured there.
+    odometry_link_min_inliers: int = 0
+    bridges_link: bool = True
+    # The edges that join two chains must carry at least this share of the evidence (keypoint
+    # inliers, an object as edge_object_inliers) of all the edges between them: where most of it
+    # disagrees, on one placement or several, the registrations between the two are not to be
+    # trusted. fr3_cabinet58 at stride 4: 6 of 13 edges (62 % of the inliers) put keyframes 1-2
+    # behind the cabinet, and no edge put them right. It also refuses a right join at stride 3
+    # (4 of 8 edges, 62 %: keyframe 0 then stays unregistered); nothing in the edge counts told
+    # the two apart (BENCHMARKS.md, 2026-12-17). 0 (the default) disables; the wide-gap settings
+    # (benchmarks/configs/wide_gaps.yaml) use 0.67.
+    join_min_share: float = 0.0
+    # Where a join puts one chain in the other is checked against free space: up to
+    # join_check_frames frames of the smaller chain, each against as many frames of the other,
+    # nearest where the join puts it. A frame pair the placement predicts to overlap by
+    # join_min_overlap contradicts it when more than join_max_violation of its points land in
+    # space the other frame saw empty; a placement that at least 2 pairs and
+    # join_contradicted_share of the overlapping ones contradict is refused (0, the default,
+    # disables; the wide-gap settings use 0.25: on weak SIFT chains it refused right joins). The
+    # bound is looser than a pair's own (0.15): chain poses before the back end carry the drift of
+    # weak edges, and a right placement 9 cm / 5 deg off reached 0.20 on a synthetic walk, where a
+    # wrong one (180 degrees off) had 20 of 51 overlapping pairs over 0.25 (BENCHMARKS.md).
+    join_check_frames: int = 8
+    join_min_overlap: float = 0.3
+    join_max_violation: float = 0.25
+    join_contradicted_share: float = 0.0
     # Global refinement after the pose graph (graph.refine): every pose and a landmark per keypoint
     # track over the matches behind the accepted edges, each observation robust: pixel noise on u, v;
     # depth noise refine_depth_sigma at 1 m, growing with depth^2. The first solve is Huber (from
@@ -297,6 +325,12 @@ MINIMUMS = {
     "graph.loop_enough": 0,
     "graph.relocalization_pairs": 0,
     "graph.join_single_min_inliers": 0,
+    "graph.odometry_link_min_inliers": 0,
+    "graph.join_min_share": 0.0,
+    "graph.join_check_frames": 1,
+    "graph.join_min_overlap": 0.0,
+    "graph.join_max_violation": 0.0,
+    "graph.join_contradicted_share": 0.0,
     "graph.edge_inliers_ref": 1,
     "registration.object_alone_margin": 0.0,
     "registration.object_reject_floor": 0.0,

@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from omslam.config import GraphConfig
 from omslam.geometry import make_pose, relative
-from omslam.graph.consensus import resolve
+from omslam.graph.consensus import links_chain, resolve
 from omslam.graph.filters import Rule, gate
 from omslam.registration.pairwise import PairResult
 
@@ -95,9 +95,10 @@ def test_one_weak_edge_does_not_join_but_one_strong_edge_does():
     assert 5 in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN
 
 
-def _bridged(bridge_inliers: int, conf: GraphConfig):
-    """Chains 0..3 and 4..7 (odometry 3-4 failed), a bridge 3-5 that is wrong (the room seen
-    180 degrees off) and two loop closures 0-5 and 1-6 that are right."""
+def _bridged(bridge_inliers: int, wrong: bool = True, loops: bool = True, conf: GraphConfig | None = None, check=None):
+    """Chains 0..3 and 4..7 (odometry 3-4 failed), a bridge 3-5 (``wrong``: the room seen 180
+    degrees off) and two loop closures 0-5 and 1-6 that are right."""
+    conf = conf or GraphConfig(min_fitness_ratio=0)
     P = _poses(8)
     results = {
         (k, k + 1): PairResult(k, k + 1, relative(P[k], P[k + 1]), True, inliers={"keypoints": 100})
@@ -105,27 +106,141 @@ def _bridged(bridge_inliers: int, conf: GraphConfig):
         if k != 3
     }
     results[(3, 4)] = PairResult(3, 4, np.eye(4), False, "no matches")
-    results[(3, 5)] = PairResult(3, 5, relative(P[3], P[5]) @ FLIP, True, inliers={"keypoints": bridge_inliers})
-    for i, j in ((0, 5), (1, 6)):
+    T = relative(P[3], P[5]) @ (FLIP if wrong else np.eye(4))
+    results[(3, 5)] = PairResult(3, 5, T, True, inliers={"keypoints": bridge_inliers})
+    for i, j in ((0, 5), (1, 6)) if loops else ():
         results[(i, j)] = PairResult(i, j, relative(P[i], P[j]), True, inliers={"keypoints": 50})
     gated = {p: gate(p[0], p[1], r, conf, "bridge" if p == (3, 5) else None) for p, r in results.items()}
-    return P, resolve(8, results, gated, conf)
+    return P, resolve(8, results, gated, conf, check)
+
+
+WIDE_GAPS = dict(odometry_link_min_inliers=20, bridges_link=False, join_min_share=0.67, join_contradicted_share=0.25)
 
 
 def test_a_weak_wrong_bridge_is_checked_not_trusted():
     """The 0.5 Hz walk's failure: a bridge with 5 inliers, 180 degrees off, used to join two chains
     unchecked; the right loop closures were then judged against it and rejected."""
-    P, res = _bridged(5, GraphConfig(min_fitness_ratio=0))
+    P, res = _bridged(5)
     assert res.registered == list(range(8))
     assert res.decisions[(3, 5)].rule is Rule.JOIN_DISAGREES and not res.decisions[(3, 5)].accepted
     assert all(res.decisions[p].accepted and res.decisions[p].rule is Rule.JOIN for p in ((0, 5), (1, 6)))
     np.testing.assert_allclose(relative(res.initial[0], res.initial[7]), relative(P[0], P[7]), atol=1e-9)
     # join_single_min_inliers 0 (every bridge links unchecked, as before) reproduces the failure
-    _, old = _bridged(5, GraphConfig(min_fitness_ratio=0, join_single_min_inliers=0))
+    _, old = _bridged(5, conf=GraphConfig(min_fitness_ratio=0, join_single_min_inliers=0))
     assert all(old.decisions[p].rule is Rule.CHAIN_CONSISTENCY for p in ((0, 5), (1, 6)))
-    # a strong bridge still links its chains directly, as odometry does
-    _, strong = _bridged(40, GraphConfig(min_fitness_ratio=0))
+    # a strong bridge links its chains directly, as odometry does ...
+    _, strong = _bridged(40)
     assert strong.decisions[(3, 5)].accepted and strong.decisions[(3, 5)].rule is Rule.LOOP_ROBUST
+    # ... unless bridges_link is off (the wide-gap settings: the 0.5 Hz walk's bridge 0-3 had 30
+    # inliers and was 179 degrees off): then it is checked like the weak one
+    _, checked = _bridged(40, conf=GraphConfig(min_fitness_ratio=0, bridges_link=False))
+    assert checked.decisions[(3, 5)].rule is Rule.JOIN_DISAGREES and checked.registered == list(range(8))
+    # alone, a right bridge joins its chains if it is strong, and leaves them apart if it is weak
+    P, res = _bridged(40, wrong=False, loops=False, conf=GraphConfig(min_fitness_ratio=0, bridges_link=False))
+    assert res.registered == list(range(8)) and res.decisions[(3, 5)].rule is Rule.JOIN
+    _, res = _bridged(5, wrong=False, loops=False)
+    assert len(res.registered) == 4 and res.decisions[(3, 5)].rule is Rule.JOIN_UNVERIFIED
+
+
+def test_a_join_that_free_space_contradicts_is_refused():
+    """The 0.5 Hz walk: a bridge of 30 inliers, 180 degrees off, the only edge between two chains,
+    put 8 keyframes where 34 of 51 overlapping frame pairs saw empty space. The check here is a
+    test double of the depth projection (registration.verify, tested on real depth in
+    test_registration.py): a frame pair contradicts a placement that puts j over 0.5 m from where
+    it is. What is tested is the wiring: which frame pairs are asked, and what a refusal does."""
+    from omslam.registration.verify import Projection
+
+    P = _poses(8)
+    asked = []
+
+    def check(i, j, T_ij):
+        asked.append((i, j))
+        off = np.linalg.norm(T_ij[:3, 3] - relative(P[i], P[j])[:3, 3])
+        return Projection(0.8, 0.5 if off > 0.5 else 0.0)
+
+    conf = GraphConfig(min_fitness_ratio=0, **WIDE_GAPS)
+    _, res = _bridged(40, loops=False, check=check, conf=conf)
+    assert res.decisions[(3, 5)].rule is Rule.JOIN_CONTRADICTED and not res.decisions[(3, 5)].accepted
+    assert len(res.registered) == 4
+    # every frame of one chain (4 <= join_check_frames) against the other's, not only the edge's own pair
+    assert {p for p in asked} >= {(a, b) for a in range(4) for b in range(4, 8)} or {(a, b) for a, b in asked} >= {
+        (b, a) for a in range(4) for b in range(4, 8)
+    }
+    asked.clear()
+    P, res = _bridged(40, wrong=False, loops=False, check=check, conf=conf)
+    assert res.decisions[(3, 5)].rule is Rule.JOIN and res.registered == list(range(8)) and asked
+    # a refused placement gives way to the next: the right loop closures join the chains
+    _, res = _bridged(40, check=check, conf=conf)
+    assert res.registered == list(range(8)) and res.decisions[(3, 5)].rule is Rule.JOIN_DISAGREES
+    # off by default (join_contradicted_share 0): on weak SIFT chains it refused right joins
+    _, res = _bridged(40, loops=False, check=check, conf=GraphConfig(min_fitness_ratio=0, bridges_link=False))
+    assert res.decisions[(3, 5)].rule is Rule.JOIN
+
+
+def test_weak_odometry_is_checked_against_the_other_edges():
+    """The wide-gap settings (not the default). fr3_cabinet58 at stride 4: odometry 2-3 (10
+    inliers, 74 cm off) linked keyframes 1-2 to the rest unchecked. Checked, it is one of 13 edges
+    between {1, 2} and the rest; 6 of them agree on the cabinet seen from behind (62 % of the
+    inliers), the others on other wrong places, so the two stay apart."""
+    P = _poses(6)
+    results = {
+        (k, k + 1): PairResult(k, k + 1, relative(P[k], P[k + 1]), True, inliers={"keypoints": 100})
+        for k in (0, 2, 3, 4)
+    }
+    results[(1, 2)] = PairResult(1, 2, relative(P[1], P[2]) @ FLIP, True, inliers={"keypoints": 10})
+
+    def placed(angle: float) -> np.ndarray:  # where a wrong edge puts chain {2..5} (world frame)
+        return make_pose(Rotation.from_euler("z", angle, degrees=True).as_matrix(), [0.0, 2.0, 0])
+
+    flipped = {(0, 3): 150, (1, 4): 100, (0, 5): 60}  # agree on one wrong placement
+    other = {(0, 4): 90, (1, 5): 80, (1, 3): 40}  # each on another
+    angles = {**{p: 180.0 for p in flipped}, (0, 4): 90.0, (1, 5): -90.0, (1, 3): 45.0}
+    for (i, j), n in {**flipped, **other}.items():
+        T = relative(P[i], placed(angles[(i, j)]) @ P[j])
+        results[(i, j)] = PairResult(i, j, T, True, inliers={"keypoints": n})
+    conf = GraphConfig(min_fitness_ratio=0, **WIDE_GAPS)
+    gated = {p: gate(p[0], p[1], r, conf) for p, r in results.items()}
+    res = resolve(6, results, gated, conf)
+    assert res.registered == [2, 3, 4, 5]
+    assert all(res.decisions[p].rule is Rule.JOIN_CONTESTED for p in [*flipped, *other, (1, 2)])
+    # the same wrong set with most of the evidence (other edges weak) would join: the share decides
+    for p in other:
+        results[p].inliers["keypoints"] = 15
+    res = resolve(6, results, {p: gate(p[0], p[1], r, conf) for p, r in results.items()}, conf)
+    assert res.registered == list(range(6))
+    # strong odometry still links unchecked
+    assert links_chain(gated[(0, 1)], results[(0, 1)], conf) and not links_chain(gated[(1, 2)], results[(1, 2)], conf)
+
+
+def test_the_edges_that_join_agree_with_each_other_not_only_with_the_best():
+    """The forced-failure walk's 4-6: an edge proposed from far along a chain allows that chain's
+    drift, so a wrong edge near by (here 30 cm off) agreed with it while disagreeing with the right
+    edge beside it. The agreeing set is pruned to edges that agree pairwise, strongest first."""
+    P = _poses(11)
+    loops = {
+        (0, 10): relative(P[0], P[10]),  # 1.4 m of chain from the others: 0.36 m allowed against them
+        (8, 10): relative(P[8], P[10]),
+        (7, 10): relative(P[7], P[10]) @ make_pose(np.eye(3), [0.3, 0, 0]),  # 0.2 m from 8: 0.18 m allowed
+    }
+    _, res = _case(loops, n=11, inliers={(0, 10): 200, (8, 10): 150, (7, 10): 100})
+    assert res.decisions[(7, 10)].rule is Rule.JOIN_DISAGREES and not res.decisions[(7, 10)].accepted
+    assert all(res.decisions[p].rule is Rule.JOIN for p in ((0, 10), (8, 10)))
+
+
+def test_travel_between_frames_follows_the_edges_that_placed_them():
+    """A walk that revisits a place: 0-1-2 and 3-4-5 are chains, a loop closure puts 5 beside 0.
+    Through the join, 0 and 5 are 0.05 m apart; index order through 0..5 said 1.05 m."""
+    from omslam.graph.consensus import build_chains
+
+    step = make_pose(np.eye(3), [0.2, 0, 0])
+    chains = build_chains(6, {(0, 1): step, (1, 2): step, (3, 4): step, (4, 5): step})
+    beside = make_pose(np.eye(3), [0.05, 0, 0])
+    X = beside @ np.linalg.inv(chains.poses[5])  # chain 3 in chain 0, so that 5 lies 5 cm from 0
+    chains.join(0, 3, X, 0, 5, beside)
+    travel = chains.travel()
+    np.testing.assert_allclose(travel.between(0, 5), [0.05, 0.0], atol=1e-12)
+    np.testing.assert_allclose(travel.between(2, 3), [0.4 + 0.05 + 0.4, 0.0], atol=1e-12)
+    np.testing.assert_allclose(travel.between(1, 2), [0.2, 0.0], atol=1e-12)
 
 
 def test_a_keyframe_whose_edges_the_back_end_all_turned_down_is_unregistered():

@@ -208,13 +208,13 @@ def test_loop_closure_must_agree_with_the_chain():
 
     step = make_pose(np.eye(3), [0.1, 0, 0])
     chains = build_chains(6, {(k, k + 1): step for k in range(5)})
-    cum = chains.travel()
-    np.testing.assert_allclose(cum[5] - cum[1], [0.4, 0.0], atol=1e-12)
+    travel = chains.travel()
+    np.testing.assert_allclose(travel.between(1, 5), [0.4, 0.0], atol=1e-12)
     conf = GraphConfig(min_fitness_ratio=0)
     expected = np.linalg.inv(chains.poses[1]) @ chains.poses[5]
     agree = PairResult(1, 5, expected @ make_pose(np.eye(3), [0.05, 0, 0]), True)
     far = PairResult(1, 5, make_pose(np.eye(3), [-0.6, 0.3, 0]), True)
-    path, turn = cum[5] - cum[1]
+    path, turn = travel.between(1, 5)
     assert check_chain(gate(1, 5, agree, conf), agree, expected, path, turn, conf).accepted
     d = check_chain(gate(1, 5, far, conf), far, expected, path, turn, conf)
     assert not d.accepted and d.rule is Rule.CHAIN_CONSISTENCY and d.message.startswith("chain consistency")

@@ -1,16 +1,24 @@
 """Which registered edges the pose graph gets, checked against what is verified, with no guessed frame.
 
-1. Chains: keyframes joined by accepted odometry edges and by bridges strong enough to need no
-   check (``links_chain``; weaker bridges are checked as loop closures are). Poses within a chain compose
-   its edges along a spanning tree (shortest edges first), the chain's first frame at the identity.
-2. A loop closure inside a chain must agree with the chain up to its drift (``check_chain``).
+1. Chains: keyframes joined by accepted odometry and by bridges strong enough to need no check
+   (``links_chain``; weaker bridges, and odometry under ``odometry_link_min_inliers`` where that is
+   set, are checked as loop closures are). Poses within a chain compose its edges along a spanning
+   tree (shortest edges first), the chain's first frame at the identity.
+2. A loop closure inside a chain must agree with the chain up to its drift (``check_chain``), the
+   drift of the travel along the edges that placed the two frames (``Travel``).
 3. Loop closures between two chains each propose where one chain lies in the other. The largest set
-   of proposals that agree with each other joins the two (``Rule.JOIN``); the others are rejected
-   (``Rule.JOIN_DISAGREES``). Joins repeat, best supported first, until no loop closure links two
-   chains; loop closures that a join puts inside one chain are then checked against it.
-   Two chains joined by one edge alone need that edge to be strong (``join_single_min_inliers``,
-   the same bar as a bridge's that links a chain: both are edges nothing else checks). Two chains
-   that a rival set of edges places elsewhere with comparable support stay apart (``ambiguous``).
+   of proposals that agree with each other, pairwise, joins the two (``Rule.JOIN``); the others are
+   rejected (``Rule.JOIN_DISAGREES``). Joins repeat, best supported first, until no loop closure
+   links two chains; loop closures that a join puts inside one chain are then checked against it.
+   Two chains joined by one edge alone need that edge to have ``join_single_min_inliers``, unless
+   it is odometry. Two chains that a rival set of edges places elsewhere with comparable support
+   stay apart (``ambiguous``), and, where ``join_min_share`` is set, so do two chains whose
+   agreeing edges carry under that share of the inliers between them (``Rule.JOIN_CONTESTED``:
+   most of what links them disagrees, on one placement or many). Where the frames' depth is at
+   hand (``check``) and ``join_contradicted_share`` is set, the placement a join agrees on must
+   also fit the free space of the frames around it (``placement_contradictions``); a contradicted
+   one rejects its edges (``Rule.JOIN_CONTRADICTED``) and the two chains' other edges are weighed
+   again.
 4. The registered keyframes are the largest chain. Edges outside it are ``Rule.UNREGISTERED``: a
    keyframe no verified edge reaches is reported, never placed by a motion model. After the back
    end, so is one whose edges it all turned down (``after_backend``).
@@ -18,34 +26,98 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from ..config import GraphConfig
 from ..geometry import invert, pose_error, relative, rotation_angle_deg
 from ..registration.pairwise import PairResult
+from ..registration.verify import Projection
 from .filters import EdgeDecision, Rule, check_chain, drift_allowance
 
 Pair = tuple[int, int]
 CHAIN_KINDS = ("odometry", "bridge")
+# Frame pair (i, j) at the relative pose T_ij (j's camera in i's) -> the overlap that pose predicts
+# and the share of points it puts in space the other frame saw empty (registration.verify on the
+# two depth images).
+FreeSpaceCheck = Callable[[int, int, np.ndarray], Projection]
+
+
+def _step(T: np.ndarray) -> np.ndarray:
+    """[2] the length (m) and turn (deg) of one relative pose."""
+    return np.array([np.linalg.norm(T[:3, 3]), rotation_angle_deg(T[:3, :3])])
+
+
+@dataclass
+class Travel:
+    """Path (m) and turn (deg) between two keyframes of one chain along the edges that placed
+    them: in index order through a segment (frames linked by odometry and bridges), and across the
+    edge each join placed a chain by. Joined chains are trees of segments. Index order through a
+    joined chain is no path at all: on a walk that revisits places (0.5 Hz, 1 m between keyframes)
+    it made frames that one loop closure placed side by side 20 m apart, and let drift of metres
+    pass as agreement."""
+
+    along: np.ndarray  # [N x 2] cumulative path and turn through each segment in index order
+    segment: np.ndarray  # [N] each keyframe's segment
+    links: dict[int, list[tuple[int, int, int, np.ndarray]]]  # segment -> (other, frame here, frame there, step)
+
+    def __post_init__(self) -> None:
+        self._from: dict[int, dict[int, tuple[int, np.ndarray]]] = {}
+
+    def between(self, x: int, y: int) -> np.ndarray:
+        """[2] path and turn from keyframe x to keyframe y (of the same chain)."""
+        if self.segment[x] == self.segment[y]:
+            return np.abs(self.along[y] - self.along[x])
+        reached = self._from.get(x)
+        if reached is None:
+            reached = self._from[x] = self._walk(x)
+        entry, walked = reached[int(self.segment[y])]
+        return walked + np.abs(self.along[y] - self.along[entry])
+
+    def _walk(self, x: int) -> dict[int, tuple[int, np.ndarray]]:
+        """Every segment reachable from x's: the frame the path enters it by, and the travel to there."""
+        out = {int(self.segment[x]): (x, np.zeros(2))}
+        stack = [int(self.segment[x])]
+        while stack:
+            s = stack.pop()
+            entry, walked = out[s]
+            for other, here, there, step in self.links.get(s, []):
+                if other not in out:
+                    out[other] = (there, walked + np.abs(self.along[here] - self.along[entry]) + step)
+                    stack.append(other)
+        return out
 
 
 @dataclass
 class Chains:
     label: np.ndarray  # [N] each keyframe's chain (the chain's first keyframe)
     poses: np.ndarray  # [N x 4 x 4] each keyframe's pose in its chain (camera-to-chain)
+    segment: np.ndarray  # [N] the chain each keyframe was linked into before any join
+    joins: list[tuple[int, int, np.ndarray]] = field(default_factory=list)  # (frame, frame, step) per join
 
-    def travel(self) -> np.ndarray:
-        """[N x 2] cumulative path (m) and turn (deg) through each chain's frames in index order,
-        so the travel between two frames of one chain is one subtraction."""
-        out = np.zeros((len(self.label), 2))
-        for c in np.unique(self.label):
-            members = np.flatnonzero(self.label == c)
-            steps = [relative(self.poses[a], self.poses[b]) for a, b in zip(members[:-1], members[1:])]
-            per = np.array([[np.linalg.norm(T[:3, 3]), rotation_angle_deg(T[:3, :3])] for T in steps]).reshape(-1, 2)
-            out[members] = np.vstack([np.zeros((1, 2)), np.cumsum(per, axis=0)])
-        return out
+    def __post_init__(self) -> None:
+        self._along = np.zeros((len(self.label), 2))
+        for c in np.unique(self.segment):
+            members = np.flatnonzero(self.segment == c)
+            steps = [_step(relative(self.poses[a], self.poses[b])) for a, b in zip(members[:-1], members[1:])]
+            self._along[members] = np.vstack([np.zeros((1, 2)), np.cumsum(np.array(steps).reshape(-1, 2), axis=0)])
+
+    def join(self, a: int, b: int, X: np.ndarray, i: int, j: int, T_ij: np.ndarray) -> None:
+        """Chain b placed in chain a at X, by the edge i-j (i in a, j in b)."""
+        moved = self.label == b
+        self.poses[moved] = X @ self.poses[moved]
+        self.label[moved] = a
+        self.joins.append((i, j, _step(T_ij)))
+
+    def travel(self) -> Travel:
+        links: dict[int, list[tuple[int, int, int, np.ndarray]]] = {}
+        for i, j, step in self.joins:
+            si, sj = int(self.segment[i]), int(self.segment[j])
+            links.setdefault(si, []).append((sj, i, j, step))
+            links.setdefault(sj, []).append((si, j, i, step))
+        return Travel(self._along, self.segment, links)
 
 
 def build_chains(n: int, edges: dict[Pair, np.ndarray]) -> Chains:
@@ -80,18 +152,25 @@ def build_chains(n: int, edges: dict[Pair, np.ndarray]) -> Chains:
                     seen.add(b)
                     poses[b] = poses[a] @ T
                     stack.append(b)
-    return Chains(label, poses)
+    return Chains(label, poses, label.copy())
 
 
 def links_chain(d: EdgeDecision, r: PairResult, conf: GraphConfig) -> bool:
-    """Whether an accepted odometry or bridge edge joins its frames into a chain unchecked.
-    Odometry does. A bridge spans a pair whose odometry already failed, so its frames share even
-    less; there a handful of matches can agree on a wrong pose (the room seen 180 degrees off), and
-    a chain built on it would misjudge every check made against it: a bridge with fewer keypoint
-    inliers than a lone join needs (and no object support) is checked as a loop closure is."""
-    if d.kind == "odometry" or r.used_objects:
+    """Whether an accepted odometry or bridge edge joins its frames into a chain unchecked. A
+    bridge spans a pair whose odometry already failed, so its frames share even less; there a
+    handful of matches can agree on a wrong pose (the room seen 180 degrees off), and a chain built
+    on it would misjudge every check made against it: a bridge with fewer keypoint inliers than a
+    lone join needs (and no object support), or every bridge without ``bridges_link``, is checked
+    as a loop closure is. Odometry links unless it has under ``odometry_link_min_inliers``: checked,
+    fr3_cabinet58 stride 4's odometry 2-3 (10 inliers, 74 cm off) was refused, but 6 of 15
+    keyframes of the oscillating 1 Hz sweep, whose odometry is weak and right, went unregistered
+    (BENCHMARKS.md): an option, off by default."""
+    if r.used_objects:
         return True
-    return r.inliers.get("keypoints", 0) >= conf.join_single_min_inliers
+    inliers = r.inliers.get("keypoints", 0)
+    if d.kind == "odometry":
+        return inliers >= conf.odometry_link_min_inliers
+    return conf.bridges_link and inliers >= conf.join_single_min_inliers
 
 
 @dataclass
@@ -108,48 +187,65 @@ def _proposal(chains: Chains, i: int, j: int, T_ij: np.ndarray) -> np.ndarray:
 
 
 def _consensus(
-    group: list[Pair], chains: Chains, results: dict[Pair, PairResult], travel: np.ndarray, conf: GraphConfig
-) -> tuple[list[Pair], np.ndarray, list[Pair]]:
+    group: list[Pair], chains: Chains, results: dict[Pair, PairResult], travel: Travel, conf: GraphConfig
+) -> tuple[list[Pair], np.ndarray, list[Pair], Pair]:
     """The largest set of edges between two chains that agree on where one lies in the other
-    (edges oriented: frame of chain a, frame of chain b), the placement they agree on, and the
-    largest set among the other edges that agrees on a different one (a symmetric object seen from
-    its two sides gives two such sets)."""
+    (edges oriented: frame of chain a, frame of chain b), the placement they agree on, the largest
+    set among the other edges that agrees on a different one (a symmetric object seen from its two
+    sides gives two such sets), and the edge whose proposal that placement is."""
     proposals = [_proposal(chains, i, j, results[(i, j)].T_ij) for i, j in group]
 
-    def agreeing(k: int, among: list[int]) -> list[int]:
-        ik, jk = group[k]
-        out = []
-        for m in among:
-            i, j = group[m]
-            predicted = relative(chains.poses[i], proposals[k] @ chains.poses[j])
-            dt, dr = pose_error(results[(i, j)].T_ij, predicted)
-            path, turn = np.abs(travel[i] - travel[ik]) + np.abs(travel[j] - travel[jk])
-            max_t, max_r = drift_allowance(conf, float(path), float(turn))
-            if dt / 100.0 <= max_t and dr <= max_r:
-                out.append(m)
-        return out
+    def agrees(k: int, m: int) -> bool:
+        """Whether edge m says what edge k's placement predicts, up to the drift of the chain paths
+        between their frames."""
+        (ik, jk), (i, j) = group[k], group[m]
+        predicted = relative(chains.poses[i], proposals[k] @ chains.poses[j])
+        dt, dr = pose_error(results[(i, j)].T_ij, predicted)
+        path, turn = travel.between(ik, i) + travel.between(jk, j)
+        max_t, max_r = drift_allowance(conf, float(path), float(turn))
+        return dt / 100.0 <= max_t and dr <= max_r
+
+    def inliers(m: int) -> int:
+        return results[group[m]].inliers.get("keypoints", 0)
 
     def largest(among: list[int]) -> tuple[list[int], int]:
         best: tuple | None = None
         for k in among:
-            agree = agreeing(k, among)
-            score = (len(agree), sum(results[group[m]].inliers.get("keypoints", 0) for m in agree), -k)
+            agree = [m for m in among if agrees(k, m)]
+            score = (len(agree), sum(inliers(m) for m in agree), -k)
             if best is None or score > best[0]:
                 best = (score, agree, k)
-        return (best[1], best[2]) if best is not None else ([], -1)
+        if best is None:
+            return [], -1
+        # The edges that agree with k's placement must agree with each other too (strongest
+        # first): a placement proposed from far along a chain allows that chain's drift, and a
+        # wrong edge from near by passed it while the right edge beside it disagreed with it.
+        _, star, k = best
+        kept: list[int] = []
+        for m in sorted(star, key=lambda m: (m != k, -inliers(m), m)):
+            if all(agrees(q, m) and agrees(m, q) for q in kept):
+                kept.append(m)
+        return kept, k
 
     everything = list(range(len(group)))
     agree, k = largest(everything)
     rival, _ = largest([m for m in everything if m not in agree])
-    return [group[m] for m in agree], proposals[k], [group[m] for m in rival]
+    return [group[m] for m in agree], proposals[k], [group[m] for m in rival], group[k]
 
 
 def _orient(p: Pair, chains: Chains, a: int) -> Pair:
     return p if chains.label[p[0]] == a else (p[1], p[0])
 
 
-def resolve(n: int, results: dict[Pair, PairResult], gated: dict[Pair, EdgeDecision], conf: GraphConfig) -> Resolution:
-    """Chains, chain checks and joins over the gated decisions; see the module docstring."""
+def resolve(
+    n: int,
+    results: dict[Pair, PairResult],
+    gated: dict[Pair, EdgeDecision],
+    conf: GraphConfig,
+    check: FreeSpaceCheck | None = None,
+) -> Resolution:
+    """Chains, chain checks and joins over the gated decisions; see the module docstring. Without
+    ``check`` no placement is checked against free space."""
     decisions = dict(gated)
     accepted = {p: d for p, d in decisions.items() if d.accepted}
     links = {p for p, d in accepted.items() if d.kind in CHAIN_KINDS and links_chain(d, results[p], conf)}
@@ -162,7 +258,7 @@ def resolve(n: int, results: dict[Pair, PairResult], gated: dict[Pair, EdgeDecis
         for i, j in pending:
             a, b = int(chains.label[i]), int(chains.label[j])
             if a == b:
-                path, turn = np.abs(travel[j] - travel[i])
+                path, turn = travel.between(i, j)
                 expected = relative(chains.poses[i], chains.poses[j])
                 decisions[(i, j)] = check_chain(decisions[(i, j)], results[(i, j)], expected, path, turn, conf)
             else:
@@ -170,12 +266,25 @@ def resolve(n: int, results: dict[Pair, PairResult], gated: dict[Pair, EdgeDecis
                 groups.setdefault((min(a, b), max(a, b)), []).append((i, j))
         if not groups:
             break
-        best, unjoined = _best_join(groups, chains, results, travel, conf)
+        best, unjoined = _best_join(groups, chains, results, decisions, travel, conf)
         if best is None:
             for p, (rule, why) in unjoined.items():
                 decisions[p] = replace(decisions[p], accepted=False, certain=False, rule=rule, message=why)
             break
-        a, b, group, agree, X = best
+        a, b, group, agree, X, (i, j, T_ij) = best
+        if check is not None and conf.join_contradicted_share > 0:
+            bad, overlapping = placement_contradictions(chains, a, b, X, check, conf)
+            if bad >= 2 and bad >= conf.join_contradicted_share * overlapping:
+                why = (
+                    f"free space contradicts where its {len(agree)} edges put the two chains "
+                    f"({bad} of {overlapping} overlapping frame pairs)"
+                )
+                for p in agree:
+                    d = decisions[p]
+                    decisions[p] = replace(d, accepted=False, certain=False, rule=Rule.JOIN_CONTRADICTED, message=why)
+                refused = set(agree)
+                pending = [p for p in pending if p not in refused]
+                continue
         for p in group:
             d = decisions[p]
             if p in agree:
@@ -184,9 +293,7 @@ def resolve(n: int, results: dict[Pair, PairResult], gated: dict[Pair, EdgeDecis
             else:
                 message = f"disagrees with the {len(agree)} edges joining its two chains"
                 decisions[p] = replace(d, accepted=False, certain=False, rule=Rule.JOIN_DISAGREES, message=message)
-        moved = chains.label == b
-        chains.poses[moved] = X @ chains.poses[moved]
-        chains.label[moved] = a
+        chains.join(a, b, X, i, j, T_ij)
         joined = set(group)
         pending = [p for p in between if p not in joined]
     registered = _largest(chains.label, range(n))
@@ -226,47 +333,95 @@ def _best_join(
     groups: dict[tuple[int, int], list[Pair]],
     chains: Chains,
     results: dict[Pair, PairResult],
-    travel: np.ndarray,
+    decisions: dict[Pair, EdgeDecision],
+    travel: Travel,
     conf: GraphConfig,
 ) -> tuple[tuple | None, dict[Pair, tuple[Rule, str]]]:
-    """The join with the most agreeing edges, as (chain a, chain b, edges, agreeing edges, placement
-    of b in a), or None; and why each refused group's edges were refused (one weak edge alone, or
-    two placements each with several edges: a symmetric object seen from its two sides)."""
+    """The join with the most agreeing edges (then the most inliers among them), as (chain a,
+    chain b, edges, agreeing edges, placement of b in a, the edge it came from), or None; and why
+    each refused group's edges were refused (one weak edge alone that is not odometry, two
+    placements each with several edges, as a symmetric object seen from its two sides gives, or
+    agreeing edges that carry too little of the evidence)."""
     scored = []
     unjoined: dict[Pair, tuple[Rule, str]] = {}
     for (a, b), group in groups.items():
-        agree, X, rival = _consensus_oriented(group, a, chains, results, travel, conf)
-        if len(agree) == 1 and results[agree[0]].inliers.get("keypoints", 0) < conf.join_single_min_inliers:
-            weak = conf.join_single_min_inliers
-            why = f"no other edge between its two chains agrees, and it has under {weak} inliers"
+        agree, X, rival, anchor = _consensus_oriented(group, a, chains, results, travel, conf)
+        lone = agree[0] if len(agree) == 1 else None
+        if (
+            lone
+            and decisions[lone].kind != "odometry"
+            and evidence(agree, results, conf) < conf.join_single_min_inliers
+        ):
+            why = (
+                f"no other edge between its two chains agrees, and it has under {conf.join_single_min_inliers} inliers"
+            )
             unjoined.update({p: (Rule.JOIN_UNVERIFIED, why) for p in group})
-        elif ambiguous(agree, rival, results):
+        elif ambiguous(agree, rival, results, conf):
             why = f"its two chains are joined two ways ({len(agree)} and {len(rival)} edges agree)"
             unjoined.update({p: (Rule.JOIN_AMBIGUOUS, why) for p in group})
+        elif evidence(agree, results, conf) < conf.join_min_share * evidence(group, results, conf):
+            share = 100 * evidence(agree, results, conf) / evidence(group, results, conf)
+            agreeing = f"{len(agree)} of {len(group)} edges"
+            why = f"the {agreeing} that agree carry {share:.0f} % of the inliers between the chains"
+            unjoined.update({p: (Rule.JOIN_CONTESTED, why) for p in group})
         else:
-            scored.append(((len(agree), -a, -b), (a, b, group, agree, X)))
+            scored.append(((len(agree), evidence(agree, results, conf), -a, -b), (a, b, group, agree, X, anchor)))
     if not scored:
         return None, unjoined
     return max(scored, key=lambda s: s[0])[1], unjoined
 
 
-def ambiguous(agree: list[Pair], rival: list[Pair], results: dict[Pair, PairResult]) -> bool:
+def placement_contradictions(
+    chains: Chains, a: int, b: int, X: np.ndarray, check: FreeSpaceCheck, conf: GraphConfig
+) -> tuple[int, int]:
+    """(frame pairs that contradict, frame pairs predicted to overlap) if chain b lies at X in
+    chain a: up to ``join_check_frames`` frames of the smaller chain, spread over it, each against
+    as many frames of the other, nearest where X puts them. The edges that proposed X passed their
+    own free-space check; a wrong placement shows in the frames around them. On the 0.5 Hz walk a
+    bridge of 30 inliers, 180 degrees off, put 8 keyframes where 34 of 51 overlapping frame pairs
+    contradict it. A symmetric cabinet seen from behind is not caught (fr3_cabinet58 at stride 4:
+    0 of 16); the share of the evidence is what refuses that one (``join_min_share``)."""
+    small, large = np.flatnonzero(chains.label == b), np.flatnonzero(chains.label == a)
+    if len(small) > len(large):
+        small, large, X = large, small, invert(X)
+    k = conf.join_check_frames
+    sampled = small[np.linspace(0, len(small) - 1, min(k, len(small))).round().astype(int)]
+    centres = chains.poses[large][:, :3, 3]
+    bad = overlapping = 0
+    for q in sampled:
+        placed = X @ chains.poses[q]
+        nearest = large[np.argsort(np.linalg.norm(centres - placed[:3, 3], axis=1), kind="stable")[:k]]
+        for p in nearest:
+            seen = check(int(p), int(q), relative(chains.poses[p], placed))
+            if seen.overlap >= conf.join_min_overlap:
+                overlapping += 1
+                bad += seen.violating > conf.join_max_violation
+    return bad, overlapping
+
+
+def evidence(edges: list[Pair], results: dict[Pair, PairResult], conf: GraphConfig) -> int:
+    """The keypoint inliers behind some edges, a matched object counting as ``edge_object_inliers``
+    (as the graph weighs them)."""
+    return sum(
+        results[p].inliers.get("keypoints", 0) + conf.edge_object_inliers * len(results[p].objects) for p in edges
+    )
+
+
+def ambiguous(agree: list[Pair], rival: list[Pair], results: dict[Pair, PairResult], conf: GraphConfig) -> bool:
     """Whether a rival placement (several edges agreeing on another one) has support comparable
-    to the chosen one: at least half its edges and at least half its keypoint inliers. Counting
-    edges alone refused fr3_cabinet58's 4 correct edges (273 inliers) closing the loop onto its
-    first keyframe against 2 edges (114) that saw the cabinet from its other side."""
-
-    def inliers(edges: list[Pair]) -> int:
-        return sum(results[p].inliers.get("keypoints", 0) for p in edges)
-
-    return len(rival) >= 2 and 2 * len(rival) >= len(agree) and 2 * inliers(rival) >= inliers(agree)
+    to the chosen one: at least half its edges and at least half its evidence. Counting edges
+    alone refused fr3_cabinet58's 4 correct edges (273 inliers) closing the loop onto its first
+    keyframe against 2 edges (114) that saw the cabinet from its other side."""
+    strong = 2 * evidence(rival, results, conf) >= evidence(agree, results, conf)
+    return len(rival) >= 2 and 2 * len(rival) >= len(agree) and strong
 
 
 def _consensus_oriented(
-    group: list[Pair], a: int, chains: Chains, results: dict[Pair, PairResult], travel: np.ndarray, conf: GraphConfig
-) -> tuple[list[Pair], np.ndarray, list[Pair]]:
+    group: list[Pair], a: int, chains: Chains, results: dict[Pair, PairResult], travel: Travel, conf: GraphConfig
+) -> tuple[list[Pair], np.ndarray, list[Pair], tuple[int, int, np.ndarray]]:
     """``_consensus`` with every edge seen from chain ``a``: an edge stored as (j, i) with i in a is
-    used as its inverse, so all proposals say where the other chain lies in chain a."""
+    used as its inverse, so all proposals say where the other chain lies in chain a. The edge the
+    placement came from is returned as (frame in a, frame in b, its pose that way round)."""
     oriented_results = {}
     oriented_group = []
     back: dict[Pair, Pair] = {}
@@ -276,5 +431,5 @@ def _consensus_oriented(
         oriented_results[q] = r if q == p else replace(r, T_ij=invert(r.T_ij))
         oriented_group.append(q)
         back[q] = p
-    agree, X, rival = _consensus(oriented_group, chains, oriented_results, travel, conf)
-    return [back[q] for q in agree], X, [back[q] for q in rival]
+    agree, X, rival, (i, j) = _consensus(oriented_group, chains, oriented_results, travel, conf)
+    return [back[q] for q in agree], X, [back[q] for q in rival], (i, j, oriented_results[(i, j)].T_ij)

@@ -28,6 +28,8 @@ class Rule(StrEnum):
     JOIN_DISAGREES = "disagrees with the other edges joining two chains"
     JOIN_UNVERIFIED = "the only edge between two chains, too weak alone"
     JOIN_AMBIGUOUS = "two chains joined two ways"
+    JOIN_CONTESTED = "the edges joining two chains mostly disagree"
+    JOIN_CONTRADICTED = "free space contradicts a join"
     OBJECT_FILTER = "object filter"
     TRANSLATION_FILTER = "translation filter"
     LOOP_CERTAIN = "loop closure certain"

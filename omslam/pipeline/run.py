@@ -15,6 +15,7 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ import numpy as np
 from ..config import FeatureConfig, GraphConfig, RegistrationConfig, RunConfig
 from ..data.frame import Sequence
 from ..errors import ConfigError, InputError
-from ..graph.consensus import CHAIN_KINDS, Chains, Resolution, after_backend, build_chains, resolve
+from ..graph.consensus import CHAIN_KINDS, Chains, FreeSpaceCheck, Resolution, after_backend, build_chains, resolve
 from ..graph.filters import EdgeDecision, Rule, gate, rejected_by_gnc
 from ..graph.information import edge_information, inlier_weight
 from ..graph.pairs import (
@@ -36,6 +37,7 @@ from ..graph.posegraph import Edge, GraphResult, optimize
 from ..graph.refine import Refinement, build_tracks, refine
 from ..registration.lifting import depth_at, within_range
 from ..registration.pairwise import PairResult
+from ..registration.verify import Projection, check_pose
 from ..trajectory import Trajectory
 from . import folder
 from .cache import (
@@ -238,7 +240,22 @@ def select_loop_candidates(
 
 
 def decide_edges(n: int, reg: PairRegistrar, kinds: dict[Pair, str], conf: GraphConfig) -> Resolution:
-    return resolve(n, reg.results, gate_all(reg.results, kinds, conf), conf)
+    return resolve(n, reg.results, gate_all(reg.results, kinds, conf), conf, free_space_check(reg))
+
+
+def free_space_check(reg: PairRegistrar) -> FreeSpaceCheck:
+    """``graph.consensus``'s placement check on the keyframes' depth, as a pair's own check runs
+    it. A join looks at up to 64 frame pairs; the last 32 depth images are kept while it decides."""
+    frames, max_depth = reg.frames, reg.registration.max_depth
+
+    @lru_cache(maxsize=32)
+    def depth(k: int) -> np.ndarray:
+        return frames.depth_of(k)
+
+    def check(i: int, j: int, T_ij: np.ndarray) -> Projection:
+        return check_pose(T_ij, depth(i), depth(j), frames.seq.K, max_depth)
+
+    return check
 
 
 def relocalize(
