@@ -6,8 +6,11 @@
         [--matcher aliked] [--only cab58-s2,sweep-1hz]
 
 ``--code DIR`` runs the omslam found in DIR (e.g. a worktree of an older commit) instead of the
-installed one, so before and after come from the same script on the same machine. Runs one at a
-time; results go to benchmarks/results/wide-gaps-<label>.json.
+installed one, so before and after come from the same script on the same machine. ``--reuse
+LABEL[,LABEL]`` starts each run from a copy of that label's run folder (the first that has it):
+its pairs come from the cache and only the decisions after them are made again, so two versions
+of the edge decisions are compared on exactly the same registrations. Runs one at a time;
+results go to benchmarks/results/wide-gaps-<label>.json.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -51,7 +55,8 @@ def data_for(name: str, work: Path, cab58: Path) -> Path:
         return cab58
     out = work / "data" / name
     if not (out / "rgb.txt").is_file():
-        subprocess.run([sys.executable, "-m", "omslam", "synth", str(out), *synth], check=True, capture_output=True)
+        cmd = [sys.executable, "-m", "omslam", "synth", str(out), *synth]
+        subprocess.run(cmd, check=True, capture_output=True, cwd=work)
     return out
 
 
@@ -69,6 +74,8 @@ def main():
     ap.add_argument("--matcher", default="aliked")
     ap.add_argument("--only", default=",".join(SEQUENCES))
     ap.add_argument("--cab58", type=Path, default=CAB58)
+    ap.add_argument("--reuse", default="", help="labels whose run folders to copy (pairs cached)")
+    ap.add_argument("--config", type=Path, default=None, help="a YAML of settings for every run")
     args = ap.parse_args()
     env = dict(os.environ)
     if args.code is not None:
@@ -78,6 +85,10 @@ def main():
         data = data_for(name, args.work, args.cab58)
         stride = SEQUENCES[name][1]
         out = args.work / args.label / name
+        sources = [args.work / label / name for label in args.reuse.split(",") if label]
+        source = next((d for d in sources if (d / "run.json").is_file()), None)
+        if source is not None and not out.exists():
+            shutil.copytree(source, out)
         t0 = time.perf_counter()
         cmd = [
             sys.executable,
@@ -92,8 +103,11 @@ def main():
             args.matcher,
             "--out",
             str(out),
+            *(["--config", str(args.config.resolve())] if args.config else []),
         ]
-        cp = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        # Not from this checkout: ``python -m`` puts the working directory first on sys.path, ahead
+        # of PYTHONPATH, and ran the checkout's omslam instead of --code's.
+        cp = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=args.work)
         if cp.returncode != 0:
             rows.append({"sequence": name, "error": cp.stderr.strip().splitlines()[-1:]})
             print(json.dumps(rows[-1]), flush=True)
@@ -114,6 +128,8 @@ def main():
                 "matcher": args.matcher,
                 "cpus": os.cpu_count(),
                 "code": str(args.code or "installed"),
+                "reused": args.reuse,
+                "config": str(args.config or ""),
                 "rows": rows,
             },
             indent=2,
