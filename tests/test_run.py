@@ -304,3 +304,25 @@ def test_open3d_backend_from_the_command_line(tmp_path):
     assert report["evaluation"]["ate_m"]["rmse"] < 0.01 and report["summary"]["registered"] == 5
     res = runner.invoke(app, [*args, "--out", str(tmp_path / "x"), "--backend", "ceres"])
     assert res.exit_code == 2 and "--backend: expected one of gtsam, open3d, got 'ceres'" in res.output
+
+
+def test_the_joins_free_space_check_reads_the_keyframes_depth():
+    """pipeline.run.free_space_check on fr1_desk9's real depth: the ground-truth pose between two
+    keyframes puts almost nothing in empty space; the same pair turned 180 degrees about the
+    vertical, with the other frame 1.5 m in front, puts most of what overlaps there."""
+    from scipy.spatial.transform import Rotation
+
+    from omslam.geometry import relative
+    from omslam.pipeline.cache import FeatureStore, FrameProvider
+    from omslam.pipeline.run import PairRegistrar, free_space_check
+
+    conf = preset("tum")
+    seq = open_sequence(FR1)
+    frames = FrameProvider(seq, FeatureStore(None, conf.features), conf.registration)
+    check = free_space_check(PairRegistrar(frames, None, conf.features, conf.registration))
+    a, b = seq.records[0].pose, seq.records[4].pose
+    right = check(0, 4, relative(a, b))
+    assert right.overlap > 0.5 and right.violating < 0.05
+    turned = make_pose(Rotation.from_euler("y", 180, degrees=True).as_matrix(), [0.0, 0.0, 1.5])
+    wrong = check(0, 4, turned)
+    assert wrong.violating > 0.3, wrong
