@@ -269,35 +269,45 @@ def resolve(
         best, unjoined = _best_join(groups, chains, results, decisions, travel, conf)
         if best is None:
             for p, (rule, why) in unjoined.items():
-                decisions[p] = replace(decisions[p], accepted=False, certain=False, rule=rule, message=why)
+                decisions[p] = _refused(decisions[p], rule, why)
             break
         a, b, group, agree, X, (i, j, T_ij) = best
-        if check is not None and conf.join_contradicted_share > 0:
-            bad, overlapping = placement_contradictions(chains, a, b, X, check, conf)
-            if bad >= 2 and bad >= conf.join_contradicted_share * overlapping:
-                why = (
-                    f"free space contradicts where its {len(agree)} edges put the two chains "
-                    f"({bad} of {overlapping} overlapping frame pairs)"
-                )
-                for p in agree:
-                    d = decisions[p]
-                    decisions[p] = replace(d, accepted=False, certain=False, rule=Rule.JOIN_CONTRADICTED, message=why)
-                refused = set(agree)
-                pending = [p for p in pending if p not in refused]
-                continue
+        contradiction = _contradiction(chains, a, b, X, len(agree), check, conf)
+        if contradiction is not None:
+            refused = set(agree)
+            decisions.update({p: _refused(decisions[p], Rule.JOIN_CONTRADICTED, contradiction) for p in refused})
+            pending = [p for p in pending if p not in refused]
+            continue
         for p in group:
-            d = decisions[p]
             if p in agree:
                 message = f"joins two chains ({len(agree)} of {len(group)} edges agree)"
-                decisions[p] = replace(d, certain=False, rule=Rule.JOIN, message=message)
+                decisions[p] = replace(decisions[p], certain=False, rule=Rule.JOIN, message=message)
             else:
                 message = f"disagrees with the {len(agree)} edges joining its two chains"
-                decisions[p] = replace(d, accepted=False, certain=False, rule=Rule.JOIN_DISAGREES, message=message)
+                decisions[p] = _refused(decisions[p], Rule.JOIN_DISAGREES, message)
         chains.join(a, b, X, i, j, T_ij)
         joined = set(group)
         pending = [p for p in between if p not in joined]
     registered = _largest(chains.label, range(n))
     return Resolution(_outside_unregistered(decisions, registered), registered, chains.poses.copy(), chains)
+
+
+def _refused(d: EdgeDecision, rule: Rule, message: str) -> EdgeDecision:
+    return replace(d, accepted=False, certain=False, rule=rule, message=message)
+
+
+def _contradiction(
+    chains: Chains, a: int, b: int, X: np.ndarray, n_edges: int, check: FreeSpaceCheck | None, conf: GraphConfig
+) -> str | None:
+    """Why free space refuses chain b at X in chain a, or None (also without ``check``, or with
+    ``join_contradicted_share`` 0)."""
+    if check is None or conf.join_contradicted_share <= 0:
+        return None
+    bad, overlapping = placement_contradictions(chains, a, b, X, check, conf)
+    if bad >= 2 and bad >= conf.join_contradicted_share * overlapping:
+        pairs = f"{bad} of {overlapping} overlapping frame pairs"
+        return f"free space contradicts where its {n_edges} edges put the two chains ({pairs})"
+    return None
 
 
 def _largest(label: np.ndarray, among) -> list[int]:
@@ -314,7 +324,7 @@ def _outside_unregistered(decisions: dict[Pair, EdgeDecision], registered: list[
     for p, d in decisions.items():
         if d.accepted and not (p[0] in inside and p[1] in inside):
             message = "outside the registered keyframes"
-            out[p] = replace(d, accepted=False, certain=False, rule=Rule.UNREGISTERED, message=message)
+            out[p] = _refused(d, Rule.UNREGISTERED, message)
     return out
 
 
@@ -346,26 +356,23 @@ def _best_join(
     unjoined: dict[Pair, tuple[Rule, str]] = {}
     for (a, b), group in groups.items():
         agree, X, rival, anchor = _consensus_oriented(group, a, chains, results, travel, conf)
+        support, total = evidence(agree, results, conf), evidence(group, results, conf)
         lone = agree[0] if len(agree) == 1 else None
-        if (
-            lone
-            and decisions[lone].kind != "odometry"
-            and evidence(agree, results, conf) < conf.join_single_min_inliers
-        ):
-            why = (
-                f"no other edge between its two chains agrees, and it has under {conf.join_single_min_inliers} inliers"
-            )
+        if lone and decisions[lone].kind != "odometry" and support < conf.join_single_min_inliers:
+            weak = conf.join_single_min_inliers
+            why = f"no other edge between its two chains agrees, and it has under {weak} inliers"
             unjoined.update({p: (Rule.JOIN_UNVERIFIED, why) for p in group})
         elif ambiguous(agree, rival, results, conf):
             why = f"its two chains are joined two ways ({len(agree)} and {len(rival)} edges agree)"
             unjoined.update({p: (Rule.JOIN_AMBIGUOUS, why) for p in group})
-        elif evidence(agree, results, conf) < conf.join_min_share * evidence(group, results, conf):
-            share = 100 * evidence(agree, results, conf) / evidence(group, results, conf)
-            agreeing = f"{len(agree)} of {len(group)} edges"
-            why = f"the {agreeing} that agree carry {share:.0f} % of the inliers between the chains"
+        elif support < conf.join_min_share * total:
+            why = (
+                f"the {len(agree)} of {len(group)} edges that agree carry {100 * support / total:.0f} % "
+                "of the inliers between the chains"
+            )
             unjoined.update({p: (Rule.JOIN_CONTESTED, why) for p in group})
         else:
-            scored.append(((len(agree), evidence(agree, results, conf), -a, -b), (a, b, group, agree, X, anchor)))
+            scored.append(((len(agree), support, -a, -b), (a, b, group, agree, X, anchor)))
     if not scored:
         return None, unjoined
     return max(scored, key=lambda s: s[0])[1], unjoined
