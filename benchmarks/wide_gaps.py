@@ -35,13 +35,16 @@ from omslam.data.frame import groundtruth  # noqa: E402
 from omslam.evaluation.pipeline import evaluate  # noqa: E402
 from omslam.trajectory import Trajectory  # noqa: E402
 
-CAB58 = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum" / "fr3_cabinet58"
-# name -> (omslam synth options, or None for fr3_cabinet58, stride)
+TUM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum"
+# name -> (omslam synth options, or the name of a sequence in --tum, stride). fr1_desk9 (9 frames
+# of fast hand-held motion) was not used to tune the edge decisions.
 SEQUENCES = {
-    "cab58-s1": (None, 1),
-    "cab58-s2": (None, 2),
-    "cab58-s3": (None, 3),
-    "cab58-s4": (None, 4),
+    "cab58-s1": ("fr3_cabinet58", 1),
+    "cab58-s2": ("fr3_cabinet58", 2),
+    "cab58-s3": ("fr3_cabinet58", 3),
+    "cab58-s4": ("fr3_cabinet58", 4),
+    "desk9-s1": ("fr1_desk9", 1),
+    "desk9-s2": ("fr1_desk9", 2),
     "sweep-1hz": (["--path", "sweep", "--speed", "2.0", "--fps", "1", "--frames", "30", "--scene-seed", "3"], 1),
     "sweep-0.5hz": (["--path", "sweep", "--speed", "1.0", "--fps", "0.5", "--frames", "30", "--scene-seed", "4"], 1),
     "walk-1hz": (["--path", "walk", "--speed", "0.5", "--fps", "1", "--frames", "40", "--scene-seed", "5"], 1),
@@ -49,10 +52,10 @@ SEQUENCES = {
 }
 
 
-def data_for(name: str, work: Path, cab58: Path) -> Path:
+def data_for(name: str, work: Path, tum: Path) -> Path:
     synth, _ = SEQUENCES[name]
-    if synth is None:
-        return cab58
+    if isinstance(synth, str):
+        return tum / synth
     out = work / "data" / name
     if not (out / "rgb.txt").is_file():
         cmd = [sys.executable, "-m", "omslam", "synth", str(out), *synth]
@@ -73,7 +76,7 @@ def main():
     ap.add_argument("--label", default="after")
     ap.add_argument("--matcher", default="aliked")
     ap.add_argument("--only", default=",".join(SEQUENCES))
-    ap.add_argument("--cab58", type=Path, default=CAB58)
+    ap.add_argument("--tum", type=Path, default=TUM, help="the folder of the TUM sequences")
     ap.add_argument("--reuse", default="", help="labels whose run folders to copy (pairs cached)")
     ap.add_argument("--config", type=Path, default=None, help="a YAML of settings for every run")
     args = ap.parse_args()
@@ -82,7 +85,7 @@ def main():
         env["PYTHONPATH"] = str(args.code)
     rows = []
     for name in args.only.split(","):
-        data = data_for(name, args.work, args.cab58)
+        data = data_for(name, args.work, args.tum)
         stride = SEQUENCES[name][1]
         out = args.work / args.label / name
         sources = [args.work / label / name for label in args.reuse.split(",") if label]

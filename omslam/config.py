@@ -137,6 +137,10 @@ class GraphConfig:
     chain_base_m: float = 0.15
     chain_base_deg: float = 10.0
     chain_drift: float = 0.15
+    # Edges with fewer inliers (an object counting as edge_object_inliers) widen the base of the
+    # comparisons they take part in by sqrt(this / inliers) (graph.filters.edge_spread; 0: never):
+    # two right SIFT edges of 8-11 inliers on an oscillating 1 Hz sweep differ by 16 cm / 8 deg.
+    agreement_inliers_ref: int = 25
     information_scale: float = 1.0
     bridge_gap: int = 2  # a failed odometry pair is bridged by trying frames up to this far ahead
     relocalization_pairs: int = 20  # a keyframe no verified edge reaches is tried against this many more
@@ -145,20 +149,24 @@ class GraphConfig:
     # come from a handful of matches; 0 trusts every edge).
     join_single_min_inliers: int = 20
     # Odometry with fewer keypoint inliers (and no objects) is checked as a loop closure is instead
-    # of linking its frames into a chain unchecked (0: all odometry links). bridges_link false
-    # checks every bridge so. Both are off by default: the "wide gaps" settings of BENCHMARKS.md
-    # (2026-12-17, evening) with join_min_share and join_contradicted_share, measured there.
-    odometry_link_min_inliers: int = 0
-    bridges_link: bool = True
+    # of linking its frames into a chain unchecked (0: all odometry links); bridges_link false
+    # checks every bridge so. fr3_cabinet58 at stride 4: odometry of 10 inliers, 74 cm off, linked
+    # two keyframes to the rest; a synthetic walk at 0.5 Hz: a bridge of 30 inliers, 179 deg off
+    # (BENCHMARKS.md, 2026-12-17, night).
+    odometry_link_min_inliers: int = 20
+    bridges_link: bool = False
     # The edges that join two chains must carry at least this share of the evidence (keypoint
     # inliers, an object as edge_object_inliers) of all the edges between them: where most of it
     # disagrees, on one placement or several, the registrations between the two are not to be
     # trusted. fr3_cabinet58 at stride 4: 6 of 13 edges (62 % of the inliers) put keyframes 1-2
     # behind the cabinet, and no edge put them right. It also refuses a right join at stride 3
     # (4 of 8 edges, 62 %: keyframe 0 then stays unregistered); nothing in the edge counts told
-    # the two apart (BENCHMARKS.md, 2026-12-17). 0 (the default) disables; the wide-gap settings
-    # (benchmarks/configs/wide_gaps.yaml) use 0.67.
-    join_min_share: float = 0.0
+    # the two apart (BENCHMARKS.md, 2026-12-17). 0 disables.
+    join_min_share: float = 0.67
+    # One edge that no other edge between its two chains agrees with does not join them while
+    # other edges are there: one vote against others, however many inliers it has. A synthetic
+    # walk at 0.5 Hz: odometry of 7 inliers, 127 deg off, outvoted two weaker edges.
+    join_lone_uncontested: bool = True
     # Where a join puts one chain in the other is checked against free space: up to
     # join_check_frames frames of the smaller chain, each against as many frames of the other,
     # nearest where the join puts it. A frame pair the placement predicts to overlap by
@@ -326,6 +334,7 @@ MINIMUMS = {
     "graph.relocalization_pairs": 0,
     "graph.join_single_min_inliers": 0,
     "graph.odometry_link_min_inliers": 0,
+    "graph.agreement_inliers_ref": 0,
     "graph.join_min_share": 0.0,
     "graph.join_check_frames": 1,
     "graph.join_min_overlap": 0.0,

@@ -25,7 +25,7 @@ def _poses(n):
     return [make_pose(Rotation.from_euler("z", 20 * k, degrees=True).as_matrix(), [0.2 * k, 0, 0]) for k in range(n)]
 
 
-def _case(loops, n=6, inliers=50):
+def _case(loops, n=6, inliers=50, conf=None):
     """A chain 0..n-2 of odometry edges, keyframe n-1 reached only by ``loops``: pair -> T_ij;
     ``inliers`` for all of them, or a dict pair -> inliers."""
     P = _poses(n)
@@ -37,7 +37,7 @@ def _case(loops, n=6, inliers=50):
     for (i, j), T in loops.items():
         count = inliers[(i, j)] if isinstance(inliers, dict) else inliers
         results[(i, j)] = PairResult(i, j, T, True, inliers={"keypoints": count})
-    conf = GraphConfig(min_fitness_ratio=0)
+    conf = conf or GraphConfig(min_fitness_ratio=0)
     gated = {p: gate(p[0], p[1], r, conf) for p, r in results.items()}
     return P, resolve(n, results, gated, conf)
 
@@ -114,7 +114,7 @@ def _bridged(bridge_inliers: int, wrong: bool = True, loops: bool = True, conf: 
     return P, resolve(8, results, gated, conf, check)
 
 
-WIDE_GAPS = dict(odometry_link_min_inliers=20, bridges_link=False, join_min_share=0.67, join_contradicted_share=0.25)
+WIDE_GAPS = dict(join_contradicted_share=0.25)  # benchmarks/configs/wide_gaps.yaml
 
 
 def test_a_weak_wrong_bridge_is_checked_not_trusted():
@@ -125,15 +125,15 @@ def test_a_weak_wrong_bridge_is_checked_not_trusted():
     assert res.decisions[(3, 5)].rule is Rule.JOIN_DISAGREES and not res.decisions[(3, 5)].accepted
     assert all(res.decisions[p].accepted and res.decisions[p].rule is Rule.JOIN for p in ((0, 5), (1, 6)))
     np.testing.assert_allclose(relative(res.initial[0], res.initial[7]), relative(P[0], P[7]), atol=1e-9)
-    # join_single_min_inliers 0 (every bridge links unchecked, as before) reproduces the failure
-    _, old = _bridged(5, conf=GraphConfig(min_fitness_ratio=0, join_single_min_inliers=0))
+    # every bridge linking unchecked (bridges_link, join_single_min_inliers 0: as before) reproduces the failure
+    _, old = _bridged(5, conf=GraphConfig(min_fitness_ratio=0, join_single_min_inliers=0, bridges_link=True))
     assert all(old.decisions[p].rule is Rule.CHAIN_CONSISTENCY for p in ((0, 5), (1, 6)))
-    # a strong bridge links its chains directly, as odometry does ...
-    _, strong = _bridged(40)
+    # with bridges_link a strong bridge links its chains directly, as odometry does ...
+    _, strong = _bridged(40, conf=GraphConfig(min_fitness_ratio=0, bridges_link=True))
     assert strong.decisions[(3, 5)].accepted and strong.decisions[(3, 5)].rule is Rule.LOOP_ROBUST
-    # ... unless bridges_link is off (the wide-gap settings: the 0.5 Hz walk's bridge 0-3 had 30
-    # inliers and was 179 degrees off): then it is checked like the weak one
-    _, checked = _bridged(40, conf=GraphConfig(min_fitness_ratio=0, bridges_link=False))
+    # ... by default it is checked like the weak one (the 0.5 Hz walk's bridge 0-3 had 30 inliers
+    # and was 179 degrees off)
+    _, checked = _bridged(40)
     assert checked.decisions[(3, 5)].rule is Rule.JOIN_DISAGREES and checked.registered == list(range(8))
     # alone, a right bridge joins its chains if it is strong, and leaves them apart if it is weak
     P, res = _bridged(40, wrong=False, loops=False, conf=GraphConfig(min_fitness_ratio=0, bridges_link=False))
@@ -178,7 +178,7 @@ def test_a_join_that_free_space_contradicts_is_refused():
 
 
 def test_weak_odometry_is_checked_against_the_other_edges():
-    """The wide-gap settings (not the default). fr3_cabinet58 at stride 4: odometry 2-3 (10
+    """fr3_cabinet58 at stride 4: odometry 2-3 (10
     inliers, 74 cm off) linked keyframes 1-2 to the rest unchecked. Checked, it is one of 13 edges
     between {1, 2} and the rest; 6 of them agree on the cabinet seen from behind (62 % of the
     inliers), the others on other wrong places, so the two stay apart."""
@@ -198,7 +198,7 @@ def test_weak_odometry_is_checked_against_the_other_edges():
     for (i, j), n in {**flipped, **other}.items():
         T = relative(P[i], placed(angles[(i, j)]) @ P[j])
         results[(i, j)] = PairResult(i, j, T, True, inliers={"keypoints": n})
-    conf = GraphConfig(min_fitness_ratio=0, **WIDE_GAPS)
+    conf = GraphConfig(min_fitness_ratio=0)
     gated = {p: gate(p[0], p[1], r, conf) for p, r in results.items()}
     res = resolve(6, results, gated, conf)
     assert res.registered == [2, 3, 4, 5]
@@ -210,6 +210,42 @@ def test_weak_odometry_is_checked_against_the_other_edges():
     assert res.registered == list(range(6))
     # strong odometry still links unchecked
     assert links_chain(gated[(0, 1)], results[(0, 1)], conf) and not links_chain(gated[(1, 2)], results[(1, 2)], conf)
+
+
+def test_weak_edges_widen_the_agreement_they_take_part_in():
+    """The oscillating 1 Hz sweep: four weak edges (8-11 inliers) reach a keyframe, two of them
+    25 cm / 8 deg from the other two. That is the error weak edges have; without the widening
+    (agreement_inliers_ref 0) the two pairs were two placements of equal support, and the keyframe
+    unregistered."""
+    P = _poses(6)
+    off = make_pose(Rotation.from_euler("z", 8, degrees=True).as_matrix(), [0.25, 0, 0])
+    loops = {
+        (0, 5): relative(P[0], P[5]),
+        (1, 5): relative(P[1], P[5]),
+        (2, 5): relative(P[2], P[5]) @ off,
+        (3, 5): relative(P[3], P[5]) @ off,
+    }
+    _, res = _case(loops, inliers=8)
+    assert 5 in res.registered and all(res.decisions[p].rule is Rule.JOIN for p in loops)
+    _, res = _case(loops, inliers=8, conf=GraphConfig(min_fitness_ratio=0, agreement_inliers_ref=0))
+    assert 5 not in res.registered and all(res.decisions[p].rule is Rule.JOIN_AMBIGUOUS for p in loops)
+    # strong edges are not widened: the same offsets with 100 inliers each are two placements
+    _, res = _case(loops, inliers=100)
+    assert 5 not in res.registered and all(res.decisions[p].rule is Rule.JOIN_AMBIGUOUS for p in loops)
+
+
+def test_one_edge_alone_among_others_does_not_join():
+    """The 0.5 Hz walk: odometry of 7 inliers, 127 degrees off, was the only one of three edges
+    between two chains that agreed with itself, and joined them on its own (the other two were
+    weaker and disagreed with it and with each other)."""
+    P = _poses(6)
+    turned = make_pose(Rotation.from_euler("z", 90, degrees=True).as_matrix(), [0.5, 0, 0])
+    loops = {(3, 5): relative(P[3], P[5]) @ FLIP, (1, 5): relative(P[1], P[5]) @ turned}
+    counts = {(3, 5): 40, (1, 5): 12}  # 77 % of the inliers: the share rule alone would let it join
+    _, res = _case(loops, inliers=counts)
+    assert 5 not in res.registered and all(res.decisions[p].rule is Rule.JOIN_CONTESTED for p in loops)
+    _, res = _case(loops, inliers=counts, conf=GraphConfig(min_fitness_ratio=0, join_lone_uncontested=False))
+    assert 5 in res.registered and res.decisions[(3, 5)].rule is Rule.JOIN
 
 
 def test_the_edges_that_join_agree_with_each_other_not_only_with_the_best():

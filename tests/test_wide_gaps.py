@@ -97,7 +97,10 @@ def test_an_injected_wrong_edge_is_rejected(sweep, tmp_path, monkeypatch):
     monkeypatch.setattr(run_mod, "registered", corrupting)
     result = run(sift_conf(), seq, tmp_path / "r")
     d = result.decisions[target]
-    assert not d.accepted and d.rule in (Rule.JOIN_DISAGREES, Rule.CHAIN_CONSISTENCY, Rule.GNC), d
+    # JOIN_CONTESTED: keyframe 2's two right edges (7 and 5 inliers) carry only half the evidence
+    # against the wrong one (12, the real pair's), so keyframe 2 stays unregistered (measured).
+    refusing = (Rule.JOIN_DISAGREES, Rule.JOIN_CONTESTED, Rule.CHAIN_CONSISTENCY, Rule.GNC)
+    assert not d.accepted and d.rule in refusing, d
     assert evaluate_result(result, groundtruth(seq)).ate.stats.rmse < 0.08
 
 

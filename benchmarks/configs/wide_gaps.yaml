@@ -1,9 +1,7 @@
-# The edge-decision settings measured for wide gaps (BENCHMARKS.md, 2026-12-17, evening): weak
-# odometry and every bridge checked instead of linking, joins refused where their edges carry under
-# 67 % of the evidence or the frames around them see the placement's points in empty space.
-# Not the default: it unregisters 6 of 15 keyframes of the oscillating 1 Hz sweep (weak, right odometry).
+# The edge-decision settings measured for wide gaps beyond the defaults (BENCHMARKS.md,
+# 2026-12-17, evening and night): a join's placement also checked against the free space of the
+# frames around it. Not the default: on weak SIFT chains it refuses right joins (a synthetic walk
+# with forced odometry failures: 17 of 30 keyframes registered instead of 22), and on the 0.5 Hz
+# synthetic walk it passed a bridge 179 deg off once (0 of 20 frame pairs) before refusing it.
 graph:
-  odometry_link_min_inliers: 20
-  bridges_link: false
-  join_min_share: 0.67
   join_contradicted_share: 0.25

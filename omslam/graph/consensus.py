@@ -1,8 +1,8 @@
 """Which registered edges the pose graph gets, checked against what is verified, with no guessed frame.
 
-1. Chains: keyframes joined by accepted odometry and by bridges strong enough to need no check
-   (``links_chain``; weaker bridges, and odometry under ``odometry_link_min_inliers`` where that is
-   set, are checked as loop closures are). Poses within a chain compose its edges along a spanning
+1. Chains: keyframes joined by accepted odometry with ``odometry_link_min_inliers`` (and by
+   bridges, where ``bridges_link`` is set; ``links_chain``); the other odometry and bridges are
+   checked as loop closures are. Poses within a chain compose its edges along a spanning
    tree (shortest edges first), the chain's first frame at the identity.
 2. A loop closure inside a chain must agree with the chain up to its drift (``check_chain``), the
    drift of the travel along the edges that placed the two frames (``Travel``).
@@ -12,9 +12,11 @@
    links two chains; loop closures that a join puts inside one chain are then checked against it.
    Two chains joined by one edge alone need that edge to have ``join_single_min_inliers``, unless
    it is odometry. Two chains that a rival set of edges places elsewhere with comparable support
-   stay apart (``ambiguous``), and, where ``join_min_share`` is set, so do two chains whose
-   agreeing edges carry under that share of the inliers between them (``Rule.JOIN_CONTESTED``:
-   most of what links them disagrees, on one placement or many). Where the frames' depth is at
+   stay apart (``ambiguous``), and so do two chains whose agreeing edges carry under
+   ``join_min_share`` of the inliers between them, or whose agreeing edge is one alone among others
+   (``join_lone_uncontested``; both ``Rule.JOIN_CONTESTED``: what links them disagrees, on one
+   placement or many). Edges agree up to the drift allowance, widened for weak edges
+   (``filters.edge_spread``). Where the frames' depth is at
    hand (``check``) and ``join_contradicted_share`` is set, the placement a join agrees on must
    also fit the free space of the frames around it (``placement_contradictions``); a contradicted
    one rejects its edges (``Rule.JOIN_CONTRADICTED``) and the two chains' other edges are weighed
@@ -35,7 +37,7 @@ from ..config import GraphConfig
 from ..geometry import invert, pose_error, relative, rotation_angle_deg
 from ..registration.pairwise import PairResult
 from ..registration.verify import Projection
-from .filters import EdgeDecision, Rule, check_chain, drift_allowance
+from .filters import EdgeDecision, Rule, check_chain, drift_allowance, edge_spread
 
 Pair = tuple[int, int]
 CHAIN_KINDS = ("odometry", "bridge")
@@ -161,10 +163,11 @@ def links_chain(d: EdgeDecision, r: PairResult, conf: GraphConfig) -> bool:
     handful of matches can agree on a wrong pose (the room seen 180 degrees off), and a chain built
     on it would misjudge every check made against it: a bridge with fewer keypoint inliers than a
     lone join needs (and no object support), or every bridge without ``bridges_link``, is checked
-    as a loop closure is. Odometry links unless it has under ``odometry_link_min_inliers``: checked,
-    fr3_cabinet58 stride 4's odometry 2-3 (10 inliers, 74 cm off) was refused, but 6 of 15
-    keyframes of the oscillating 1 Hz sweep, whose odometry is weak and right, went unregistered
-    (BENCHMARKS.md): an option, off by default."""
+    as a loop closure is. Odometry links unless it has under ``odometry_link_min_inliers``:
+    fr3_cabinet58 stride 4's odometry 2-3 (10 inliers, 74 cm off) linked two keyframes placed by no
+    right edge. Checked, weak and right odometry still joins where the other edges agree with it
+    (the oscillating 1 Hz sweep's, 11 inliers and 15 cm off, once weak edges widen the agreement:
+    ``filters.edge_spread``; BENCHMARKS.md, 2026-12-17, night)."""
     if r.used_objects:
         return True
     inliers = r.inliers.get("keypoints", 0)
@@ -202,7 +205,8 @@ def _consensus(
         predicted = relative(chains.poses[i], proposals[k] @ chains.poses[j])
         dt, dr = pose_error(results[(i, j)].T_ij, predicted)
         path, turn = travel.between(ik, i) + travel.between(jk, j)
-        max_t, max_r = drift_allowance(conf, float(path), float(turn))
+        spread = edge_spread(conf, results[group[k]], results[(i, j)])
+        max_t, max_r = drift_allowance(conf, float(path), float(turn), spread)
         return dt / 100.0 <= max_t and dr <= max_r
 
     def inliers(m: int) -> int:
@@ -365,6 +369,9 @@ def _best_join(
         elif ambiguous(agree, rival, results, conf):
             why = f"its two chains are joined two ways ({len(agree)} and {len(rival)} edges agree)"
             unjoined.update({p: (Rule.JOIN_AMBIGUOUS, why) for p in group})
+        elif lone and len(group) > 1 and conf.join_lone_uncontested:
+            why = f"the only one of {len(group)} edges between its two chains that agrees with itself"
+            unjoined.update({p: (Rule.JOIN_CONTESTED, why) for p in group})
         elif support < conf.join_min_share * total:
             why = (
                 f"the {len(agree)} of {len(group)} edges that agree carry {100 * support / total:.0f} % "

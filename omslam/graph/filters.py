@@ -111,9 +111,26 @@ def gate(i: int, j: int, r: PairResult, conf: GraphConfig, kind: str | None = No
     return EdgeDecision(i, j, kind, True, False, Rule.LOOP_ROBUST, "loop closure (robust)")
 
 
-def drift_allowance(conf: GraphConfig, path_m: float, turn_deg: float) -> tuple[float, float]:
-    """How far (m, deg) a chain of registered edges may have drifted over this travel."""
-    return conf.chain_base_m + conf.chain_drift * path_m, conf.chain_base_deg + conf.chain_drift * turn_deg
+def drift_allowance(conf: GraphConfig, path_m: float, turn_deg: float, spread: float = 1.0) -> tuple[float, float]:
+    """How far (m, deg) a chain of registered edges may have drifted over this travel, the base
+    widened by ``spread`` for edges whose own error may exceed it (``edge_spread``)."""
+    base_m, base_deg = spread * conf.chain_base_m, spread * conf.chain_base_deg
+    return base_m + conf.chain_drift * path_m, base_deg + conf.chain_drift * turn_deg
+
+
+def edge_spread(conf: GraphConfig, *edges: PairResult) -> float:
+    """How much wider than the chain base the error of a comparison between these edges may be:
+    an edge's error grows as 1 / sqrt(inliers) (``edge_sigma_t`` at ``edge_inliers_ref``), so
+    under ``agreement_inliers_ref`` inliers its share of the base grows as sqrt(ref / inliers),
+    averaged in squares over the edges compared (1: no edge under the reference, or widening off).
+    Two right SIFT edges of 8-11 inliers on the oscillating 1 Hz sweep differ by 16 cm / 8 deg."""
+    ref = conf.agreement_inliers_ref
+    if ref <= 0 or not edges:
+        return 1.0
+    shares = [
+        max(1.0, ref / max(1, r.inliers.get("keypoints", 0) + conf.edge_object_inliers * len(r.objects))) for r in edges
+    ]
+    return float(np.sqrt(np.mean(shares)))
 
 
 def check_chain(
@@ -124,7 +141,7 @@ def check_chain(
     if not d.accepted or not conf.chain_check:
         return d
     dt, dr = chain_disagreement(r.T_ij, expected)
-    max_t, max_r = drift_allowance(conf, path_m, turn_deg)
+    max_t, max_r = drift_allowance(conf, path_m, turn_deg, edge_spread(conf, r))
     if dt <= max_t and dr <= max_r:
         return d
     message = f"chain consistency: {dt:.2f} m / {dr:.0f} deg off the chain (allowed {max_t:.2f} m / {max_r:.0f} deg)"
