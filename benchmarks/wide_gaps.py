@@ -1,9 +1,10 @@
 """Wide gaps between keyframes: ATE, registered keyframes and the edge-decision confusion table
-(benchmarks/edge_decisions.py) on fr3_cabinet58 at several strides and on synthetic fast-rotation
-(sweep) and walking sequences at 1 Hz and 0.5 Hz.
+(benchmarks/edge_decisions.py) on fr3_cabinet58 at several strides, fr1_desk9, and synthetic
+fast-rotation (sweep) and walking sequences at 1 Hz and 0.5 Hz; ``--only heldout`` runs four more
+synthetic sequences not used to tune the decisions.
 
     python3 benchmarks/wide_gaps.py --work /tmp/omslam-gaps [--code DIR] [--label after]
-        [--matcher aliked] [--only cab58-s2,sweep-1hz]
+        [--matcher aliked] [--only cab58-s2,sweep-1hz | heldout]
 
 ``--code DIR`` runs the omslam found in DIR (e.g. a worktree of an older commit) instead of the
 installed one, so before and after come from the same script on the same machine. ``--reuse
@@ -50,6 +51,28 @@ SEQUENCES = {
     "walk-1hz": (["--path", "walk", "--speed", "0.5", "--fps", "1", "--frames", "40", "--scene-seed", "5"], 1),
     "walk-0.5hz": (["--path", "walk", "--speed", "0.5", "--fps", "0.5", "--frames", "30", "--scene-seed", "6"], 1),
 }
+# Rooms and paths not used to tune the edge decisions, small (320 x 240 at the 640 x 480 focal
+# length: a narrow view, so wider gaps) and quick enough to register from scratch with SIFT.
+_SMALL = ["--width", "320", "--height", "240"]
+HELD_OUT = {
+    "sweep-1hz-h": (
+        ["--path", "sweep", "--speed", "2.0", "--fps", "1", "--frames", "20", "--scene-seed", "21", *_SMALL],
+        1,
+    ),
+    "sweep-0.5hz-h": (
+        ["--path", "sweep", "--speed", "1.0", "--fps", "0.5", "--frames", "20", "--scene-seed", "22", *_SMALL],
+        1,
+    ),
+    "walk-1hz-h": (
+        ["--path", "walk", "--speed", "0.5", "--fps", "1", "--frames", "25", "--scene-seed", "23", *_SMALL],
+        1,
+    ),
+    "walk-0.5hz-h": (
+        ["--path", "walk", "--speed", "0.5", "--fps", "0.5", "--frames", "25", "--scene-seed", "24", *_SMALL],
+        1,
+    ),
+}
+SEQUENCES.update(HELD_OUT)
 
 
 def data_for(name: str, work: Path, tum: Path) -> Path:
@@ -75,7 +98,7 @@ def main():
     ap.add_argument("--code", type=Path, default=None)
     ap.add_argument("--label", default="after")
     ap.add_argument("--matcher", default="aliked")
-    ap.add_argument("--only", default=",".join(SEQUENCES))
+    ap.add_argument("--only", default=",".join(k for k in SEQUENCES if k not in HELD_OUT), help="names, or heldout")
     ap.add_argument("--tum", type=Path, default=TUM, help="the folder of the TUM sequences")
     ap.add_argument("--reuse", default="", help="labels whose run folders to copy (pairs cached)")
     ap.add_argument("--config", type=Path, default=None, help="a YAML of settings for every run")
@@ -84,7 +107,8 @@ def main():
     if args.code is not None:
         env["PYTHONPATH"] = str(args.code)
     rows = []
-    for name in args.only.split(","):
+    names = list(HELD_OUT) if args.only == "heldout" else args.only.split(",")
+    for name in names:
         data = data_for(name, args.work, args.tum)
         stride = SEQUENCES[name][1]
         out = args.work / args.label / name

@@ -140,7 +140,9 @@ class GraphConfig:
     # Edges with fewer inliers (an object counting as edge_object_inliers) widen the base of the
     # comparisons they take part in by sqrt(this / inliers) (graph.filters.edge_spread; 0: never):
     # two right SIFT edges of 8-11 inliers on an oscillating 1 Hz sweep differ by 16 cm / 8 deg.
-    agreement_inliers_ref: int = 25
+    # At 20 or 25 two wrong edges of 5 and 7 inliers (75 and 55 cm off) agreed on a held-out sweep
+    # and joined (BENCHMARKS.md, 2026-12-17, night).
+    agreement_inliers_ref: int = 16
     information_scale: float = 1.0
     bridge_gap: int = 2  # a failed odometry pair is bridged by trying frames up to this far ahead
     relocalization_pairs: int = 20  # a keyframe no verified edge reaches is tried against this many more

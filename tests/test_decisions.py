@@ -213,21 +213,21 @@ def test_weak_odometry_is_checked_against_the_other_edges():
 
 
 def test_weak_edges_widen_the_agreement_they_take_part_in():
-    """The oscillating 1 Hz sweep: four weak edges (8-11 inliers) reach a keyframe, two of them
-    25 cm / 8 deg from the other two. That is the error weak edges have; without the widening
-    (agreement_inliers_ref 0) the two pairs were two placements of equal support, and the keyframe
-    unregistered."""
+    """The oscillating 1 Hz sweep: weak right edges (8-11 inliers) that disagreed by 16 cm / 8 deg
+    made two placements of equal support, and the keyframe was unregistered. Here four edges of 5
+    inliers reach a keyframe, two of them 27 cm / 8 deg from the other two: without the widening
+    (agreement_inliers_ref 0) two placements, widened (sqrt(16 / 5) = 1.8 times the base) one."""
     P = _poses(6)
-    off = make_pose(Rotation.from_euler("z", 8, degrees=True).as_matrix(), [0.25, 0, 0])
+    off = make_pose(Rotation.from_euler("z", 8, degrees=True).as_matrix(), [0.27, 0, 0])
     loops = {
         (0, 5): relative(P[0], P[5]),
         (1, 5): relative(P[1], P[5]),
         (2, 5): relative(P[2], P[5]) @ off,
         (3, 5): relative(P[3], P[5]) @ off,
     }
-    _, res = _case(loops, inliers=8)
+    _, res = _case(loops, inliers=5)
     assert 5 in res.registered and all(res.decisions[p].rule is Rule.JOIN for p in loops)
-    _, res = _case(loops, inliers=8, conf=GraphConfig(min_fitness_ratio=0, agreement_inliers_ref=0))
+    _, res = _case(loops, inliers=5, conf=GraphConfig(min_fitness_ratio=0, agreement_inliers_ref=0))
     assert 5 not in res.registered and all(res.decisions[p].rule is Rule.JOIN_AMBIGUOUS for p in loops)
     # strong edges are not widened: the same offsets with 100 inliers each are two placements
     _, res = _case(loops, inliers=100)

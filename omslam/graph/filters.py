@@ -123,7 +123,8 @@ def edge_spread(conf: GraphConfig, *edges: PairResult) -> float:
     an edge's error grows as 1 / sqrt(inliers) (``edge_sigma_t`` at ``edge_inliers_ref``), so
     under ``agreement_inliers_ref`` inliers its share of the base grows as sqrt(ref / inliers),
     averaged in squares over the edges compared (1: no edge under the reference, or widening off).
-    Two right SIFT edges of 8-11 inliers on the oscillating 1 Hz sweep differ by 16 cm / 8 deg."""
+    Two right SIFT edges of 8-11 inliers on the oscillating 1 Hz sweep differ by 16 cm / 8 deg;
+    widened too far, two wrong edges of 5 and 7 inliers agree with each other."""
     ref = conf.agreement_inliers_ref
     if ref <= 0 or not edges:
         return 1.0
