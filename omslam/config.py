@@ -165,6 +165,12 @@ class GraphConfig:
     # (4 of 8 edges, 62 %: keyframe 0 then stays unregistered); nothing in the edge counts told
     # the two apart (BENCHMARKS.md, 2026-12-17). 0 disables.
     join_min_share: float = 0.67
+    # Edges that miss the join's placement by under this many times the allowance are left out of
+    # that share, for and against: near misses are imprecise, not evidence of another placement
+    # (a held-out sweep: two right keyframes refused, each reached by four right SIFT edges of
+    # which two were 12-22 cm off). At 2.5 and 3, edges near fr3_cabinet58 stride 4's wrong
+    # placement were left out too and it joined (BENCHMARKS.md, 2026-12-17, night). 1 or less: none.
+    join_near_factor: float = 1.5
     # One edge that no other edge between its two chains agrees with does not join them while
     # other edges are there: one vote against others, however many inliers it has. A synthetic
     # walk at 0.5 Hz: odometry of 7 inliers, 127 deg off, outvoted two weaker edges.

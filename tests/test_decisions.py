@@ -248,6 +248,31 @@ def test_one_edge_alone_among_others_does_not_join():
     assert 5 in res.registered and res.decisions[(3, 5)].rule is Rule.JOIN
 
 
+def test_near_misses_count_neither_for_nor_against_a_join():
+    """A held-out sweep: a keyframe reached by four right SIFT edges, two of them 12-22 cm off;
+    the two that agreed carried half the inliers, and the share rule refused a right join. An
+    edge that misses the placement by under join_near_factor times the allowance is imprecise, not
+    evidence of another placement; one far off (the room seen 180 degrees off) still counts."""
+    P = _poses(6)
+    # 25.5 cm off, each its own way: over the 18-24 cm allowed against frames 2 and 3, under 1.5 x
+    loops = {
+        (2, 5): relative(P[2], P[5]),
+        (3, 5): relative(P[3], P[5]),
+        (1, 5): relative(P[1], P[5]) @ make_pose(np.eye(3), [0.255, 0, 0]),
+        (0, 5): relative(P[0], P[5]) @ make_pose(np.eye(3), [0, 0.255, 0]),
+    }
+    counts = {(2, 5): 30, (3, 5): 30, (1, 5): 20, (0, 5): 20}  # the two that agree: 60 %
+    _, res = _case(loops, inliers=counts)
+    assert 5 in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN
+    assert res.decisions[(1, 5)].rule is Rule.JOIN_DISAGREES  # still not an edge of the graph
+    _, res = _case(loops, inliers=counts, conf=GraphConfig(min_fitness_ratio=0, join_near_factor=1.0))
+    assert 5 not in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN_CONTESTED
+    turned = make_pose(Rotation.from_euler("z", 90, degrees=True).as_matrix(), [0, 1, 0])
+    far = {**loops, (1, 5): relative(P[1], P[5]) @ FLIP, (0, 5): relative(P[0], P[5]) @ turned}
+    _, res = _case(far, inliers=counts)
+    assert 5 not in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN_CONTESTED
+
+
 def test_the_edges_that_join_agree_with_each_other_not_only_with_the_best():
     """The forced-failure walk's 4-6: an edge proposed from far along a chain allows that chain's
     drift, so a wrong edge near by (here 30 cm off) agreed with it while disagreeing with the right

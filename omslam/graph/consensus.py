@@ -13,14 +13,14 @@
    Two chains joined by one edge alone need that edge to have ``join_single_min_inliers``, unless
    it is odometry. Two chains that a rival set of edges places elsewhere with comparable support
    stay apart (``ambiguous``), and so do two chains whose agreeing edges carry under
-   ``join_min_share`` of the inliers between them, or whose agreeing edge is one alone among others
-   (``join_lone_uncontested``; both ``Rule.JOIN_CONTESTED``: what links them disagrees, on one
-   placement or many). Edges agree up to the drift allowance, widened for weak edges
-   (``filters.edge_spread``). Where the frames' depth is at
-   hand (``check``) and ``join_contradicted_share`` is set, the placement a join agrees on must
-   also fit the free space of the frames around it (``placement_contradictions``); a contradicted
-   one rejects its edges (``Rule.JOIN_CONTRADICTED``) and the two chains' other edges are weighed
-   again.
+   ``join_min_share`` of the inliers between them (edges that miss the placement by under
+   ``join_near_factor`` times the allowance count neither way), or whose agreeing edge is one alone
+   among others (``join_lone_uncontested``; both ``Rule.JOIN_CONTESTED``: what links them
+   disagrees, on one placement or many). Edges agree up to the drift allowance, widened for weak
+   edges (``filters.edge_spread``). Where the frames' depth is at hand (``check``) and
+   ``join_contradicted_share`` is set, the placement a join agrees on must also fit the free space
+   of the frames around it (``placement_contradictions``); a contradicted one rejects its edges
+   (``Rule.JOIN_CONTRADICTED``) and the two chains' other edges are weighed again.
 4. The registered keyframes are the largest chain. Edges outside it are ``Rule.UNREGISTERED``: a
    keyframe no verified edge reaches is reported, never placed by a motion model. After the back
    end, so is one whose edges it all turned down (``after_backend``).
@@ -191,23 +191,24 @@ def _proposal(chains: Chains, i: int, j: int, T_ij: np.ndarray) -> np.ndarray:
 
 def _consensus(
     group: list[Pair], chains: Chains, results: dict[Pair, PairResult], travel: Travel, conf: GraphConfig
-) -> tuple[list[Pair], np.ndarray, list[Pair], Pair]:
+) -> tuple[list[Pair], np.ndarray, list[Pair], list[Pair], Pair]:
     """The largest set of edges between two chains that agree on where one lies in the other
     (edges oriented: frame of chain a, frame of chain b), the placement they agree on, the largest
     set among the other edges that agrees on a different one (a symmetric object seen from its two
-    sides gives two such sets), and the edge whose proposal that placement is."""
+    sides gives two such sets), the other edges that miss that placement by under
+    ``join_near_factor`` times the allowance, and the edge whose proposal that placement is."""
     proposals = [_proposal(chains, i, j, results[(i, j)].T_ij) for i, j in group]
 
-    def agrees(k: int, m: int) -> bool:
-        """Whether edge m says what edge k's placement predicts, up to the drift of the chain paths
-        between their frames."""
+    def agrees(k: int, m: int, factor: float = 1.0) -> bool:
+        """Whether edge m says what edge k's placement predicts, up to (``factor`` times) the drift
+        of the chain paths between their frames."""
         (ik, jk), (i, j) = group[k], group[m]
         predicted = relative(chains.poses[i], proposals[k] @ chains.poses[j])
         dt, dr = pose_error(results[(i, j)].T_ij, predicted)
         path, turn = travel.between(ik, i) + travel.between(jk, j)
         spread = edge_spread(conf, results[group[k]], results[(i, j)])
         max_t, max_r = drift_allowance(conf, float(path), float(turn), spread)
-        return dt / 100.0 <= max_t and dr <= max_r
+        return dt / 100.0 <= factor * max_t and dr <= factor * max_r
 
     def inliers(m: int) -> int:
         return results[group[m]].inliers.get("keypoints", 0)
@@ -234,7 +235,12 @@ def _consensus(
     everything = list(range(len(group)))
     agree, k = largest(everything)
     rival, _ = largest([m for m in everything if m not in agree])
-    return [group[m] for m in agree], proposals[k], [group[m] for m in rival], group[k]
+    near = (
+        [m for m in everything if m not in agree and agrees(k, m, conf.join_near_factor)]
+        if conf.join_near_factor > 1
+        else []
+    )
+    return [group[m] for m in agree], proposals[k], [group[m] for m in rival], [group[m] for m in near], group[k]
 
 
 def _orient(p: Pair, chains: Chains, a: int) -> Pair:
@@ -359,8 +365,9 @@ def _best_join(
     scored = []
     unjoined: dict[Pair, tuple[Rule, str]] = {}
     for (a, b), group in groups.items():
-        agree, X, rival, anchor = _consensus_oriented(group, a, chains, results, travel, conf)
-        support, total = evidence(agree, results, conf), evidence(group, results, conf)
+        agree, X, rival, near, anchor = _consensus_oriented(group, a, chains, results, travel, conf)
+        support = evidence(agree, results, conf)
+        total = evidence([p for p in group if p not in near], results, conf)
         lone = agree[0] if len(agree) == 1 else None
         if lone and decisions[lone].kind != "odometry" and support < conf.join_single_min_inliers:
             weak = conf.join_single_min_inliers
@@ -432,7 +439,7 @@ def ambiguous(agree: list[Pair], rival: list[Pair], results: dict[Pair, PairResu
 
 def _consensus_oriented(
     group: list[Pair], a: int, chains: Chains, results: dict[Pair, PairResult], travel: Travel, conf: GraphConfig
-) -> tuple[list[Pair], np.ndarray, list[Pair], tuple[int, int, np.ndarray]]:
+) -> tuple[list[Pair], np.ndarray, list[Pair], list[Pair], tuple[int, int, np.ndarray]]:
     """``_consensus`` with every edge seen from chain ``a``: an edge stored as (j, i) with i in a is
     used as its inverse, so all proposals say where the other chain lies in chain a. The edge the
     placement came from is returned as (frame in a, frame in b, its pose that way round)."""
@@ -445,5 +452,6 @@ def _consensus_oriented(
         oriented_results[q] = r if q == p else replace(r, T_ij=invert(r.T_ij))
         oriented_group.append(q)
         back[q] = p
-    agree, X, rival, (i, j) = _consensus(oriented_group, chains, oriented_results, travel, conf)
-    return [back[q] for q in agree], X, [back[q] for q in rival], (i, j, oriented_results[(i, j)].T_ij)
+    agree, X, rival, near, (i, j) = _consensus(oriented_group, chains, oriented_results, travel, conf)
+    anchor = (i, j, oriented_results[(i, j)].T_ij)
+    return [back[q] for q in agree], X, [back[q] for q in rival], [back[q] for q in near], anchor
