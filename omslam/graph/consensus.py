@@ -189,14 +189,22 @@ def _proposal(chains: Chains, i: int, j: int, T_ij: np.ndarray) -> np.ndarray:
     return chains.poses[i] @ T_ij @ invert(chains.poses[j])
 
 
+@dataclass
+class Consensus:
+    """What the edges between two chains say about where one lies in the other."""
+
+    agree: list[Pair]  # the largest set that agree with each other, pairwise
+    placement: np.ndarray  # [4 x 4] where they put the second chain in the first
+    rival: list[Pair]  # the largest set among the others that agrees on another placement
+    near: list[Pair]  # others that miss the placement by under join_near_factor x the allowance
+    anchor: Pair  # the edge whose proposal the placement is
+
+
 def _consensus(
     group: list[Pair], chains: Chains, results: dict[Pair, PairResult], travel: Travel, conf: GraphConfig
-) -> tuple[list[Pair], np.ndarray, list[Pair], list[Pair], Pair]:
-    """The largest set of edges between two chains that agree on where one lies in the other
-    (edges oriented: frame of chain a, frame of chain b), the placement they agree on, the largest
-    set among the other edges that agrees on a different one (a symmetric object seen from its two
-    sides gives two such sets), the other edges that miss that placement by under
-    ``join_near_factor`` times the allowance, and the edge whose proposal that placement is."""
+) -> Consensus:
+    """The consensus of edges between two chains, all oriented frame of chain a, frame of chain b
+    (a symmetric object seen from its two sides gives an agreeing and a rival set)."""
     proposals = [_proposal(chains, i, j, results[(i, j)].T_ij) for i, j in group]
 
     def agrees(k: int, m: int, factor: float = 1.0) -> bool:
@@ -235,12 +243,14 @@ def _consensus(
     everything = list(range(len(group)))
     agree, k = largest(everything)
     rival, _ = largest([m for m in everything if m not in agree])
-    near = (
-        [m for m in everything if m not in agree and agrees(k, m, conf.join_near_factor)]
-        if conf.join_near_factor > 1
-        else []
-    )
-    return [group[m] for m in agree], proposals[k], [group[m] for m in rival], [group[m] for m in near], group[k]
+    near = [m for m in everything if m not in agree and agrees(k, m, conf.join_near_factor)]
+    if conf.join_near_factor <= 1:
+        near = []
+    return Consensus(_pick(group, agree), proposals[k], _pick(group, rival), _pick(group, near), group[k])
+
+
+def _pick(group: list[Pair], members: list[int]) -> list[Pair]:
+    return [group[m] for m in members]
 
 
 def _orient(p: Pair, chains: Chains, a: int) -> Pair:
@@ -365,9 +375,10 @@ def _best_join(
     scored = []
     unjoined: dict[Pair, tuple[Rule, str]] = {}
     for (a, b), group in groups.items():
-        agree, X, rival, near, anchor = _consensus_oriented(group, a, chains, results, travel, conf)
+        found, anchor = _consensus_oriented(group, a, chains, results, travel, conf)
+        agree, rival, X = found.agree, found.rival, found.placement
         support = evidence(agree, results, conf)
-        total = evidence([p for p in group if p not in near], results, conf)
+        total = evidence([p for p in group if p not in found.near], results, conf)
         lone = agree[0] if len(agree) == 1 else None
         if lone and decisions[lone].kind != "odometry" and support < conf.join_single_min_inliers:
             weak = conf.join_single_min_inliers
@@ -439,10 +450,11 @@ def ambiguous(agree: list[Pair], rival: list[Pair], results: dict[Pair, PairResu
 
 def _consensus_oriented(
     group: list[Pair], a: int, chains: Chains, results: dict[Pair, PairResult], travel: Travel, conf: GraphConfig
-) -> tuple[list[Pair], np.ndarray, list[Pair], list[Pair], tuple[int, int, np.ndarray]]:
+) -> tuple[Consensus, tuple[int, int, np.ndarray]]:
     """``_consensus`` with every edge seen from chain ``a``: an edge stored as (j, i) with i in a is
-    used as its inverse, so all proposals say where the other chain lies in chain a. The edge the
-    placement came from is returned as (frame in a, frame in b, its pose that way round)."""
+    used as its inverse, so all proposals say where the other chain lies in chain a. Its edges are
+    returned as stored, with the edge the placement came from as (frame in a, frame in b, its pose
+    that way round)."""
     oriented_results = {}
     oriented_group = []
     back: dict[Pair, Pair] = {}
@@ -452,6 +464,11 @@ def _consensus_oriented(
         oriented_results[q] = r if q == p else replace(r, T_ij=invert(r.T_ij))
         oriented_group.append(q)
         back[q] = p
-    agree, X, rival, near, (i, j) = _consensus(oriented_group, chains, oriented_results, travel, conf)
-    anchor = (i, j, oriented_results[(i, j)].T_ij)
-    return [back[q] for q in agree], X, [back[q] for q in rival], [back[q] for q in near], anchor
+    found = _consensus(oriented_group, chains, oriented_results, travel, conf)
+    i, j = found.anchor
+    stored = [[back[q] for q in edges] for edges in (found.agree, found.rival, found.near)]
+    return Consensus(stored[0], found.placement, stored[1], stored[2], back[(i, j)]), (
+        i,
+        j,
+        oriented_results[(i, j)].T_ij,
+    )
