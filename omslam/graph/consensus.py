@@ -37,7 +37,7 @@ from ..config import GraphConfig
 from ..geometry import invert, pose_error, relative, rotation_angle_deg
 from ..registration.pairwise import PairResult
 from ..registration.verify import Projection
-from .filters import EdgeDecision, Rule, check_chain, drift_allowance, edge_spread
+from .filters import EdgeDecision, Rule, check_chain, drift_allowance, edge_evidence, edge_spread
 
 Pair = tuple[int, int]
 CHAIN_KINDS = ("odometry", "bridge")
@@ -432,11 +432,8 @@ def placement_contradictions(
 
 
 def evidence(edges: list[Pair], results: dict[Pair, PairResult], conf: GraphConfig) -> int:
-    """The keypoint inliers behind some edges, a matched object counting as ``edge_object_inliers``
-    (as the graph weighs them)."""
-    return sum(
-        results[p].inliers.get("keypoints", 0) + conf.edge_object_inliers * len(results[p].objects) for p in edges
-    )
+    """The evidence behind some edges (``filters.edge_evidence`` summed)."""
+    return sum(edge_evidence(results[p], conf) for p in edges)
 
 
 def ambiguous(agree: list[Pair], rival: list[Pair], results: dict[Pair, PairResult], conf: GraphConfig) -> bool:

@@ -14,6 +14,7 @@ import numpy as np
 from ..config import GraphConfig
 from ..geometry import pose_error
 from ..registration.pairwise import PairResult
+from .information import matched_evidence
 
 
 class Rule(StrEnum):
@@ -128,10 +129,13 @@ def edge_spread(conf: GraphConfig, *edges: PairResult) -> float:
     ref = conf.agreement_inliers_ref
     if ref <= 0 or not edges:
         return 1.0
-    shares = [
-        max(1.0, ref / max(1, r.inliers.get("keypoints", 0) + conf.edge_object_inliers * len(r.objects))) for r in edges
-    ]
+    shares = [max(1.0, ref / max(1, edge_evidence(r, conf))) for r in edges]
     return float(np.sqrt(np.mean(shares)))
+
+
+def edge_evidence(r: PairResult, conf: GraphConfig) -> int:
+    """The evidence behind an edge, as the graph weighs it (``information.matched_evidence``)."""
+    return matched_evidence(r.inliers.get("keypoints", 0), len(r.objects), conf)
 
 
 def check_chain(

@@ -35,4 +35,10 @@ def inlier_weight(keypoints: int, objects: int, conf: GraphConfig) -> float:
     the tolerance ``edge_sigma_t`` (not the points' own noise) already stands for."""
     if conf.edge_weighting == "fixed":
         return 1.0
-    return max(keypoints + conf.edge_object_inliers * objects, 1) / conf.edge_inliers_ref
+    return max(matched_evidence(keypoints, objects, conf), 1) / conf.edge_inliers_ref
+
+
+def matched_evidence(keypoints: int, objects: int, conf: GraphConfig) -> int:
+    """What an edge's matches count for: its keypoint inliers, a matched object as
+    ``edge_object_inliers`` of them."""
+    return keypoints + conf.edge_object_inliers * objects
