@@ -243,9 +243,9 @@ def _consensus(
     everything = list(range(len(group)))
     agree, k = largest(everything)
     rival, _ = largest([m for m in everything if m not in agree])
-    near = [m for m in everything if m not in agree and agrees(k, m, conf.join_near_factor)]
-    if conf.join_near_factor <= 1:
-        near = []
+    near = []
+    if conf.join_near_factor > 1:  # the pruned members of the star are near misses too
+        near = [m for m in everything if m not in agree and agrees(k, m, conf.join_near_factor)]
     return Consensus(_pick(group, agree), proposals[k], _pick(group, rival), _pick(group, near), group[k])
 
 
