@@ -344,6 +344,7 @@ MINIMUMS = {
     "graph.odometry_link_min_inliers": 0,
     "graph.agreement_inliers_ref": 0,
     "graph.join_min_share": 0.0,
+    "graph.join_near_factor": 0.0,
     "graph.join_check_frames": 1,
     "graph.join_min_overlap": 0.0,
     "graph.join_max_violation": 0.0,

@@ -212,12 +212,22 @@ def test_loop_closure_must_agree_with_the_chain():
     np.testing.assert_allclose(travel.between(1, 5), [0.4, 0.0], atol=1e-12)
     conf = GraphConfig(min_fitness_ratio=0)
     expected = np.linalg.inv(chains.poses[1]) @ chains.poses[5]
-    agree = PairResult(1, 5, expected @ make_pose(np.eye(3), [0.05, 0, 0]), True)
-    far = PairResult(1, 5, make_pose(np.eye(3), [-0.6, 0.3, 0]), True)
+    strong = {"keypoints": 100}
+    agree = PairResult(1, 5, expected @ make_pose(np.eye(3), [0.05, 0, 0]), True, inliers=strong)
+    far = PairResult(1, 5, make_pose(np.eye(3), [-0.6, 0.3, 0]), True, inliers=strong)
     path, turn = travel.between(1, 5)
     assert check_chain(gate(1, 5, agree, conf), agree, expected, path, turn, conf).accepted
     d = check_chain(gate(1, 5, far, conf), far, expected, path, turn, conf)
     assert not d.accepted and d.rule is Rule.CHAIN_CONSISTENCY and d.message.startswith("chain consistency")
+    # 25 cm off, 21 cm allowed over this travel: refused when strong, accepted when carried by 5
+    # inliers (their own error is that large: the base grows by sqrt(16 / 5)), unless that is off
+    off = expected @ make_pose(np.eye(3), [0.25, 0, 0])
+    strong_off = PairResult(1, 5, off, True, inliers=strong)
+    weak_off = PairResult(1, 5, off, True, inliers={"keypoints": 5})
+    assert not check_chain(gate(1, 5, strong_off, conf), strong_off, expected, path, turn, conf).accepted
+    assert check_chain(gate(1, 5, weak_off, conf), weak_off, expected, path, turn, conf).accepted
+    narrow = GraphConfig(min_fitness_ratio=0, agreement_inliers_ref=0)
+    assert not check_chain(gate(1, 5, weak_off, narrow), weak_off, expected, path, turn, narrow).accepted
 
 
 def test_a_failing_mesh_step_warns_and_the_run_completes(tmp_path):
