@@ -129,6 +129,18 @@ class GraphConfig:
     # ICP fitness (points with a partner) is at most the overlap the pose predicts: a loop closure
     # needs fitness >= this fraction of that overlap (0 disables).
     min_fitness_ratio: float = 0.35
+    # An edge whose pose puts more than this share of a frame's points in space the other frame saw
+    # empty is not an edge (the registration passes poses up to registration.
+    # max_free_space_violation, 0.15, so that a pair can still say what it found); it still counts
+    # against a join it misses. The bound widens for edges under agreement_inliers_ref inliers as
+    # the agreement does (a right weak pose a few degrees off puts points in free space too: the
+    # forced-failure walk's odometry 7-8, 5 inliers, 10 deg off, 12 %; at 5 inliers the bound is
+    # 0.18, over the pair's own 0.15). Of the registered edges of 15 sequences above 0.10, 83 of 91 were
+    # wrong (15 of 21 between 0.08 and 0.10; right odometry up to 0.097). A synthetic walk with
+    # ALIKED (keyframes 23 and 50 see one stretch of a repeating wall, 24, 51 and 78 the next):
+    # odometry 50-51 (82 inliers, 41 cm off, 12 % in free space) and two loop closures that agreed
+    # with it put all three 42 cm off (BENCHMARKS.md, 2026-12-17, late). 1 disables.
+    edge_max_free_space: float = 0.10
     # A loop closure inside a verified chain (frames joined by registered edges, never by guesses)
     # may disagree with the chain only by what its drift explains: base + drift x (path length,
     # accumulated turn) between the two frames. Edges that join two chains must agree with each
@@ -345,6 +357,7 @@ MINIMUMS = {
     "graph.agreement_inliers_ref": 0,
     "graph.join_min_share": 0.0,
     "graph.join_near_factor": 0.0,
+    "graph.edge_max_free_space": 0.0,
     "graph.join_check_frames": 1,
     "graph.join_min_overlap": 0.0,
     "graph.join_max_violation": 0.0,

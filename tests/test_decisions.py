@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from omslam.config import GraphConfig
 from omslam.geometry import make_pose, relative
-from omslam.graph.consensus import links_chain, resolve
+from omslam.graph.consensus import doubtful, links_chain, resolve
 from omslam.graph.filters import Rule, gate
 from omslam.registration.pairwise import PairResult
 
@@ -25,14 +25,18 @@ def _poses(n):
     return [make_pose(Rotation.from_euler("z", 20 * k, degrees=True).as_matrix(), [0.2 * k, 0, 0]) for k in range(n)]
 
 
+def _odometry(P, ks, inliers=100):
+    """Right odometry (k, k + 1) for each k in ``ks``."""
+    return {
+        (k, k + 1): PairResult(k, k + 1, relative(P[k], P[k + 1]), True, inliers={"keypoints": inliers}) for k in ks
+    }
+
+
 def _case(loops, n=6, inliers=50, conf=None):
     """A chain 0..n-2 of odometry edges, keyframe n-1 reached only by ``loops``: pair -> T_ij;
     ``inliers`` for all of them, or a dict pair -> inliers."""
     P = _poses(n)
-    results = {
-        (k, k + 1): PairResult(k, k + 1, relative(P[k], P[k + 1]), True, inliers={"keypoints": 100})
-        for k in range(n - 2)
-    }
+    results = _odometry(P, range(n - 2))
     results[(n - 2, n - 1)] = PairResult(n - 2, n - 1, np.eye(4), False, "no matches")
     for (i, j), T in loops.items():
         count = inliers[(i, j)] if isinstance(inliers, dict) else inliers
@@ -183,10 +187,7 @@ def test_weak_odometry_is_checked_against_the_other_edges():
     between {1, 2} and the rest; 6 of them agree on the cabinet seen from behind (62 % of the
     inliers), the others on other wrong places, so the two stay apart."""
     P = _poses(6)
-    results = {
-        (k, k + 1): PairResult(k, k + 1, relative(P[k], P[k + 1]), True, inliers={"keypoints": 100})
-        for k in (0, 2, 3, 4)
-    }
+    results = _odometry(P, (0, 2, 3, 4))
     results[(1, 2)] = PairResult(1, 2, relative(P[1], P[2]) @ FLIP, True, inliers={"keypoints": 10})
 
     def placed(angle: float) -> np.ndarray:  # where a wrong edge puts chain {2..5} (world frame)
@@ -355,3 +356,55 @@ def test_an_edge_weighs_as_many_inliers_as_carry_it():
     assert (
         abs(_two_routes(GraphConfig(robust="none", edge_inliers_ref=10), 400, 25) - _two_routes(conf, 400, 25)) < 1e-6
     )
+
+
+def test_an_edge_that_puts_much_in_free_space_neither_links_nor_joins():
+    """A synthetic walk with ALIKED past a repeating wall: odometry 50-51 (82 inliers, 41 cm off,
+    12 % of its points in space the other frame saw empty) linked keyframe 51 unchecked, a loop
+    closure onto 51 that agreed with it (14 %) joined, and 51, 24 and 78 all ended 42 cm off. Here
+    keyframe 4 is reached only by such edges: odometry 3-4 and a loop closure 1-4 that agree on a
+    pose 40 cm off. They are refused (Rule.FREE_SPACE) and 4 is unregistered; with the rule off
+    (edge_max_free_space 1) the odometry links 4 where it is not."""
+    P = _poses(5)
+    off = make_pose(np.eye(3), [0.4, 0, 0])
+    results = _odometry(P, range(3))
+    results[(3, 4)] = PairResult(3, 4, relative(P[3], P[4]) @ off, True, inliers={"keypoints": 82}, free_space=0.12)
+    results[(1, 4)] = PairResult(1, 4, relative(P[1], P[4]) @ off, True, inliers={"keypoints": 36}, free_space=0.14)
+    conf = GraphConfig(min_fitness_ratio=0)
+    res = resolve(5, results, {p: gate(p[0], p[1], r, conf) for p, r in results.items()}, conf)
+    assert res.registered == [0, 1, 2, 3]
+    assert all(res.decisions[p].rule is Rule.FREE_SPACE and not res.decisions[p].accepted for p in ((3, 4), (1, 4)))
+    assert res.decisions[(3, 4)].message.startswith("puts 12% of the points in space the other frame saw empty")
+    # a weak right pose a few degrees off puts points in free space too: the bound widens as the
+    # agreement does (sqrt(16 / 5) = 1.8 times 10 % at 5 inliers)
+    weak = PairResult(3, 4, relative(P[3], P[4]), True, inliers={"keypoints": 5}, free_space=0.12)
+    assert doubtful(results[(3, 4)], conf) and not doubtful(weak, conf)
+    conf = GraphConfig(min_fitness_ratio=0, edge_max_free_space=1.0)
+    res = resolve(5, results, {p: gate(p[0], p[1], r, conf) for p, r in results.items()}, conf)
+    assert res.registered == list(range(5)) and res.decisions[(3, 4)].accepted
+
+
+def test_a_doubtful_edge_still_counts_against_a_join_it_misses():
+    """fr3_cabinet58 at stride 3: refusing the doubtful edges outright let a wrong join through
+    (46 cm ATE), because they had been the evidence against it. Keyframe 5 is reached by two edges
+    that agree on the room seen 180 degrees off (30 inliers each): alone they join it there. With
+    two doubtful edges beside them (40 each, each on another placement) the two carry 43 % of the
+    evidence, and 5 stays apart; the doubtful edges are refused for their free space, and so is a
+    doubtful loop closure inside the chain, although it agrees with the chain."""
+    P = _poses(6)
+    turned = make_pose(Rotation.from_euler("z", 90, degrees=True).as_matrix(), [0, 1, 0])
+    flipped = {(2, 5): relative(P[2], P[5]) @ FLIP, (3, 5): relative(P[3], P[5]) @ FLIP}
+    _, res = _case(flipped, inliers=30)
+    assert 5 in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN
+    doubtful = {(1, 5): relative(P[1], P[5]) @ turned, (0, 5): relative(P[0], P[5]), (0, 3): relative(P[0], P[3])}
+    results = _odometry(P, range(4))
+    results[(4, 5)] = PairResult(4, 5, np.eye(4), False, "no matches")
+    results.update({p: PairResult(*p, T, True, inliers={"keypoints": 30}) for p, T in flipped.items()})
+    results.update(
+        {p: PairResult(*p, T, True, inliers={"keypoints": 40}, free_space=0.12) for p, T in doubtful.items()}
+    )
+    conf = GraphConfig(min_fitness_ratio=0)
+    res = resolve(6, results, {p: gate(p[0], p[1], r, conf) for p, r in results.items()}, conf)
+    assert 5 not in res.registered
+    assert all(res.decisions[p].rule is Rule.JOIN_CONTESTED for p in flipped)
+    assert all(res.decisions[p].rule is Rule.FREE_SPACE and not res.decisions[p].accepted for p in doubtful)

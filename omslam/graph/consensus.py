@@ -17,8 +17,10 @@
    ``join_near_factor`` times the allowance count neither way), or whose agreeing edge is one alone
    among others (``join_lone_uncontested``; both ``Rule.JOIN_CONTESTED``: what links them
    disagrees, on one placement or many). Edges agree up to the drift allowance, widened for weak
-   edges (``filters.edge_spread``). Where the frames' depth is at hand (``check``) and
-   ``join_contradicted_share`` is set, the placement a join agrees on must also fit the free space
+   edges (``filters.edge_spread``). An edge whose pose puts more than ``edge_max_free_space`` of
+   a frame in the other's free space (``doubtful``) links and joins nothing and is refused
+   (``Rule.FREE_SPACE``), but counts against a join it misses. Where the frames' depth is at hand
+   (``check``) and ``join_contradicted_share`` is set, the placement a join agrees on must also fit the free space
    of the frames around it (``placement_contradictions``); a contradicted one rejects its edges
    (``Rule.JOIN_CONTRADICTED``) and the two chains' other edges are weighed again.
 4. The registered keyframes are the largest chain. Edges outside it are ``Rule.UNREGISTERED``: a
@@ -168,12 +170,27 @@ def links_chain(d: EdgeDecision, r: PairResult, conf: GraphConfig) -> bool:
     right edge. Checked, weak and right odometry still joins where the other edges agree with it
     (the oscillating 1 Hz sweep's, 11 inliers and 15 cm off, once weak edges widen the agreement:
     ``filters.edge_spread``; BENCHMARKS.md, 2026-12-17, night)."""
+    if doubtful(r, conf):
+        return False
     if r.used_objects:
         return True
     inliers = r.inliers.get("keypoints", 0)
     if d.kind == "odometry":
         return inliers >= conf.odometry_link_min_inliers
     return conf.bridges_link and inliers >= conf.join_single_min_inliers
+
+
+def doubtful(r: PairResult, conf: GraphConfig) -> bool:
+    """Whether an edge's pose puts too much of a frame in the other's free space to be an edge
+    (``edge_max_free_space``). Such an edge is refused, but it still speaks against a join whose
+    placement it misses: two chains that some registrations relate one way and doubtful ones
+    another are not known to lie either way. The bound widens for weak edges as the agreement
+    does (``filters.edge_spread``): a right pose a few degrees off puts points in free space too."""
+    return r.free_space > free_space_bound(r, conf)
+
+
+def free_space_bound(r: PairResult, conf: GraphConfig) -> float:
+    return conf.edge_max_free_space * edge_spread(conf, r)
 
 
 @dataclass
@@ -241,8 +258,11 @@ def _consensus(
         return kept, k
 
     everything = list(range(len(group)))
-    agree, k = largest(everything)
-    rival, _ = largest([m for m in everything if m not in agree])
+    voting = [m for m in everything if not doubtful(results[group[m]], conf)]
+    agree, k = largest(voting)
+    if k < 0:  # only doubtful edges: no placement
+        return Consensus([], np.eye(4), [], [], group[0])
+    rival, _ = largest([m for m in voting if m not in agree])
     near = []
     if conf.join_near_factor > 1:  # the pruned members of the star are near misses too
         near = [m for m in everything if m not in agree and agrees(k, m, conf.join_near_factor)]
@@ -277,7 +297,9 @@ def resolve(
         groups: dict[tuple[int, int], list[Pair]] = {}
         for i, j in pending:
             a, b = int(chains.label[i]), int(chains.label[j])
-            if a == b:
+            if a == b and doubtful(results[(i, j)], conf):
+                decisions[(i, j)] = _refused(decisions[(i, j)], Rule.FREE_SPACE, _doubtful_why(results[(i, j)], conf))
+            elif a == b:
                 path, turn = travel.between(i, j)
                 expected = relative(chains.poses[i], chains.poses[j])
                 decisions[(i, j)] = check_chain(decisions[(i, j)], results[(i, j)], expected, path, turn, conf)
@@ -302,6 +324,8 @@ def resolve(
             if p in agree:
                 message = f"joins two chains ({len(agree)} of {len(group)} edges agree)"
                 decisions[p] = replace(decisions[p], certain=False, rule=Rule.JOIN, message=message)
+            elif doubtful(results[p], conf):
+                decisions[p] = _refused(decisions[p], Rule.FREE_SPACE, _doubtful_why(results[p], conf))
             else:
                 message = f"disagrees with the {len(agree)} edges joining its two chains"
                 decisions[p] = _refused(decisions[p], Rule.JOIN_DISAGREES, message)
@@ -310,6 +334,11 @@ def resolve(
         pending = [p for p in between if p not in joined]
     registered = _largest(chains.label, range(n))
     return Resolution(_outside_unregistered(decisions, registered), registered, chains.poses.copy(), chains)
+
+
+def _doubtful_why(r: PairResult, conf: GraphConfig) -> str:
+    bound = free_space_bound(r, conf)
+    return f"puts {r.free_space:.0%} of the points in space the other frame saw empty (over {bound:.0%})"
 
 
 def _refused(d: EdgeDecision, rule: Rule, message: str) -> EdgeDecision:
@@ -377,6 +406,10 @@ def _best_join(
     for (a, b), group in groups.items():
         found, anchor = _consensus_oriented(group, a, chains, results, travel, conf)
         agree, rival, X = found.agree, found.rival, found.placement
+        doubts = {p: (Rule.FREE_SPACE, _doubtful_why(results[p], conf)) for p in group if doubtful(results[p], conf)}
+        if not agree:
+            unjoined.update(doubts)
+            continue
         support = evidence(agree, results, conf)
         total = evidence([p for p in group if p not in found.near], results, conf)
         lone = agree[0] if len(agree) == 1 else None
@@ -398,6 +431,7 @@ def _best_join(
             unjoined.update({p: (Rule.JOIN_CONTESTED, why) for p in group})
         else:
             scored.append(((len(agree), support, -a, -b), (a, b, group, agree, X, anchor)))
+        unjoined.update(doubts)
     if not scored:
         return None, unjoined
     return max(scored, key=lambda s: s[0])[1], unjoined

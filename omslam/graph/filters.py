@@ -24,6 +24,7 @@ class Rule(StrEnum):
     ODOMETRY = "odometry"
     ODOMETRY_UNCERTAIN = "odometry uncertain"
     ICP_OVERLAP = "ICP fitness vs predicted overlap"
+    FREE_SPACE = "points in the other frame's free space"
     CHAIN_CONSISTENCY = "chain consistency"
     JOIN = "joins two chains"
     JOIN_DISAGREES = "disagrees with the other edges joining two chains"
