@@ -68,3 +68,18 @@ def test_a_keyframe_with_enough_loop_closures_tries_no_more(tmp_path):
     assert budget.summary.registered == len(budget.sequence)
     np.testing.assert_allclose(budget.trajectory.positions, full.trajectory.positions, atol=0.01)
     assert progress.descriptions[-1].endswith(f"{s_budget.loops_skipped} skipped")
+
+
+def test_the_budget_counts_only_loop_closures_that_can_be_edges():
+    """A loop closure that passes its own checks but puts too much in free space (graph.
+    edge_max_free_space) is refused by the graph, so it does not use up a keyframe's budget."""
+    from omslam.config import GraphConfig
+    from omslam.pipeline.run import passes
+    from omslam.registration.pairwise import PairResult
+
+    conf = GraphConfig(min_fitness_ratio=0)
+    T = np.eye(4)
+    T[0, 3] = 0.5
+    assert passes(0, 5, PairResult(0, 5, T, True, inliers={"keypoints": 80}, free_space=0.02), conf)
+    assert not passes(0, 5, PairResult(0, 5, T, True, inliers={"keypoints": 80}, free_space=0.12), conf)
+    assert not passes(0, 5, PairResult(0, 5, T, False, "no matches"), conf)

@@ -23,7 +23,16 @@ import numpy as np
 from ..config import FeatureConfig, GraphConfig, RegistrationConfig, RunConfig
 from ..data.frame import Sequence
 from ..errors import ConfigError, InputError
-from ..graph.consensus import CHAIN_KINDS, Chains, FreeSpaceCheck, Resolution, after_backend, build_chains, resolve
+from ..graph.consensus import (
+    CHAIN_KINDS,
+    Chains,
+    FreeSpaceCheck,
+    Resolution,
+    after_backend,
+    build_chains,
+    doubtful,
+    resolve,
+)
 from ..graph.filters import EdgeDecision, Rule, gate, rejected_by_gnc
 from ..graph.information import edge_information, inlier_weight
 from ..graph.pairs import (
@@ -202,13 +211,19 @@ def register_loops(
         for i, j in pairs:
             if passed >= conf.loop_enough:
                 skipped.append((i, j))
-            elif gate(i, j, reg(i, j, "loop"), conf).accepted:
+            elif passes(i, j, reg(i, j, "loop"), conf):
                 passed += 1
             progress.advance(task)
         passed_all += passed
         # The bar's total counts skipped pairs too, so its time left holds; the text says which is which.
         progress.update(task, description=f"loop closures: {passed_all} passed, {len(skipped)} skipped")
     return skipped
+
+
+def passes(i: int, j: int, r: PairResult, conf: GraphConfig) -> bool:
+    """Whether a loop closure passed its own checks (``gate``) and can be an edge at all (not
+    ``doubtful``): what the loop budget counts."""
+    return gate(i, j, r, conf).accepted and not doubtful(r, conf)
 
 
 def edge_of(d: EdgeDecision, r: PairResult, conf: GraphConfig) -> Edge:
