@@ -1,7 +1,7 @@
 """Wide gaps between keyframes: ATE, registered keyframes and the edge-decision confusion table
 (benchmarks/edge_decisions.py) on fr3_cabinet58 at several strides, fr1_desk9, and synthetic
 fast-rotation (sweep) and walking sequences at 1 Hz and 0.5 Hz; ``--only heldout`` runs four more
-synthetic sequences not used to tune the decisions; ``--only walk-1hz-100`` a 100-keyframe walk.
+synthetic sequences not used to tune the decisions; ``--only walk-1hz-100,walk-1hz-200`` a longer walk.
 
     python3 benchmarks/wide_gaps.py --work /tmp/omslam-gaps [--code DIR] [--label after]
         [--matcher aliked] [--only cab58-s2,sweep-1hz | heldout]
@@ -72,10 +72,11 @@ HELD_OUT = {
         1,
     ),
 }
-# The first 100 keyframes of benchmarks/scaling.py's walk (0.3 m/s, 1 Hz, 640 x 480), where ALIKED
-# was 3 times less accurate than SIFT (BENCHMARKS.md, 2026-12-14); about 8 minutes from scratch.
+# The first 100 and 200 keyframes of benchmarks/scaling.py's walk (0.3 m/s, 1 Hz, 640 x 480), where ALIKED
+# was 3 times less accurate than SIFT (BENCHMARKS.md, 2026-12-14); about 8 and 20 minutes from scratch.
 LONG = {
     "walk-1hz-100": (["--path", "walk", "--speed", "0.3", "--fps", "1", "--frames", "100", "--scene-seed", "7"], 1),
+    "walk-1hz-200": (["--path", "walk", "--speed", "0.3", "--fps", "1", "--frames", "200", "--scene-seed", "7"], 1),
 }
 SEQUENCES.update(HELD_OUT)
 SEQUENCES.update(LONG)
@@ -105,7 +106,7 @@ def main():
     ap.add_argument("--label", default="after")
     ap.add_argument("--matcher", default="aliked")
     default = ",".join(k for k in SEQUENCES if k not in HELD_OUT and k not in LONG)
-    ap.add_argument("--only", default=default, help="names, or heldout (walk-1hz-100 only when named)")
+    ap.add_argument("--only", default=default, help="names, or heldout (walk-1hz-100, -200 only when named)")
     ap.add_argument("--tum", type=Path, default=TUM, help="the folder of the TUM sequences")
     ap.add_argument("--reuse", default="", help="labels whose run folders to copy (pairs cached)")
     ap.add_argument("--config", type=Path, default=None, help="a YAML of settings for every run")
