@@ -135,11 +135,11 @@ class GraphConfig:
     # against a join it misses. The bound widens for edges under agreement_inliers_ref inliers as
     # the agreement does (a right weak pose a few degrees off puts points in free space too: the
     # forced-failure walk's odometry 7-8, 5 inliers, 10 deg off, 12 %; at 5 inliers the bound is
-    # 0.18, over the pair's own 0.15). Of the registered edges of 15 sequences above 0.10, 83 of 91 were
-    # wrong (15 of 21 between 0.08 and 0.10; right odometry up to 0.097). A synthetic walk with
-    # ALIKED (keyframes 23 and 50 see one stretch of a repeating wall, 24, 51 and 78 the next):
-    # odometry 50-51 (82 inliers, 41 cm off, 12 % in free space) and two loop closures that agreed
-    # with it put all three 42 cm off (BENCHMARKS.md, 2026-12-17, late). 1 disables.
+    # 0.18, over the pair's own 0.15). Of the registered edges of 15 sequences above 0.10, 83 of
+    # 91 were wrong (15 of 21 between 0.08 and 0.10; right odometry up to 0.097). A synthetic walk
+    # with ALIKED (keyframes 23 and 50 see one stretch of a repeating wall, 24, 51 and 78 the
+    # next): odometry 50-51 (82 inliers, 41 cm off, 12 % in free space) and two loop closures that
+    # agreed with it put all three 42 cm off (BENCHMARKS.md, 2026-12-17, late). 1 disables.
     edge_max_free_space: float = 0.10
     # A loop closure inside a verified chain (frames joined by registered edges, never by guesses)
     # may disagree with the chain only by what its drift explains: base + drift x (path length,

@@ -20,9 +20,10 @@
    edges (``filters.edge_spread``). An edge whose pose puts more than ``edge_max_free_space`` of
    a frame in the other's free space (``doubtful``) links and joins nothing and is refused
    (``Rule.FREE_SPACE``), but counts against a join it misses. Where the frames' depth is at hand
-   (``check``) and ``join_contradicted_share`` is set, the placement a join agrees on must also fit the free space
-   of the frames around it (``placement_contradictions``); a contradicted one rejects its edges
-   (``Rule.JOIN_CONTRADICTED``) and the two chains' other edges are weighed again.
+   (``check``) and ``join_contradicted_share`` is set, the placement a join agrees on must also
+   fit the free space of the frames around it (``placement_contradictions``); a contradicted one
+   rejects its edges (``Rule.JOIN_CONTRADICTED``) and the two chains' other edges are weighed
+   again.
 4. The registered keyframes are the largest chain. Edges outside it are ``Rule.UNREGISTERED``: a
    keyframe no verified edge reaches is reported, never placed by a motion model. After the back
    end, so is one whose edges it all turned down (``after_backend``).
