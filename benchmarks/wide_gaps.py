@@ -73,7 +73,8 @@ HELD_OUT = {
     ),
 }
 # The first 100 and 200 keyframes of benchmarks/scaling.py's walk (0.3 m/s, 1 Hz, 640 x 480), where ALIKED
-# was 3 times less accurate than SIFT (BENCHMARKS.md, 2026-12-14); about 8 and 20 minutes from scratch.
+# was 3 times less accurate than SIFT (BENCHMARKS.md, 2026-12-14); 8 minutes from scratch for 100
+# keyframes, 34 for 200 (the latter beside other jobs).
 LONG = {
     "walk-1hz-100": (["--path", "walk", "--speed", "0.3", "--fps", "1", "--frames", "100", "--scene-seed", "7"], 1),
     "walk-1hz-200": (["--path", "walk", "--speed", "0.3", "--fps", "1", "--frames", "200", "--scene-seed", "7"], 1),

@@ -32,15 +32,17 @@ def _odometry(P, ks, inliers=100):
     }
 
 
-def _case(loops, n=6, inliers=50, conf=None):
+def _case(loops, n=6, inliers=50, conf=None, free_space=None):
     """A chain 0..n-2 of odometry edges, keyframe n-1 reached only by ``loops``: pair -> T_ij;
-    ``inliers`` for all of them, or a dict pair -> inliers."""
+    ``inliers`` for all of them, or a dict pair -> inliers; ``free_space``: pair -> the share of
+    points its pose puts in the other frame's free space (0 where not given)."""
     P = _poses(n)
     results = _odometry(P, range(n - 2))
     results[(n - 2, n - 1)] = PairResult(n - 2, n - 1, np.eye(4), False, "no matches")
     for (i, j), T in loops.items():
         count = inliers[(i, j)] if isinstance(inliers, dict) else inliers
-        results[(i, j)] = PairResult(i, j, T, True, inliers={"keypoints": count})
+        fs = (free_space or {}).get((i, j), 0.0)
+        results[(i, j)] = PairResult(i, j, T, True, inliers={"keypoints": count}, free_space=fs)
     conf = conf or GraphConfig(min_fitness_ratio=0)
     gated = {p: gate(p[0], p[1], r, conf) for p, r in results.items()}
     return P, resolve(n, results, gated, conf)
@@ -408,3 +410,17 @@ def test_a_doubtful_edge_still_counts_against_a_join_it_misses():
     assert 5 not in res.registered
     assert all(res.decisions[p].rule is Rule.JOIN_CONTESTED for p in flipped)
     assert all(res.decisions[p].rule is Rule.FREE_SPACE and not res.decisions[p].accepted for p in doubtful)
+
+
+def test_a_doubtful_edge_that_agrees_with_a_join_is_still_no_edge():
+    """Two right loop closures join keyframe 5; a third, right too but doubtful (12 % in free
+    space), agrees with them: the join stands, and the doubtful one is refused for its free space,
+    not as disagreeing and not as a member of the join."""
+    P = _poses(6)
+    loops = {(2, 5): relative(P[2], P[5]), (3, 5): relative(P[3], P[5]), (0, 5): relative(P[0], P[5])}
+    counts = {(2, 5): 100, (3, 5): 100, (0, 5): 40}
+    _, res = _case(loops, inliers=counts, free_space={(0, 5): 0.12})
+    assert 5 in res.registered and all(res.decisions[p].rule is Rule.JOIN for p in ((2, 5), (3, 5)))
+    assert res.decisions[(0, 5)].rule is Rule.FREE_SPACE and not res.decisions[(0, 5)].accepted
+    _, res = _case(loops, inliers=counts)
+    assert res.decisions[(0, 5)].rule is Rule.JOIN and "3 of 3" in res.decisions[(0, 5)].message
