@@ -99,6 +99,32 @@ def test_gauss_newton_converges_from_perturbed_start(rotation):
     assert dt < 0.3 and dr < 0.1
 
 
+@pytest.mark.parametrize("rotation", ["euler", "lie"])
+def test_closed_form_jacobians_equal_autodiff(rotation):
+    """The keypoint and object blocks' own Jacobians, which the solver uses, against forward-mode
+    autodiff of their residuals, away from the start (updated variables, some points inactive,
+    a negative scale) so that no term vanishes by accident."""
+    from torch.func import jacfwd
+
+    rng = np.random.default_rng(7)
+    prob = Problem()
+    prob.add_variable("camera", PoseVariable(random_pose(2, angle=40), rotation))
+    prob.add_variable("object0", ObjectVariable(random_pose(3, angle=70), np.array([0.6, -0.4, 0.9]), rotation))
+    kp = KeypointBlock(scene_points(30, 2), scene_points(30, 3))
+    obj = ObjectBlock(*(rng.uniform(-1, 1, (k, 3)) for k in (12, 12, 9, 9)), "object0", weight=0.3)
+    for b in (kp, obj):
+        prob.add_block(b)
+        b.active[::4] = False
+    for v in prob.variables.values():
+        v.update(rng.normal(scale=0.2, size=v.dim))
+    slices, n = prob._slices()
+    autodiff = jacfwd(lambda d: prob.residual_vector(d, slices))(torch.zeros(n, dtype=torch.float64))
+    closed = prob.jacobian(slices, n)
+    assert closed.shape == autodiff.shape == (3 * (22 + 15), 15)
+    assert float(autodiff.abs().max(dim=0).values.min()) > 0  # every column is exercised
+    torch.testing.assert_close(closed, autodiff, rtol=1e-10, atol=1e-12)
+
+
 def test_keypoint_tightening_removes_matches_a_few_centimetres_off_and_leaves_object_points():
     """A quarter of the matches 3.5 cm off in one direction (a repeated texture, a keypoint on an
     edge): under the shared 5 cm cut they pull the pose; the keypoint-only 3 and 2 cm steps remove

@@ -1,8 +1,12 @@
 """The joint registration energy and its Levenberg-Marquardt solver.
 
 Variables live on manifolds and are updated through a local parameter vector; residual blocks
-are functions of the variables. Jacobians come from torch's forward-mode autodiff, so a new block
-(the object term, with 9-DoF object variables) is a new class, not a new solver.
+are functions of the variables. A block's Jacobian is its own closed form where it has one
+(``jacobian``: the keypoint and object terms, through each variable's derivative at the update
+0), else torch's forward-mode autodiff of its residuals, so a new block is a new class, not a new
+solver. Autodiff of these small problems costs about 4 ms per iteration in per-operation overhead
+(a third of a pair's registration time on 2 cores); the closed forms are a fraction of that and
+agree with autodiff to rounding (tests/test_registration.py, BENCHMARKS.md 2026-12-18).
 
 Frame i is the identity; the camera variable ``"camera"`` is T_ij, mapping frame-j points into i.
 """
@@ -62,6 +66,31 @@ def euler_xyz(angles: torch.Tensor) -> torch.Tensor:
     return Rx @ Ry @ Rz
 
 
+def _axis_rotations(angles: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """[(R_axis, dR_axis / d angle)] for x, y, z: the factors of euler_xyz and their derivatives."""
+    out = []
+    for axis, angle in enumerate(angles):
+        c, s = torch.cos(angle), torch.sin(angle)
+        R, dR = torch.eye(3, dtype=angles.dtype), torch.zeros(3, 3, dtype=angles.dtype)
+        u, v = [(1, 2), (0, 2), (0, 1)][axis]
+        # Ry's sine sits on the other side of the diagonal (R = [[c, 0, s], [0, 1, 0], [-s, 0, c]]).
+        sign = -1.0 if axis == 1 else 1.0
+        R[u, u], R[u, v], R[v, u], R[v, v] = c, -sign * s, sign * s, c
+        dR[u, u], dR[u, v], dR[v, u], dR[v, v] = -s, -sign * c, sign * c, -s
+        out.append((R, dR))
+    return out
+
+
+def _rotation_jacobian(R: torch.Tensor, angles: torch.Tensor, rotation: str) -> torch.Tensor:
+    """[3 x 3 x 3] dR / d(rotation update) at the update 0: the pose's R for ``lie``
+    (R <- exp(w) R), R = euler_xyz(angles) for ``euler``."""
+    if rotation == "lie":
+        basis = torch.eye(3, dtype=R.dtype)
+        return torch.stack([_skew(basis[k]) @ R for k in range(3)], dim=-1)
+    (Rx, dRx), (Ry, dRy), (Rz, dRz) = _axis_rotations(angles)
+    return torch.stack([dRx @ Ry @ Rz, Rx @ dRy @ Rz, Rx @ Ry @ dRz], dim=-1)
+
+
 def matrix_to_euler_xyz(R: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
@@ -87,6 +116,14 @@ class PoseVariable:
         if self.rotation == "lie":
             return so3_exp(d[:3]) @ self.R, self.t + d[3:]
         return euler_xyz(self.angles + d[:3]), self.t + d[3:]
+
+    def jacobian(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(dR [3 x 3 x 6], dt [3 x 6]): how ``at(d)`` changes with d at d = 0."""
+        dR = torch.zeros(3, 3, self.dim, dtype=DTYPE)
+        dR[:, :, :3] = _rotation_jacobian(self.R, self.angles, self.rotation)
+        dt = torch.zeros(3, self.dim, dtype=DTYPE)
+        dt[:, 3:] = torch.eye(3, dtype=DTYPE)
+        return dR, dt
 
     def update(self, d: np.ndarray) -> None:
         step = torch.as_tensor(d, dtype=DTYPE)
@@ -122,6 +159,16 @@ class ObjectVariable:
     def at(self, d: torch.Tensor):
         R, t = self.pose.at(d[:6])
         return R, t, self.s + d[6:]
+
+    def jacobian(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(dR [3 x 3 x 9], dt [3 x 9], ds [3 x 9]): how ``at(d)`` changes with d at d = 0."""
+        dR6, dt6 = self.pose.jacobian()
+        dR = torch.zeros(3, 3, self.dim, dtype=DTYPE)
+        dt = torch.zeros(3, self.dim, dtype=DTYPE)
+        ds = torch.zeros(3, self.dim, dtype=DTYPE)
+        dR[:, :, :6], dt[:, :6] = dR6, dt6
+        ds[:, 6:] = torch.eye(3, dtype=DTYPE)
+        return dR, dt, ds
 
     def update(self, d) -> None:
         d = torch.as_tensor(d, dtype=DTYPE)
@@ -180,12 +227,34 @@ class ObjectBlock:
         target = torch.where(self.in_j[:, None], self.d @ R_c.T + t_c, self.d)
         return model - target
 
-    def residuals(self, values: dict) -> torch.Tensor:
-        diff = self._diff(values)
+    def _coefficients(self) -> torch.Tensor:
+        """[K x 1] weight x c_w of every point."""
         n_i = max(int((self.active & ~self.in_j).sum()), 1)
         n_j = max(int((self.active & self.in_j).sum()), 1)
-        c = torch.where(self.in_j, 1.0 / np.sqrt(n_j), 1.0 / np.sqrt(n_i))[:, None]
-        return (self.weight * c * diff)[self.active].reshape(-1)
+        return self.weight * torch.where(self.in_j, 1.0 / np.sqrt(n_j), 1.0 / np.sqrt(n_i))[:, None]
+
+    def residuals(self, values: dict) -> torch.Tensor:
+        return (self._coefficients() * self._diff(values))[self.active].reshape(-1)
+
+    def jacobian(self, values: dict, derivatives: dict, slices: dict, n: int) -> torch.Tensor:
+        """[rows of ``residuals`` x n] at the update 0; ``derivatives``: each variable's ``jacobian()``."""
+        R_o, _, s_o = values[self.variable]
+        dR_o, dt_o, ds_o = derivatives[self.variable]
+        dR_c, dt_c = derivatives[self.camera]
+        act = self.active
+        x, d, in_j = self.x[act], self.d[act], self.in_j[act]
+        c = self._coefficients()[act][:, :, None]
+        # model_a = sum_b R_o[a, b] |s_b| x_b + t_o[a]; target = R_c d + t_c for frame j's points.
+        d_model = (
+            torch.einsum("nb,abk->nak", x * torch.abs(s_o), dR_o)
+            + dt_o
+            + torch.einsum("ab,nb,bk->nak", R_o, x * torch.sign(s_o), ds_o)
+        )
+        d_target = (torch.einsum("nb,abk->nak", d, dR_c) + dt_c) * in_j[:, None, None]
+        J = torch.zeros(3 * len(x), n, dtype=DTYPE)
+        J[:, slices[self.variable]] = (c * d_model).reshape(-1, d_model.shape[-1])
+        J[:, slices[self.camera]] -= (c * d_target).reshape(-1, d_target.shape[-1])
+        return J
 
     def errors(self, values: dict) -> torch.Tensor:
         return torch.linalg.norm(self._diff(values), dim=1)
@@ -219,6 +288,15 @@ class KeypointBlock:
         n = max(int(self.active.sum()), 1)
         diff = self._diff(values)[self.active]
         return (self.weight / n) * diff.reshape(-1)
+
+    def jacobian(self, values: dict, derivatives: dict, slices: dict, n: int) -> torch.Tensor:
+        """[rows of ``residuals`` x n] at the update 0; ``derivatives``: each variable's ``jacobian()``."""
+        dR, dt = derivatives[self.camera]
+        p = self.p_j[self.active]
+        w = self.weight / max(len(p), 1)
+        J = torch.zeros(3 * len(p), n, dtype=DTYPE)
+        J[:, slices[self.camera]] = w * (torch.einsum("nb,abk->nak", p, dR) + dt).reshape(-1, dR.shape[-1])
+        return J
 
     def errors(self, values: dict) -> torch.Tensor:
         """[N] metric error of every correspondence (also inactive ones)."""
@@ -271,6 +349,20 @@ class Problem:
         r = self.residual_vector(torch.zeros(n, dtype=DTYPE), slices)
         return float((r * r).sum())
 
+    def jacobian(self, slices, n: int) -> torch.Tensor:
+        """[residuals x n] d residual_vector / d update at the update 0: each block's closed form
+        where it has one, forward-mode autodiff for the others."""
+        zero = torch.zeros(n, dtype=DTYPE)
+        values = self._values(zero, slices)
+        derivatives = {name: v.jacobian() for name, v in self.variables.items()}
+        parts = []
+        for b in self.blocks:
+            if hasattr(b, "jacobian"):
+                parts.append(b.jacobian(values, derivatives, slices, n))
+            else:
+                parts.append(jacfwd(lambda d, b=b: b.residuals(self._values(d, slices)))(zero))
+        return torch.cat(parts) if parts else torch.zeros(0, n, dtype=DTYPE)
+
     def current_values(self) -> dict:
         slices, n = self._slices()
         return self._values(torch.zeros(n, dtype=DTYPE), slices)
@@ -284,7 +376,7 @@ class Problem:
         converged = False
         it = 0
         for it in range(1, iterations + 1):  # noqa: B007 (it is reported after the loop)
-            J = jacfwd(lambda d: self.residual_vector(d, slices))(zero)
+            J = self.jacobian(slices, n)
             JtJ = J.T @ J
             g = J.T @ r
             A = JtJ + lam * torch.diag(torch.clamp(torch.diagonal(JtJ), min=1e-12))
