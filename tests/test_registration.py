@@ -215,25 +215,6 @@ def prepared(frame, extractor="aliked", conf=None):
     return prepare_frame(frame, extract(frame.color, FeatureConfig(extractor)), conf)
 
 
-def test_channels_last_on_the_cpu_finds_the_keypoints_of_the_plain_layout(fr1):
-    """The extractor runs channels_last on the CPU for speed (features.extract._placed); the
-    network in torch's plain layout, on the same image, finds the same keypoints."""
-    import copy
-    import importlib
-
-    ext = importlib.import_module("omslam.features.extract")
-    color = fr1[2].color
-    mine = extract(color, FeatureConfig("aliked"))
-    placed = ext._aliked("aliked-n16", 1024, 0.01, 2)
-    assert next(placed.parameters()).is_contiguous(memory_format=torch.channels_last)
-    plain = copy.deepcopy(placed).to(memory_format=torch.contiguous_format)
-    with torch.inference_mode():
-        f = plain(torch.from_numpy(color).permute(2, 0, 1)[None].float().div(255.0).contiguous())[0]
-    assert len(mine) == len(f.keypoints) > 500
-    np.testing.assert_allclose(mine.keypoints, f.keypoints.numpy(), atol=1e-3)
-    np.testing.assert_allclose(mine.descriptors, f.descriptors.numpy(), atol=1e-4)
-
-
 @pytest.mark.parametrize("extractor", ["aliked", "sift"])
 def test_fr1_desk_pair_matches_ground_truth(fr1, extractor):
     a, b = fr1[0], fr1[4]

@@ -63,15 +63,6 @@ def device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def _placed(net: torch.nn.Module) -> torch.nn.Module:
-    """The network in eval mode on ``device()``. On the CPU its weights (and ``_to_tensor``'s
-    images) are channels_last: oneDNN's convolutions run faster on that layout (ALIKED on a
-    640 x 480 frame 0.65 -> 0.40 s on 2 cores, DISK 1.83 -> 1.65 s) and find the same keypoints
-    (within 1e-4 px, same order; BENCHMARKS.md, 2026-12-18)."""
-    net = net.eval().to(device())
-    return net.to(memory_format=torch.channels_last) if device().type == "cpu" else net
-
-
 @functools.lru_cache(maxsize=4)
 def _aliked(model: str, max_keypoints: int, detection_threshold: float, nms_radius: int):
     from kornia.feature import ALIKED
@@ -88,7 +79,7 @@ def _aliked(model: str, max_keypoints: int, detection_threshold: float, nms_radi
     bad = [k for k in missing if k != "dkd.hw_grid"] + list(unexpected)
     if bad:
         raise InputError(weight_file(f"{model}.pth"), f"ALIKED weights do not fit the network: {bad[:5]}")
-    return _placed(net)
+    return net.eval().to(device())
 
 
 @functools.lru_cache(maxsize=1)
@@ -98,13 +89,12 @@ def _disk():
     net = DISK()
     state = torch.load(weight_file("disk-depth-save.pth"), map_location="cpu", weights_only=True)
     net.load_state_dict(state["extractor"], strict=True)
-    return _placed(net)
+    return net.eval().to(device())
 
 
 def _to_tensor(color: np.ndarray) -> torch.Tensor:
-    """[H x W x 3] uint8 RGB -> [1 x 3 x H x W] float in [0, 1] (channels_last on the CPU, as ``_placed``)."""
-    image = torch.from_numpy(color).permute(2, 0, 1)[None].float().div(255.0).to(device())
-    return image.contiguous(memory_format=torch.channels_last) if image.device.type == "cpu" else image
+    """[H x W x 3] uint8 RGB -> [1 x 3 x H x W] float in [0, 1]."""
+    return torch.from_numpy(color).permute(2, 0, 1)[None].float().div(255.0).to(device())
 
 
 def _empty(w: int, h: int, dim: int) -> Features:
