@@ -124,6 +124,15 @@ def test_closed_form_jacobians_equal_autodiff(rotation):
     assert float(autodiff.abs().max(dim=0).values.min()) > 0  # every column is exercised
     torch.testing.assert_close(closed, autodiff, rtol=1e-10, atol=1e-12)
 
+    class ResidualsOnly:  # a block without a closed form: the solver differentiates it itself
+        name, reject_floor = "keypoints", 0.0
+
+        def __init__(self, block):
+            self.residuals = block.residuals
+
+    prob.blocks = [ResidualsOnly(kp), obj]
+    torch.testing.assert_close(prob.jacobian(slices, n), closed, rtol=1e-10, atol=1e-12)
+
 
 def test_keypoint_tightening_removes_matches_a_few_centimetres_off_and_leaves_object_points():
     """A quarter of the matches 3.5 cm off in one direction (a repeated texture, a keypoint on an

@@ -5,7 +5,7 @@ are functions of the variables. A block's Jacobian is its own closed form where 
 (``jacobian``: the keypoint and object terms, through each variable's derivative at the update
 0), else torch's forward-mode autodiff of its residuals, so a new block is a new class, not a new
 solver. Autodiff of these small problems costs about 4 ms per iteration in per-operation overhead
-(a third of a pair's registration time on 2 cores); the closed forms are a fraction of that and
+(a quarter of a registered pair's time on 2 cores); the closed forms are a fraction of that and
 agree with autodiff to rounding (tests/test_registration.py, BENCHMARKS.md 2026-12-18).
 
 Frame i is the identity; the camera variable ``"camera"`` is T_ij, mapping frame-j points into i.
