@@ -192,15 +192,18 @@ class GraphConfig:
     # nearest where the join puts it. A frame pair the placement predicts to overlap by
     # join_min_overlap contradicts it when more than join_max_violation of its points land in
     # space the other frame saw empty; a placement that at least 2 pairs and
-    # join_contradicted_share of the overlapping ones contradict is refused (0, the default,
-    # disables; the wide-gap settings use 0.25: on weak SIFT chains it refused right joins). The
+    # join_contradicted_share of the overlapping ones contradict is refused (0 disables). The
     # bound is looser than a pair's own (0.15): chain poses before the back end carry the drift of
     # weak edges, and a right placement 9 cm / 5 deg off reached 0.20 on a synthetic walk, where a
-    # wrong one (180 degrees off) had 20 of 51 overlapping pairs over 0.25 (BENCHMARKS.md).
+    # wrong one (180 degrees off) had 20 of 51 overlapping pairs over 0.25 (BENCHMARKS.md). It
+    # widens for weak joins as the agreement does (filters.edge_spread over the join's edges):
+    # unwidened it refused the right odometry 7-8 (5 inliers, 10 deg off) of a walk with forced
+    # odometry failures. The default since a noise-level change of the features let two wrong
+    # edges (179 deg off, the symmetric room) join on the 0.5 Hz walk (BENCHMARKS.md, 2026-12-18).
     join_check_frames: int = 8
     join_min_overlap: float = 0.3
     join_max_violation: float = 0.25
-    join_contradicted_share: float = 0.0
+    join_contradicted_share: float = 0.25
     # Global refinement after the pose graph (graph.refine): every pose and a landmark per keypoint
     # track over the matches behind the accepted edges, each observation robust: pixel noise on u, v;
     # depth noise refine_depth_sigma at 1 m, growing with depth^2. The first solve is Huber (from

@@ -120,9 +120,6 @@ def _bridged(bridge_inliers: int, wrong: bool = True, loops: bool = True, conf: 
     return P, resolve(8, results, gated, conf, check)
 
 
-WIDE_GAPS = dict(join_contradicted_share=0.25)  # benchmarks/configs/wide_gaps.yaml
-
-
 def test_a_weak_wrong_bridge_is_checked_not_trusted():
     """The 0.5 Hz walk's failure: a bridge with 5 inliers, 180 degrees off, used to join two chains
     unchecked; the right loop closures were then judged against it and rejected."""
@@ -164,7 +161,7 @@ def test_a_join_that_free_space_contradicts_is_refused():
         off = np.linalg.norm(T_ij[:3, 3] - relative(P[i], P[j])[:3, 3])
         return Projection(0.8, 0.5 if off > 0.5 else 0.0)
 
-    conf = GraphConfig(min_fitness_ratio=0, **WIDE_GAPS)
+    conf = GraphConfig(min_fitness_ratio=0)
     _, res = _bridged(40, loops=False, check=check, conf=conf)
     assert res.decisions[(3, 5)].rule is Rule.JOIN_CONTRADICTED and not res.decisions[(3, 5)].accepted
     assert len(res.registered) == 4
@@ -178,9 +175,27 @@ def test_a_join_that_free_space_contradicts_is_refused():
     # a refused placement gives way to the next: the right loop closures join the chains
     _, res = _bridged(40, check=check, conf=conf)
     assert res.registered == list(range(8)) and res.decisions[(3, 5)].rule is Rule.JOIN_DISAGREES
-    # off by default (join_contradicted_share 0): on weak SIFT chains it refused right joins
-    _, res = _bridged(40, loops=False, check=check, conf=GraphConfig(min_fitness_ratio=0, bridges_link=False))
-    assert res.decisions[(3, 5)].rule is Rule.JOIN
+    # on by default
+    _, res = _bridged(40, loops=False, check=check, conf=GraphConfig(min_fitness_ratio=0))
+    assert res.decisions[(3, 5)].rule is Rule.JOIN_CONTRADICTED
+
+
+def test_a_weak_join_may_put_more_points_in_free_space():
+    """A right placement from weak edges is imprecise, and the chain poses around it too: the
+    forced-failure walk's right odometry 7-8 (5 inliers, 10 deg off) put 3 of 9 frame pairs over
+    0.25. The bound widens as the agreement does (sqrt(16 / inliers), averaged over the join's
+    edges): a right bridge whose placement leaves 35 % of every frame pair's points in free space
+    joins at 5 inliers (bound 0.45) and is refused at 40 (0.25). Test double of the projection as above."""
+    from omslam.registration.verify import Projection
+
+    def imprecise(i, j, T_ij):
+        return Projection(0.8, 0.35)
+
+    conf = GraphConfig(min_fitness_ratio=0, join_single_min_inliers=0)
+    _, res = _bridged(5, wrong=False, loops=False, check=imprecise, conf=conf)
+    assert res.decisions[(3, 5)].rule is Rule.JOIN and len(res.registered) == 8
+    _, res = _bridged(40, wrong=False, loops=False, check=imprecise, conf=conf)
+    assert res.decisions[(3, 5)].rule is Rule.JOIN_CONTRADICTED and len(res.registered) == 4
 
 
 def test_weak_odometry_is_checked_against_the_other_edges():

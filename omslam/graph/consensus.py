@@ -21,9 +21,9 @@
    a frame in the other's free space (``doubtful``) links and joins nothing and is refused
    (``Rule.FREE_SPACE``), but counts against a join it misses. Where the frames' depth is at hand
    (``check``) and ``join_contradicted_share`` is set, the placement a join agrees on must also
-   fit the free space of the frames around it (``placement_contradictions``); a contradicted one
-   rejects its edges (``Rule.JOIN_CONTRADICTED``) and the two chains' other edges are weighed
-   again.
+   fit the free space of the frames around it (``placement_contradictions``, the bound widened
+   by the join's ``edge_spread``); a contradicted one rejects its edges
+   (``Rule.JOIN_CONTRADICTED``) and the two chains' other edges are weighed again.
 4. The registered keyframes are the largest chain. Edges outside it are ``Rule.UNREGISTERED``: a
    keyframe no verified edge reaches is reported, never placed by a motion model. After the back
    end, so is one whose edges it all turned down (``after_backend``).
@@ -315,7 +315,8 @@ def resolve(
                 decisions[p] = _refused(decisions[p], rule, why)
             break
         a, b, group, agree, X, (i, j, T_ij) = best
-        contradiction = _contradiction(chains, a, b, X, len(agree), check, conf)
+        spread = edge_spread(conf, *(results[p] for p in agree))
+        contradiction = _contradiction(chains, a, b, X, len(agree), spread, check, conf)
         if contradiction is not None:
             refused = set(agree)
             decisions.update({p: _refused(decisions[p], Rule.JOIN_CONTRADICTED, contradiction) for p in refused})
@@ -347,13 +348,20 @@ def _refused(d: EdgeDecision, rule: Rule, message: str) -> EdgeDecision:
 
 
 def _contradiction(
-    chains: Chains, a: int, b: int, X: np.ndarray, n_edges: int, check: FreeSpaceCheck | None, conf: GraphConfig
+    chains: Chains,
+    a: int,
+    b: int,
+    X: np.ndarray,
+    n_edges: int,
+    spread: float,
+    check: FreeSpaceCheck | None,
+    conf: GraphConfig,
 ) -> str | None:
     """Why free space refuses chain b at X in chain a, or None (also without ``check``, or with
     ``join_contradicted_share`` 0)."""
     if check is None or conf.join_contradicted_share <= 0:
         return None
-    bad, overlapping = placement_contradictions(chains, a, b, X, check, conf)
+    bad, overlapping = placement_contradictions(chains, a, b, X, check, conf, conf.join_max_violation * spread)
     if bad >= 2 and bad >= conf.join_contradicted_share * overlapping:
         pairs = f"{bad} of {overlapping} overlapping frame pairs"
         return f"free space contradicts where its {n_edges} edges put the two chains ({pairs})"
@@ -439,11 +447,12 @@ def _best_join(
 
 
 def placement_contradictions(
-    chains: Chains, a: int, b: int, X: np.ndarray, check: FreeSpaceCheck, conf: GraphConfig
+    chains: Chains, a: int, b: int, X: np.ndarray, check: FreeSpaceCheck, conf: GraphConfig, max_violation: float
 ) -> tuple[int, int]:
-    """(frame pairs that contradict, frame pairs predicted to overlap) if chain b lies at X in
-    chain a: up to ``join_check_frames`` frames of the smaller chain, spread over it, each against
-    as many frames of the other, nearest where X puts them. The edges that proposed X passed their
+    """(frame pairs that put over ``max_violation`` of their points in free space, frame pairs
+    predicted to overlap) if chain b lies at X in chain a: up to ``join_check_frames`` frames of
+    the smaller chain, spread over it, each against as many frames of the other, nearest where X
+    puts them. The edges that proposed X passed their
     own free-space check; a wrong placement shows in the frames around them. On the 0.5 Hz walk a
     bridge of 30 inliers, 180 degrees off, put 8 keyframes where 34 of 51 overlapping frame pairs
     contradict it. A symmetric cabinet seen from behind is not caught (fr3_cabinet58 at stride 4:
@@ -462,7 +471,7 @@ def placement_contradictions(
             seen = check(int(p), int(q), relative(chains.poses[p], placed))
             if seen.overlap >= conf.join_min_overlap:
                 overlapping += 1
-                bad += seen.violating > conf.join_max_violation
+                bad += seen.violating > max_violation
     return bad, overlapping
 
 
