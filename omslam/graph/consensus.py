@@ -452,11 +452,11 @@ def placement_contradictions(
     """(frame pairs that put over ``max_violation`` of their points in free space, frame pairs
     predicted to overlap) if chain b lies at X in chain a: up to ``join_check_frames`` frames of
     the smaller chain, spread over it, each against as many frames of the other, nearest where X
-    puts them. The edges that proposed X passed their
-    own free-space check; a wrong placement shows in the frames around them. On the 0.5 Hz walk a
-    bridge of 30 inliers, 180 degrees off, put 8 keyframes where 34 of 51 overlapping frame pairs
-    contradict it. A symmetric cabinet seen from behind is not caught (fr3_cabinet58 at stride 4:
-    0 of 16); the share of the evidence is what refuses that one (``join_min_share``)."""
+    puts them. The edges that proposed X passed their own free-space check; a wrong placement shows
+    in the frames around them. On the 0.5 Hz walk a bridge of 30 inliers, 180 degrees off, put 8
+    keyframes where 34 of 51 overlapping frame pairs contradict it. A symmetric cabinet seen from
+    behind is not caught (fr3_cabinet58 at stride 4: 0 of 16); the share of the evidence is what
+    refuses that one (``join_min_share``)."""
     small, large = np.flatnonzero(chains.label == b), np.flatnonzero(chains.label == a)
     if len(small) > len(large):
         small, large, X = large, small, invert(X)
