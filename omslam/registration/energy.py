@@ -38,47 +38,33 @@ def so3_exp(w: torch.Tensor) -> torch.Tensor:
     return torch.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
 
 
-def euler_xyz(angles: torch.Tensor) -> torch.Tensor:
-    """R = Rx(a) Ry(b) Rz(c), the ObjectMatch parametrization."""
-    a, b, c = angles[0], angles[1], angles[2]
-    one, zero = torch.ones((), dtype=angles.dtype), torch.zeros((), dtype=angles.dtype)
-    Rx = torch.stack(
-        [
-            torch.stack([one, zero, zero]),
-            torch.stack([zero, torch.cos(a), -torch.sin(a)]),
-            torch.stack([zero, torch.sin(a), torch.cos(a)]),
-        ]
-    )
-    Ry = torch.stack(
-        [
-            torch.stack([torch.cos(b), zero, torch.sin(b)]),
-            torch.stack([zero, one, zero]),
-            torch.stack([-torch.sin(b), zero, torch.cos(b)]),
-        ]
-    )
-    Rz = torch.stack(
-        [
-            torch.stack([torch.cos(c), -torch.sin(c), zero]),
-            torch.stack([torch.sin(c), torch.cos(c), zero]),
-            torch.stack([zero, zero, one]),
-        ]
-    )
-    return Rx @ Ry @ Rz
+def _axis_matrix(axis: int, c: torch.Tensor, s: torch.Tensor, one: torch.Tensor) -> torch.Tensor:
+    """The rotation about x, y or z (axis 0, 1, 2) written in (c, s, one): (cos, sin, 1) gives the
+    rotation, (-sin, cos, 0) its derivative by the angle."""
+    zero = torch.zeros_like(one)
+    rows = {
+        0: [[one, zero, zero], [zero, c, -s], [zero, s, c]],
+        1: [[c, zero, s], [zero, one, zero], [-s, zero, c]],
+        2: [[c, -s, zero], [s, c, zero], [zero, zero, one]],
+    }[axis]
+    return torch.stack([torch.stack(row) for row in rows])
 
 
 def _axis_rotations(angles: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """[(R_axis, dR_axis / d angle)] for x, y, z: the factors of euler_xyz and their derivatives."""
+    one, zero = torch.ones((), dtype=angles.dtype), torch.zeros((), dtype=angles.dtype)
     out = []
-    for axis, angle in enumerate(angles):
-        c, s = torch.cos(angle), torch.sin(angle)
-        R, dR = torch.eye(3, dtype=angles.dtype), torch.zeros(3, 3, dtype=angles.dtype)
-        u, v = [(1, 2), (0, 2), (0, 1)][axis]
-        # Ry's sine sits on the other side of the diagonal (R = [[c, 0, s], [0, 1, 0], [-s, 0, c]]).
-        sign = -1.0 if axis == 1 else 1.0
-        R[u, u], R[u, v], R[v, u], R[v, v] = c, -sign * s, sign * s, c
-        dR[u, u], dR[u, v], dR[v, u], dR[v, v] = -s, -sign * c, sign * c, -s
-        out.append((R, dR))
+    for axis in range(3):
+        c, s = torch.cos(angles[axis]), torch.sin(angles[axis])
+        out.append((_axis_matrix(axis, c, s, one), _axis_matrix(axis, -s, c, zero)))
     return out
+
+
+def euler_xyz(angles: torch.Tensor) -> torch.Tensor:
+    """R = Rx(a) Ry(b) Rz(c), the ObjectMatch parametrization."""
+    one = torch.ones((), dtype=angles.dtype)
+    Rx, Ry, Rz = (_axis_matrix(k, torch.cos(angles[k]), torch.sin(angles[k]), one) for k in range(3))
+    return Rx @ Ry @ Rz
 
 
 def _rotation_jacobian(R: torch.Tensor, angles: torch.Tensor, rotation: str) -> torch.Tensor:
