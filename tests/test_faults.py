@@ -2,18 +2,19 @@
 
 Each killed run is a real ``omslam run`` process that sends itself SIGKILL at a chosen point: no
 Python cleanup, no ``finally``, as when a cluster's scheduler or the OOM killer ends a job. Only
-the point is chosen, by patching inside that process alone (this file, run as a script); everything
-it kills is omslam's real code writing real files. (A forked child would save the imports, but
-forking after OpenMP has run deadlocks the child, so each is a fresh interpreter.)
+the point is chosen, by patching inside that process alone; everything it kills is omslam's real
+code writing real files. The processes are forked from multiprocessing's fork server, a fresh
+interpreter that has imported omslam (torch, Open3D) once and run nothing else: forking this
+test's own process, after OpenMP has run in it, would deadlock the child, and a fresh interpreter
+per point spent 5 of each point's 6 s on imports.
 """
 
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
 import os
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -73,10 +74,19 @@ def _patch_kill(point: str) -> None:
         io_mod.atomic_path = _dying_after_write(io_mod.atomic_path, lambda p: os.path.basename(p) == "report.json")
 
 
-def _killed_run(point: str, out: str) -> None:
+def _killed_run(point: str, out: str, log: str) -> None:
+    with open(log, "w") as f:  # the child's output, for the assertion message
+        os.dup2(f.fileno(), 1)
+        os.dup2(f.fileno(), 2)
     _patch_kill(point)
     app(["run", str(FR1), "--out", out, *ARGS], standalone_mode=False)
     os._exit(3)  # reached only if the kill point was never hit
+
+
+FORKS = multiprocessing.get_context("forkserver")
+# What this module imports (torch and Open3D with them). Not this module by name: Python 3.11's fork
+# server ignores the test's sys.path when it preloads, and skips a module it cannot find in silence.
+FORKS.set_forkserver_preload(["omslam.cli", "omslam.pipeline.run", "omslam.pipeline.outputs"])
 
 
 def temporaries(folder):
@@ -91,11 +101,21 @@ def uninterrupted(tmp_path_factory):
 
 
 @pytest.mark.heavy
+@pytest.mark.xdist_group("faults")  # one worker, one fork server for the four
 @pytest.mark.parametrize("point", ["features", "odometry", "loops", "outputs"])
-def test_sigkill_at_any_stage_resumes_to_the_identical_trajectory(point, uninterrupted, tmp_path):
+def test_sigkill_at_any_stage_resumes_to_the_identical_trajectory(point, uninterrupted, tmp_path, monkeypatch):
     out = tmp_path / "r"
-    child = subprocess.run([sys.executable, __file__, point, str(out)], capture_output=True, text=True, timeout=300)
-    assert child.returncode == -signal.SIGKILL, f"not killed at {point}: exit {child.returncode}\n{child.stderr}"
+    log = tmp_path / "child.log"
+    # Importing Open3D starts OpenMP's thread pool, and a child forked from a process with a pool
+    # deadlocks; with one thread there is none (under xdist every worker has one already). The
+    # trajectory does not depend on it (measured: the same bytes with 1 and 2 threads).
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # read by the fork server when the first child starts
+    child = FORKS.Process(target=_killed_run, args=(point, str(out), str(log)))
+    child.start()
+    child.join(300)
+    if child.is_alive():
+        child.kill()
+    assert child.exitcode == -signal.SIGKILL, f"not killed at {point}: exit {child.exitcode}\n{log.read_text()}"
     assert read_record(out)["status"] == "running"  # what a killed run leaves: no claim of success
     if point == "outputs":
         assert (out / "trajectory.txt").is_file() and not (out / "report.json").exists()
@@ -106,7 +126,3 @@ def test_sigkill_at_any_stage_resumes_to_the_identical_trajectory(point, uninter
     assert (out / "trajectory.txt").read_bytes() == uninterrupted
     assert read_record(out)["status"] == "complete"
     assert temporaries(out) == []
-
-
-if __name__ == "__main__":
-    _killed_run(sys.argv[1], sys.argv[2])
