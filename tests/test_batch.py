@@ -76,14 +76,21 @@ def test_batch_runs_skips_and_reports(manifest, tmp_path):
         assert merged[name]["ate_rmse_m"] == s[name]["ate_rmse_m"]
         assert merged[name]["status"] == ("skipped" if name in ("desk", "synth") else "failed")
     # Run again, not skipped: a finished job whose report.json was damaged (not reported from the
-    # damage), and a job whose row changed (another stride).
+    # damage), and a job whose row changed (its data: the rerun fails at once, where another stride
+    # would spend 8 s on a run to show the same thing, that the finished run is not reported).
     (out / "synth" / "report.json").write_text('{"summary": {"ate_rmse_m": ')
     changed = manifest.parent / "changed.csv"
-    changed.write_text(manifest.read_text().replace(f"desk,{FR1},2,", f"desk,{FR1},4,", 1))
+    moved = manifest.parent / "moved_desk"
+    changed.write_text(manifest.read_text().replace(f"desk,{FR1},2,", f"desk,{moved},2,", 1))
     res = runner.invoke(app, ["batch", str(changed), "--out", str(out), "--jobs", "2"])
     s3 = rows(out / "summary.csv")
     assert s3["synth"]["status"] == "ok" and s3["synth"]["ate_rmse_m"] == s["synth"]["ate_rmse_m"], res.output
-    assert s3["desk"]["status"] == "ok" and s3["desk"]["frames"] == "3", res.output
+    assert s3["desk"]["status"] == "failed" and f"{moved}: does not exist" in s3["desk"]["error"], res.output
+    # The failed rerun left the previous row's finished results in desk/; once more, they still
+    # do not pass for this row's (they did: "skipped", with the old row's ATE).
+    runner.invoke(app, ["batch", str(changed), "--out", str(out)])
+    s4 = rows(out / "summary.csv")
+    assert s4["desk"]["status"] == "failed" and s4["desk"]["ate_rmse_m"] == "", s4["desk"]
 
 
 def test_one_bad_row_in_the_environment_or_a_shard_summary_is_one_line(manifest, tmp_path, monkeypatch):

@@ -292,11 +292,17 @@ def run_job(job: Job, root: Path) -> JobResult:
     if (done := complete(job, out)) is not None:
         return _from_report(job, done, "skipped", 0.0)
     t0 = time.perf_counter()
+    recorded = out / "job.json"
     try:
         out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "job.json", {"command": job.command(out)[1:]})
+        # The command is recorded once it has finished: a rerun that fails before it touches the
+        # folder (the row's new data does not exist) leaves the previous row's complete results
+        # there, and they must not pass for this row's the next time.
+        recorded.unlink(missing_ok=True)
         with open(out / "omslam.log", "w") as log:
             cp = subprocess.run(job.command(out), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        if cp.returncode == 0 and is_complete(out):
+            write_json(recorded, {"command": job.command(out)[1:]})
     except (OSError, OmslamError) as e:  # e.g. DIR/<name> is a file: this job fails, the others run
         return _failed(job, time.perf_counter() - t0, f"{out}: cannot use as the job's folder ({e})")
     seconds = time.perf_counter() - t0

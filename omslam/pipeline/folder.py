@@ -37,7 +37,8 @@ RUN_OUTPUTS = (
     "mesh_report.json",
     "run.rrd",  # the viewer's recording, written after the run completes (omslam view, --rerun)
 )
-# Files a batch job writes beside a run before it starts (omslam.log, job.json): still a fresh folder.
+# Files a batch job writes beside a run (omslam.log before it starts, job.json once it finished): a
+# folder with only these is still a fresh one.
 BATCH_FILES = ("omslam.log", "job.json")
 
 
