@@ -198,11 +198,18 @@ def test_incomplete_checkpoints_fail_unless_partial(tmp_path):
     with pytest.raises(OmslamError) as e:
         ck.load_noc(path)
     assert "1 missing, 1 unexpected, 1 mis-shaped" in str(e.value)
+    torch.manual_seed(5)
     model, rep = ck.load_noc(path, partial=True)
     assert model.conf.modalities == ("color",)  # branches follow the file's keys
     assert rep.missing == ["roi_heads.noc_head.output.bias"]
     assert rep.unexpected == ["roi_heads.noc_head.extra.weight"]
     assert rep.mismatched == [("roi_heads.box_head.fc7.weight", (1024, 1024), (512, 1024))]
+    # What the file lacks keeps the network's own initialization, as a network built from scratch
+    # has it (a complete file's load skips the initialization, which it overwrites anyway).
+    torch.manual_seed(5)
+    fresh = NOCNet(model.conf).state_dict()
+    for key in ("roi_heads.noc_head.output.bias", "roi_heads.box_head.fc7.weight"):
+        assert torch.equal(model.state_dict()[key], fresh[key]), key
     res = runner.invoke(app, ["checkpoints", "check", str(path)])
     assert res.exit_code == 1 and "does not load completely" in res.output and "mis-shaped" in res.output
 

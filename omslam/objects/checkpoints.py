@@ -19,6 +19,8 @@ mis-shaped tensor and fails on any of them unless a partial load is asked for.
 from __future__ import annotations
 
 import re
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -240,6 +242,55 @@ def load_state(
     return rep
 
 
+# The initializers torch's and torchvision's layers call while they are built.
+_INITIALIZERS = (
+    "uniform_",
+    "normal_",
+    "trunc_normal_",
+    "constant_",
+    "ones_",
+    "zeros_",
+    "kaiming_uniform_",
+    "kaiming_normal_",
+    "xavier_uniform_",
+    "xavier_normal_",
+)
+
+
+@contextmanager
+def _initialization_skipped() -> Iterator[None]:
+    """Layers built inside keep the uninitialized memory of their parameters (not thread-safe: it
+    swaps torch.nn.init's functions, which layers look up when they are built)."""
+    saved = {name: getattr(nn.init, name) for name in _INITIALIZERS}
+    try:
+        for name in saved:
+            setattr(nn.init, name, lambda tensor, *_, **__: tensor)
+        yield
+    finally:
+        for name, fn in saved.items():
+            setattr(nn.init, name, fn)
+
+
+def built_and_loaded(
+    build: Callable[[], nn.Module],
+    state: dict[str, Tensor],
+    unknown: list[str] | None = None,
+    filled: list[str] | None = None,
+    partial: bool = False,
+    source: str | Path = "checkpoint",
+) -> tuple[nn.Module, LoadReport]:
+    """``build()`` with ``state`` loaded (``load_state``). Where ``state`` holds every parameter and
+    buffer of the network, the network is built without its random initialization, which the load
+    overwrites anyway (the release's NOC network: 1.4 s -> 0.03 s); else it is built again, with
+    it, for what the state lacks."""
+    with _initialization_skipped():
+        model = build()
+    own = model.state_dict()
+    if any(k not in state or tuple(state[k].shape) != tuple(t.shape) for k, t in own.items()):
+        model = build()
+    return model, load_state(model, state, unknown, filled, partial, source)
+
+
 def noc_config_for(state: dict[str, Tensor]):
     """The release configuration with the modalities whose backbones the file holds."""
     from dataclasses import replace
@@ -260,13 +311,13 @@ def load_noc(path: str | Path, trust: bool = False, partial: bool = False, ckpt:
     kind = kind_of(ckpt)
     if kind == "noc-detectron2":
         state, unknown, filled = detectron2_to_omslam(ckpt["model"])
-        model = NOCNet(noc_config_for(ckpt["model"]))
+        conf = noc_config_for(ckpt["model"])
     elif kind == "noc":
         state, unknown, filled = ckpt["model"], [], []
-        model = NOCNet(NOCNetConfig.from_dict(ckpt["config"]))
+        conf = NOCNetConfig.from_dict(ckpt["config"])
     else:
         raise OmslamError(path, f"not a NOC network checkpoint (looks like: {kind})")
-    rep = load_state(model, state, unknown, filled, partial, path)
+    model, rep = built_and_loaded(lambda: NOCNet(conf), state, unknown, filled, partial, path)
     return model.eval(), rep
 
 
@@ -334,8 +385,7 @@ def load_id(path: str | Path, trust: bool = False, partial: bool = False, ckpt: 
             conf = id_config_for(ckpt["model"])
         else:
             raise OmslamError(path, f"not an identification network checkpoint (looks like: {kind})")
-    model = IDNet(conf)
-    rep = load_state(model, ckpt["model"], partial=partial, source=file)
+    model, rep = built_and_loaded(lambda: IDNet(conf), ckpt["model"], partial=partial, source=file)
     return model.eval(), rep
 
 

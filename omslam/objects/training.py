@@ -289,8 +289,8 @@ def train(
             ) from None
         if ck.get("kind") != conf.network:
             raise OmslamError(last, f"holds a {ck.get('kind')} network, not {conf.network}")
-        model = type(model)(type(model.conf).from_dict(ck["config"]))
-        checkpoints.load_state(model, ck["model"], source=last)
+        cls, resumed = type(model), type(model.conf).from_dict(ck["config"])
+        model, _ = checkpoints.built_and_loaded(lambda: cls(resumed), ck["model"], source=last)
         opt = _optimizer(conf, model.parameters())
         if "optimizer" in ck:
             opt.load_state_dict(ck["optimizer"])
