@@ -3,6 +3,8 @@ has enough loop closures stops trying more."""
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 from conftest import FR1
@@ -58,6 +60,9 @@ def test_a_keyframe_with_enough_loop_closures_tries_no_more(tmp_path):
             self.descriptions.append(description)
 
     progress = Recorder()
+    # The same folder again (a copy): the registrations come from its cache, the budget does not
+    # change them; which pairs are tried, skipped and decided is what the test is about.
+    shutil.copytree(tmp_path / "all", tmp_path / "budget")
     budget = run(conf, seq, tmp_path / "budget", progress=progress)
     s_full, s_budget = full.summary, budget.summary
     assert s_budget.loop_candidates == s_full.loop_candidates and s_budget.loops_skipped > 0

@@ -41,6 +41,24 @@ def sift_conf():
     return conf
 
 
+@pytest.fixture(scope="module")
+def sweep_run(sweep, tmp_path_factory):
+    """One run of the sweep and its folder. The tests that change only what comes after the
+    registration of a pair rerun in a copy of the folder, from its cached features and pairs."""
+    out = tmp_path_factory.mktemp("sweep_run") / "r"
+    return run(sift_conf(), open_sequence(sweep), out), out
+
+
+# The tests of the sweep on one pytest-xdist worker (--dist loadgroup), so that it and its run are
+# made once.
+SWEEP_WORKER = pytest.mark.xdist_group("sweep")
+
+
+def rerun_in_copy(folder, tmp_path):
+    shutil.copytree(folder, tmp_path / "r")
+    return tmp_path / "r"
+
+
 def correctness(result):
     """pair -> True/False (within 15 deg / 30 cm of the truth) for every registered pair."""
     poses = [r.pose for r in result.sequence.records]
@@ -52,7 +70,8 @@ def correctness(result):
     return out
 
 
-def test_consecutive_keyframes_that_share_nothing_still_give_a_trajectory(sweep, tmp_path):
+@SWEEP_WORKER
+def test_consecutive_keyframes_that_share_nothing_still_give_a_trajectory(sweep, sweep_run):
     seq = open_sequence(sweep)
     frames = [seq[k] for k in range(len(seq))]
     overlaps = [
@@ -60,7 +79,7 @@ def test_consecutive_keyframes_that_share_nothing_still_give_a_trajectory(sweep,
     ]
     assert sum(o == 0 for o in overlaps) >= 5  # the sequence has the wide gaps this test is about
 
-    result = run(sift_conf(), seq, tmp_path / "r")
+    result = sweep_run[0]
     ok = correctness(result)
     decisions = result.decisions
     wrong_accepted = [p for p, c in ok.items() if not c and decisions[p].accepted]
@@ -79,7 +98,8 @@ def test_consecutive_keyframes_that_share_nothing_still_give_a_trajectory(sweep,
         assert pose_error(relative(est[0], est[k]), relative(truth[0], truth[k]))[1] < 10.0, k
 
 
-def test_an_injected_wrong_edge_is_rejected(sweep, tmp_path, monkeypatch):
+@SWEEP_WORKER
+def test_an_injected_wrong_edge_is_rejected(sweep, sweep_run, tmp_path, monkeypatch):
     """A wrong loop closure that passed every pairwise check (here injected after registration) must
     not enter the graph: its chains already agree on something else."""
     seq = open_sequence(sweep)
@@ -94,8 +114,8 @@ def test_an_injected_wrong_edge_is_rejected(sweep, tmp_path, monkeypatch):
             r.T_ij, r.success, r.reason = wrong, True, ""
         return r, cached
 
-    monkeypatch.setattr(run_mod, "registered", corrupting)
-    result = run(sift_conf(), seq, tmp_path / "r")
+    monkeypatch.setattr(run_mod, "registered", corrupting)  # also on the pairs read from the cache
+    result = run(sift_conf(), seq, rerun_in_copy(sweep_run[1], tmp_path))
     d = result.decisions[target]
     # JOIN_CONTESTED: keyframe 2's two right edges (7 and 5 inliers) carry only half the evidence
     # against the wrong one (12, the real pair's), so keyframe 2 stays unregistered (measured).
@@ -104,6 +124,7 @@ def test_an_injected_wrong_edge_is_rejected(sweep, tmp_path, monkeypatch):
     assert evaluate_result(result, groundtruth(seq)).ate.stats.rmse < 0.08
 
 
+@SWEEP_WORKER
 def test_a_keyframe_that_matches_nothing_is_reported_not_guessed(sweep, tmp_path, monkeypatch):
     import omslam.graph.pairs as pairs_mod
 
@@ -144,7 +165,12 @@ def test_failed_odometry_in_the_middle_does_not_gate_loop_closures(tmp_path, mon
         return r, cached
 
     monkeypatch.setattr(run_mod, "registered", failing)
-    result = run(sift_conf(), seq, tmp_path / "r")
+    conf = sift_conf()
+    # ICP on a 5 cm grid, not 3: this room's far walls give 11k points a frame on the 3 cm one and
+    # ICP was half of the test's time. The back end sees the same (measured: keyframes 11-18
+    # unregistered and 3.42 vs 3.47 cm ATE on both grids).
+    conf.registration.icp_voxel = 0.05
+    result = run(conf, seq, tmp_path / "r")
     assert result.summary.odometry_failed >= 4
     ok = correctness(result)
     decisions = result.decisions
@@ -152,14 +178,15 @@ def test_failed_odometry_in_the_middle_does_not_gate_loop_closures(tmp_path, mon
     across = [p for p, d in decisions.items() if d.accepted and p[0] <= 10 and p[1] >= 16]
     assert across and all(decisions[p].rule in (Rule.JOIN, Rule.LOOP_ROBUST, Rule.LOOP_CERTAIN) for p in across)
     # Both sides of the gap are in one registered chain. Frames in and next to it may stay
-    # unregistered (measured: 7 of 30, frames 11-17): a keyframe with only weak edges is reported.
+    # unregistered (measured: 8 of 30, frames 11-18): a keyframe with only weak edges is reported.
     registered = set(result.graph.frames)
     outside = set(range(11)) | set(range(16, len(seq)))
     assert {0, len(seq) - 1} <= registered and len(outside & registered) >= 20
     assert evaluate_result(result, groundtruth(seq)).ate.stats.rmse < 0.05
 
 
-def test_a_keyframe_the_back_end_cuts_off_is_not_in_the_trajectory(sweep, tmp_path, monkeypatch):
+@SWEEP_WORKER
+def test_a_keyframe_the_back_end_cuts_off_is_not_in_the_trajectory(sweep, sweep_run, tmp_path, monkeypatch):
     """Wiring of graph.consensus.after_backend: the back end's weights are replaced (a test double:
     on this clean sweep real GNC turns nothing down) so that every edge of the last keyframe is
     rejected; the keyframe must then be reported unregistered, not kept where it drifted."""
@@ -174,7 +201,7 @@ def test_a_keyframe_the_back_end_cuts_off_is_not_in_the_trajectory(sweep, tmp_pa
         return graph
 
     monkeypatch.setattr(run_mod, "optimize", rejecting)
-    result = run(sift_conf(), seq, tmp_path / "r")
+    result = run(sift_conf(), seq, rerun_in_copy(sweep_run[1], tmp_path))
     assert last not in result.graph.frames and len(result.trajectory) == len(seq) - 1
     assert result.summary.unregistered == [seq.records[last].name]
     theirs = [d for (i, j), d in result.decisions.items() if last in (i, j)]
