@@ -38,3 +38,8 @@ class ConfigError(OmslamError):
 class UntrustedCheckpoint(InputError):
     """A checkpoint whose unpickling would run code (it holds objects, not only tensors); loading it
     needs the ``objects.trust_checkpoint`` setting."""
+
+
+class CacheWarning(UserWarning):
+    """A run's cache that is not used: an entry that does not load (a truncated or foreign file),
+    or a cache made from other data. What it held is computed again."""

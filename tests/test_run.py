@@ -287,7 +287,7 @@ def test_user_text_is_printed_literally(tmp_path):
 
 
 def test_a_broken_cache_entry_is_recomputed_with_a_warning(tmp_path):
-    from omslam.pipeline.cache import CacheWarning
+    from omslam.errors import CacheWarning
 
     full = open_sequence(FR1)
     first = run_folder(sift_conf(), full, tmp_path / "r")
@@ -303,6 +303,27 @@ def test_a_broken_cache_entry_is_recomputed_with_a_warning(tmp_path):
     assert again.pairs_cached == first.pairs_tried - 1
     assert (tmp_path / "r" / "trajectory.txt").read_text() == trajectory
     assert run_folder(sift_conf(), full, tmp_path / "r").pairs_cached == first.pairs_tried  # healed
+
+
+def test_a_run_of_other_data_in_the_same_folder_does_not_use_its_cache(tmp_path):
+    """Frames of other data can have the same names (here: fr1_desk9's colour images in another
+    order); a run of them into the folder of an earlier run must not be given the earlier
+    features and pairs by name (it was: every pair from the cache, the earlier data's poses)."""
+    from omslam.errors import CacheWarning
+
+    other = tmp_path / "fr1_other"  # a freiburg1 camera, by its name
+    shutil.copytree(FR1, other)
+    images = sorted((other / "rgb").glob("*.png"))
+    contents = [p.read_bytes() for p in images]
+    for p, c in zip(images, contents[::-1]):
+        p.write_bytes(c)
+    conf = sift_conf(stride=4)
+    run(conf, open_sequence(FR1), tmp_path / "r")
+    with pytest.warns(CacheWarning, match="its cache was made from data .*fr1_desk9; this run starts without it"):
+        again = run(conf, open_sequence(other), tmp_path / "r")
+    assert again.summary.pairs_cached == 0
+    fresh = run(conf, open_sequence(other), tmp_path / "fresh")
+    np.testing.assert_array_equal(again.trajectory.poses(), fresh.trajectory.poses())
 
 
 def test_open3d_backend_from_the_command_line(tmp_path):

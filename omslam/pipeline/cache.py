@@ -21,14 +21,10 @@ import numpy as np
 
 from ..config import FeatureConfig, RegistrationConfig
 from ..data.frame import Sequence
+from ..errors import CacheWarning
 from ..features import Features, extract, feature_key, matcher_settings
 from ..io import atomic_path, write_json
 from ..registration.pairwise import FrameData, PairResult, prepare_frame, register_pair
-
-
-class CacheWarning(UserWarning):
-    """A cache entry that does not load (a truncated or foreign file): it is recomputed."""
-
 
 # Bumped whenever what a cached PairResult holds changes (2: the overlap the pose predicts; 3: the
 # keypoint matches behind the pose), so a cache written by an older omslam is never read as if it

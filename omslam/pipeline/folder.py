@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +23,7 @@ from ..config import RunConfig, dump_config
 from ..data import open_sequence
 from ..data.frame import Sequence
 from ..data.open import detect_layout
-from ..errors import InputError
+from ..errors import CacheWarning, InputError
 from ..io import ensure_writable_dir, remove_temporaries, write_json, write_text
 
 RUN_OUTPUTS = (
@@ -90,11 +92,36 @@ def start(conf: RunConfig, keyframes: Sequence, out: Path, K: np.ndarray | None,
     out = ensure_writable_dir(out)
     for name in RUN_OUTPUTS:
         (out / name).unlink(missing_ok=True)
-    if read_record(out) is not None:  # omslam's folder: what a killed run was writing goes too
+    record, ident = read_record(out), identity(conf, keyframes, K)
+    if record is not None:  # omslam's folder: what a killed run was writing goes too
         remove_temporaries(out)
+        _drop_caches_of_other_data(out, record, ident)
     write_text(out / "config.yaml", dump_config(conf))
-    write_json(out / "run.json", {**identity(conf, keyframes, K), "status": "running", "error": None, "outputs": []})
+    write_json(out / "run.json", {**ident, "status": "running", "error": None, "outputs": []})
     return out
+
+
+# Folders of what a run caches: features, pair results, network predictions.
+CACHES = ("cache", "objects")
+# What the cached entries were computed from, besides the frame names that name them.
+_DATA_FIELDS = ("data", "depth_units_per_metre")
+
+
+def _drop_caches_of_other_data(out: Path, record: dict, ident: dict) -> None:
+    """The caches name entries by frame, and frames of other data can have the same names (a
+    colour + depth folder's 000000.png): a run of other data in this folder starts without them
+    (it was given the earlier data's features and pairs, and their poses)."""
+    changed = [f for f in _DATA_FIELDS if record.get(f) != ident[f]]
+    present = [out / name for name in CACHES if (out / name).exists()]
+    if not changed or not present:
+        return
+    made_from = ", ".join(f"{f} {record.get(f)}" for f in changed)
+    warnings.warn(f"{out}: its cache was made from {made_from}; this run starts without it", CacheWarning, stacklevel=3)
+    for path in present:
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
 
 
 def finish(out: Path, error: str | None = None) -> None:
