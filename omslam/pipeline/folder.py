@@ -103,20 +103,18 @@ def start(conf: RunConfig, keyframes: Sequence, out: Path, K: np.ndarray | None,
 
 # Folders of what a run caches: features, pair results, network predictions.
 CACHES = ("cache", "objects")
-# What the cached entries were computed from, besides the frame names that name them.
-_DATA_FIELDS = ("data", "depth_units_per_metre")
 
 
 def _drop_caches_of_other_data(out: Path, record: dict, ident: dict) -> None:
-    """The caches name entries by frame, and frames of other data can have the same names (a
-    colour + depth folder's 000000.png): a run of other data in this folder starts without them
-    (it was given the earlier data's features and pairs, and their poses)."""
-    changed = [f for f in _DATA_FIELDS if record.get(f) != ident[f]]
+    """The caches name entries by frame (their keys hold the settings and the calibration, not the
+    images), and frames of other data can have the same names (a colour + depth folder's
+    000000.png): a run of other data in this folder starts without them (it was given the earlier
+    data's features and pairs, and their poses)."""
     present = [out / name for name in CACHES if (out / name).exists()]
-    if not changed or not present:
+    if record.get("data") == ident["data"] or not present:
         return
-    made_from = ", ".join(f"{f} {record.get(f)}" for f in changed)
-    warnings.warn(f"{out}: its cache was made from {made_from}; this run starts without it", CacheWarning, stacklevel=3)
+    message = f"{out}: its cache was made from data {record.get('data')}; this run starts without it"
+    warnings.warn(message, CacheWarning, stacklevel=3)
     for path in present:
         if path.is_dir():
             shutil.rmtree(path)
