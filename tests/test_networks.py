@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pickle
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -502,7 +503,12 @@ def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_pat
     # a rerun reads the cache and never runs the networks
     monkeypatch.setattr(NetworkObjects, "predict", lambda self, frames: (_ for _ in ()).throw(AssertionError))
     assert runner.invoke(app, argv).exit_code == 0
-    net = NetworkObjects(noc, idw, tmp_path / "r" / "objects")
+    # other data into the same folder (a copy elsewhere: the same frame names) runs the networks
+    # (the predict above raises); the cache was keyed by frame name alone and gave it the first's
+    other = tmp_path / "elsewhere"
+    shutil.copytree(tiny_synth, other)
+    assert isinstance(runner.invoke(app, [argv[0], str(other), *argv[2:]]).exception, AssertionError)
+    net = NetworkObjects(noc, idw, tmp_path / "r" / "objects", data=tiny_synth)
     from omslam.data.open import open_sequence
 
     seq = open_sequence(tiny_synth)

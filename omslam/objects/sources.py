@@ -203,7 +203,13 @@ def source_for(conf, seq: Sequence, cache: Path | None = None):
         from .network import NetworkObjects
 
         return NetworkObjects(
-            conf.noc_weights, conf.id_weights, cache, conf.device, conf.trust_checkpoint, conf.partial_load
+            conf.noc_weights,
+            conf.id_weights,
+            cache,
+            conf.device,
+            conf.trust_checkpoint,
+            conf.partial_load,
+            data=seq.root,
         )
     if conf.source != "gt":
         raise ConfigError(

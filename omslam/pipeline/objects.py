@@ -33,7 +33,14 @@ def main(
 
     out = ensure_writable_dir(out)
     net = NetworkObjects(
-        conf.noc_weights, conf.id_weights, out / "objects", conf.device, conf.trust_checkpoint, conf.partial_load, batch
+        conf.noc_weights,
+        conf.id_weights,
+        out / "objects",
+        conf.device,
+        conf.trust_checkpoint,
+        conf.partial_load,
+        batch,
+        data=seq.root,
     )
     predict_objects(net, seq, progress)
     res = ObjectsRun(
