@@ -500,7 +500,9 @@ def pairs_cmd(
     matcher: str | None = MatcherOpt,
     max_keypoints: int | None = typer.Option(None, help="Keypoints per frame (default 1024)."),
     json_path: Path | None = typer.Option(None, "--json", help="Per-pair records and recall tables as JSON."),
-    cache: Path | None = typer.Option(None, help="Cache folder for features and results (default: none)."),
+    cache: Path | None = typer.Option(
+        None, help="Cache folder for features and results, a folder per sequence in it (default: none)."
+    ),
     intrinsics: str | None = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
     objects: str | None = typer.Option(None, help="Object correspondences: none (default), gt or network."),
     scan2cad: Path | None = typer.Option(None, help="Scan2CAD full_annotations.json (with --objects gt)."),

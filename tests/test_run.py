@@ -185,8 +185,9 @@ def test_run_bad_inputs(tmp_path):
 def test_pairs_command(tmp_path):
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("# i j overlap\n0 2 0.9\n0 8 0.6\n3 7\n")
+    cache = ["--cache", str(tmp_path / "cache")]
     res = runner.invoke(
-        app, ["pairs", str(FR1), "--pairs", str(pairs), "--matcher", "sift", "--json", str(tmp_path / "p.json")]
+        app, ["pairs", str(FR1), "--pairs", str(pairs), "--matcher", "sift", "--json", str(tmp_path / "p.json"), *cache]
     )
     assert res.exit_code == 0, res.output
     d = json.loads((tmp_path / "p.json").read_text())
@@ -194,6 +195,19 @@ def test_pairs_command(tmp_path):
     assert all(p["success"] and p["trans_err_cm"] < 3 and p["rot_err_deg"] < 2 for p in d["pairs"])
     assert d["recall"]["all"]["15deg_30cm"] == 1.0
     assert d["recall"][">=30%"]["pairs"] == 2
+    # Other data with the same frame names (fr1_desk9's images in reverse order) through the same
+    # cache: registered, not read back as fr1_desk9's pairs (as it was).
+    other = tmp_path / "fr1_other"
+    shutil.copytree(FR1, other)
+    images = sorted((other / "rgb").glob("*.png"))
+    for path, content in zip(images, [p.read_bytes() for p in images][::-1]):
+        path.write_bytes(content)
+    for name, extra in (("shared.json", cache), ("own.json", [])):
+        args = ["pairs", str(other), "--pairs", str(pairs), "--matcher", "sift", "--json", str(tmp_path / name)]
+        assert runner.invoke(app, [*args, *extra]).exit_code == 0
+    shared, own = (json.loads((tmp_path / n).read_text())["pairs"] for n in ("shared.json", "own.json"))
+    assert [{**p, "timings": None} for p in shared] == [{**p, "timings": None} for p in own]
+    assert [p["trans_err_cm"] for p in shared] != [p["trans_err_cm"] for p in d["pairs"]]
     bad = tmp_path / "bad.txt"
     bad.write_text("0 99\n")
     res = runner.invoke(app, ["pairs", str(FR1), "--pairs", str(bad), "--matcher", "sift"])

@@ -32,6 +32,14 @@ from ..registration.pairwise import FrameData, PairResult, prepare_frame, regist
 PAIR_FORMAT = 3
 
 
+def data_cache(cache: Path, seq: Sequence) -> Path:
+    """The folder under a cache shared by many sequences (``omslam pairs --cache``) for ``seq``'s
+    entries: its folder's name and a digest of its full path, since entries are named by frame and
+    frames of other data can have the same names."""
+    root = Path(seq.root).resolve()
+    return Path(cache) / f"{root.name}-{hashlib.sha1(str(root).encode()).hexdigest()[:8]}"
+
+
 def calibration_key(seq: Sequence) -> str:
     """What a pair result depends on in the data beyond its images: the intrinsics and depth unit
     (both can be set by the user: --intrinsics, --depth-scale)."""

@@ -146,10 +146,10 @@ def run_pairs(
     def scene(name):
         if name not in seqs:
             from ..objects.sources import source_for
-            from .cache import object_source_key
+            from .cache import data_cache, object_source_key
 
             seq = open_sequence(data if name is None else Path(data) / name, K)
-            root = None if cache is None else Path(cache) / (name or "")
+            root = None if cache is None else data_cache(cache, seq)
             feats = FeatureStore(root, conf.features)
             objects = source_for(conf.objects, seq, None if root is None else root / "objects")
             seqs[name] = (
