@@ -639,7 +639,7 @@ def test_pairs_with_network_objects(tiny_synth, tiny_weights, tmp_path):
     )
     assert res.exit_code == 0, res.output
     records = json.loads((tmp_path / "p.json").read_text())["pairs"]
-    assert any((tmp_path / "c" / "objects").rglob("*.npz")) and len(records) == 2 and "used_objects" in records[0]
+    assert any((tmp_path / "c").glob("room-*/objects/*/*.npz")) and len(records) == 2 and "used_objects" in records[0]
 
 
 def test_run_with_network_objects_end_to_end(tiny_synth, tiny_weights, tmp_path):
