@@ -543,7 +543,9 @@ def pairs_cmd(
 @app.command("objects")
 @cli_errors
 def objects_cmd(
-    data: Path = typer.Argument(..., help="TUM folder, ScanNet export folder or .sens file."),
+    data: Path = typer.Argument(
+        ..., help="A sequence, in any layout omslam run reads (TUM, ScanNet, a colour + depth folder...)."
+    ),
     out: Path = typer.Option(..., help="Run folder; observations are cached in <out>/objects/."),
     noc_weights: Path | None = NocWeightsOpt,
     id_weights: Path | None = IdWeightsOpt,
@@ -557,13 +559,14 @@ def objects_cmd(
     trust_checkpoint: bool = TrustOpt,
     partial_load: bool = PartialOpt,
     intrinsics: str | None = typer.Option(None, help="fx,fy,cx,cy or an intrinsics file."),
+    depth_scale: float | None = DepthScaleOpt,
+    fps: float | None = FpsOpt,
 ):
     """Detect objects with the NOC and identification networks and cache them for omslam run.
 
     Example: omslam objects scans/scene0000_00 --out runs/s0 --noc-weights model_sym.pth --id-weights all_5 --vis
     """
     from .config import RunConfig, apply_overrides
-    from .data import open_sequence
     from .pipeline.objects import main
 
     if stride < 1 or batch < 1:
@@ -579,7 +582,7 @@ def objects_cmd(
             },
         },
     ).objects
-    seq = open_sequence(data, _intrinsics(intrinsics)).subsample(stride, start, end, max_frames)
+    seq = _open_data(data, intrinsics, depth_scale, fps)[0].subsample(stride, start, end, max_frames)
     if len(seq) == 0:
         raise OmslamError(data, "no frames selected")
     with _progress() as progress:

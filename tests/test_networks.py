@@ -508,12 +508,28 @@ def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_pat
     other = tmp_path / "elsewhere"
     shutil.copytree(tiny_synth, other)
     assert isinstance(runner.invoke(app, [argv[0], str(other), *argv[2:]]).exception, AssertionError)
-    net = NetworkObjects(noc, idw, tmp_path / "r" / "objects", data=tiny_synth)
     from omslam.data.open import open_sequence
 
     seq = open_sequence(tiny_synth)
+    net = NetworkObjects(noc, idw, tmp_path / "r" / "objects", data=seq)
     obs = net(seq[0], seq.records[0].name)
     assert obs and obs[0].embedding.shape == (1024,) and obs[0].grid_uv.shape == (1024, 2)
+
+
+def test_objects_command_reads_a_colour_and_depth_folder_with_its_depth_unit(tiny_weights, tmp_path):
+    """A colour + depth folder names no depth unit: `omslam objects` takes --depth-scale and --fps as
+    `omslam run` does (it had neither, so it could not read such a folder)."""
+    from omslam.synth.generate import SynthConfig, generate
+
+    data = tmp_path / "capture"
+    generate(SynthConfig(scene_seed=3, frames=2, fps=2.0, width=160, height=120, layout="folder"), data)
+    noc, idw = tiny_weights
+    argv = ["objects", str(data), "--out", str(tmp_path / "r"), "--noc-weights", str(noc), "--id-weights", str(idw)]
+    res = runner.invoke(app, argv)
+    assert res.exit_code == 2 and "unknown depth unit: pass --depth-scale" in res.output, res.output
+    res = runner.invoke(app, [*argv, "--depth-scale", "0.001", "--fps", "2"])
+    assert res.exit_code == 0, res.output
+    assert len(json.loads((tmp_path / "r" / "objects" / "summary.json").read_text())["frames"]) == 2
 
 
 def truth_record(frame, truth) -> dict:

@@ -4,8 +4,8 @@
 returns ``ObjectObservation`` with the predicted class, score, mask, 32 x 32 NOC grid, scale,
 symmetry and embedding. Predictions are cached as one ``.npz`` per frame under
 ``<cache>/<key>/`` where the key hashes both checkpoints, the inference settings and the data's
-folder, so a rerun with the same weights on the same data reads them back, and other weights or
-other data (whose frames may have the same names) never see them.
+folder and depth unit, so a rerun with the same weights on the same data reads them back, and
+other weights or other data (whose frames may have the same names) never see them.
 
 Cache file (arrays over the N detections): classes [N], scores [N], boxes [N x 4], masks
 [N x H x W] (bit-packed), noc [N x 32 x 32 x 3], uv [N x 32 x 32 x 2], scales [N x 3],
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..data.frame import Frame
+from ..data.frame import Frame, Sequence
 from ..errors import ConfigError, OmslamError
 from ..io import atomic_path
 from .checkpoints import GET_WEIGHTS, load_id, load_noc
@@ -61,7 +61,7 @@ class NetworkObjects:
         trust: bool = False,
         partial: bool = False,
         batch: int = 4,
-        data: str | Path | None = None,
+        data: Sequence | None = None,
     ):
         if not noc_weights or not id_weights:
             missing = "objects.noc_weights" if not noc_weights else "objects.id_weights"
@@ -82,7 +82,9 @@ class NetworkObjects:
                 "id": file_digest(self.id_path),
                 "noc_conf": self.noc_net.conf.to_dict(),
                 "id_conf": self.id_net.conf.to_dict(),
-                "data": None if data is None else str(Path(data).resolve()),
+                # the frames' folder (other data can have the same frame names) and depth unit
+                # (the networks read depth in metres)
+                "data": None if data is None else [str(Path(data.root).resolve()), float(data.depth_scale)],
             },
             sort_keys=True,
         )

@@ -209,7 +209,7 @@ def source_for(conf, seq: Sequence, cache: Path | None = None):
             conf.device,
             conf.trust_checkpoint,
             conf.partial_load,
-            data=seq.root,
+            data=seq,
         )
     if conf.source != "gt":
         raise ConfigError(

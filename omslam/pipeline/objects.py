@@ -40,7 +40,7 @@ def main(
         conf.trust_checkpoint,
         conf.partial_load,
         batch,
-        data=seq.root,
+        data=seq,
     )
     predict_objects(net, seq, progress)
     res = ObjectsRun(
