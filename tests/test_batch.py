@@ -103,6 +103,24 @@ def test_one_bad_row_in_the_environment_or_a_shard_summary_is_one_line(manifest,
     assert res.exit_code == 2 and "summary-shard-0-of-2.csv: not a batch summary" in res.output, res.output
 
 
+def test_merge_takes_only_this_manifests_rows_from_the_shards(tmp_path):
+    """Shard summaries of an earlier manifest stay in DIR when the shard count changes; --merge
+    must not report them as this manifest's jobs (it did: the earlier data's rows, as the file
+    names of three shards sort after those of two). The jobs fail without running (a bad stride)."""
+    out = tmp_path / "out"
+    for tag, shards in (("old", 3), ("new", 2)):
+        lines = "".join(f"{name},{tmp_path / tag},bad,\n" for name in ("x", "y"))
+        (tmp_path / f"{tag}.csv").write_text("name,data,stride,options\n" + lines)
+        for i in range(shards):
+            runner.invoke(app, ["batch", str(tmp_path / f"{tag}.csv"), "--out", str(out), "--shard", f"{i}/{shards}"])
+    res = runner.invoke(app, ["batch", str(tmp_path / "new.csv"), "--out", str(out), "--merge"])
+    merged = rows(out / "summary.csv")
+    assert {r["data"] for r in merged.values()} == {str(tmp_path / "new")}, res.output
+    (out / "summary-shard-1-of-2.csv").unlink()
+    res = runner.invoke(app, ["batch", str(tmp_path / "new.csv"), "--out", str(out), "--merge"])
+    assert res.exit_code == 2 and "as another manifest had them): y" in res.output, res.output
+
+
 def test_shards_partition(manifest):
     jobs = read_manifest(manifest) * 1
     names = [j.name for i in range(3) for j in shard_jobs(jobs, i, 3)]

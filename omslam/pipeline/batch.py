@@ -412,18 +412,26 @@ def write_summary(root: Path, results: list[JobResult], stem: str = "summary") -
 
 
 def merge(root: Path, jobs: list[Job] | None = None) -> list[JobResult]:
-    """Combine the shards' summaries into DIR/summary.csv (in manifest order when jobs are given)."""
-    parts = sorted(root.glob("summary-shard-*.csv"))
+    """Combine the shards' summaries into DIR/summary.csv (in manifest order when jobs are given).
+    A job's row is the newest shard's; with ``jobs``, only rows of the job's own data, stride and
+    options count: shard summaries of an earlier manifest (another shard count leaves other files)
+    are not merged as this one's."""
+    # Oldest first, so that a newer shard's row replaces an older one's.
+    parts = sorted(root.glob("summary-shard-*.csv"), key=lambda p: (p.stat().st_mtime_ns, p.name))
     if not parts:
         raise OmslamError(root, "no shard summaries (summary-shard-*.csv) to merge")
+    wanted = {j.name: (j.data, j.stride, j.options, j.setting) for j in jobs or []}
     by_name: dict[str, JobResult] = {}
     for p in parts:
         for r in read_summary(p):
-            by_name[r.name] = r
-    order = [j.name for j in jobs] if jobs else sorted(by_name)
+            if not wanted or wanted.get(r.name) == (r.data, r.stride, r.options, r.setting):
+                by_name[r.name] = r
+    order = list(wanted) if wanted else sorted(by_name)
     missing = [n for n in order if n not in by_name]
     if missing:
-        raise OmslamError(root, f"shard summaries lack jobs: {', '.join(missing[:5])}")
+        raise OmslamError(
+            root, f"shard summaries lack jobs (or hold them as another manifest had them): {', '.join(missing[:5])}"
+        )
     results = [by_name[n] for n in order]
     write_summary(root, results)
     return results
