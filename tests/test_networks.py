@@ -516,9 +516,11 @@ def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_pat
     assert obs and obs[0].embedding.shape == (1024,) and obs[0].grid_uv.shape == (1024, 2)
 
 
-def test_objects_command_reads_a_colour_and_depth_folder_with_its_depth_unit(tiny_weights, tmp_path):
+def test_objects_command_reads_a_colour_and_depth_folder_with_its_depth_unit(tiny_weights, tmp_path, monkeypatch):
     """A colour + depth folder names no depth unit: `omslam objects` takes --depth-scale and --fps as
-    `omslam run` does (it had neither, so it could not read such a folder)."""
+    `omslam run` does (it had neither, so it could not read such a folder). The networks read depth
+    in metres, so another depth unit is predicted again, not read from the cache."""
+    from omslam.objects.network import NetworkObjects
     from omslam.synth.generate import SynthConfig, generate
 
     data = tmp_path / "capture"
@@ -530,6 +532,9 @@ def test_objects_command_reads_a_colour_and_depth_folder_with_its_depth_unit(tin
     res = runner.invoke(app, [*argv, "--depth-scale", "0.001", "--fps", "2"])
     assert res.exit_code == 0, res.output
     assert len(json.loads((tmp_path / "r" / "objects" / "summary.json").read_text())["frames"]) == 2
+    monkeypatch.setattr(NetworkObjects, "predict", lambda self, frames: (_ for _ in ()).throw(AssertionError))
+    assert runner.invoke(app, [*argv, "--depth-scale", "0.001", "--fps", "2"]).exit_code == 0  # the cache
+    assert isinstance(runner.invoke(app, [*argv, "--depth-scale", "0.002", "--fps", "2"]).exception, AssertionError)
 
 
 def truth_record(frame, truth) -> dict:
