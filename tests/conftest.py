@@ -1,3 +1,4 @@
+import gc
 import os
 from pathlib import Path
 
@@ -41,3 +42,11 @@ def pytest_collection_modifyitems(config, items):
         if "demo_run" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("demo"))
     items.sort(key=lambda item: item.get_closest_marker("heavy") is None)  # stable: otherwise as collected
+
+
+def pytest_collection_finish(session):
+    """What collection imported (torch, Open3D, ...: about 520 thousand objects) lives as long as
+    the process: frozen, no full garbage collection walks it again (0.26 s each; measured 11-12 of
+    them per worker in a whole run, and 5 more at pytest's exit)."""
+    gc.collect()
+    gc.freeze()
