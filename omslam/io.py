@@ -6,6 +6,7 @@ import contextlib
 import json
 import os
 import re
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -54,6 +55,39 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+@contextlib.contextmanager
+def contents_replaced(folder: str | Path, marker: str) -> Iterator[Path]:
+    """Yield an empty temporary folder beside ``folder`` to fill; on success what it holds
+    replaces what ``folder`` holds, on failure (or a kill while filling) ``folder`` is left as it
+    was. Entries are moved one by one and ``folder`` itself stays (its owner, its mode, a shell
+    standing in it); the entry ``marker`` goes out first and in last, so a folder that has it is
+    whole. Only for a folder whose every entry the caller owns: the old entries are deleted."""
+    folder = Path(folder).absolute()
+    ensure_writable_dir(folder.parent)
+    for stale in folder.parent.glob(f".{folder.name}.omslam-*"):  # what a killed replacement left
+        shutil.rmtree(stale, ignore_errors=True)
+    try:
+        new = Path(tempfile.mkdtemp(prefix=f".{folder.name}.omslam-new-", dir=folder.parent))
+    except OSError as exc:
+        raise OmslamError(folder, f"output folder is not writable ({exc.strerror or exc})") from None
+    try:
+        yield new
+        folder.mkdir(exist_ok=True)
+        old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.omslam-old-", dir=folder.parent))
+
+        def marker_last(entries):
+            return sorted(entries, key=lambda e: e.name == marker)
+
+        for entry in marker_last(folder.iterdir())[::-1]:
+            entry.rename(old / entry.name)
+        for entry in marker_last(new.iterdir()):
+            entry.rename(folder / entry.name)
+        shutil.rmtree(old)
+        _fsync(folder, directory=True)
+    finally:
+        shutil.rmtree(new, ignore_errors=True)
 
 
 # The name atomic_path gives its temporary file: ".<name>.<8 random characters><suffix>".

@@ -732,6 +732,17 @@ def test_cli_train_noc_runs(tiny_synth, tmp_path):
     assert res.exit_code == 2
 
 
+def test_train_refuses_a_folder_it_did_not_make(tiny_synth, tmp_path):
+    """A user's own model.pth in --out was overwritten by the new checkpoint."""
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "model.pth").write_text("my model")
+    for network in ("noc", "objectid"):
+        res = runner.invoke(app, ["train", network, str(tiny_synth), "--out", str(mine), "--iterations", "1"])
+        assert res.exit_code == 2 and "not an omslam train folder (it holds 'model.pth')" in res.output, res.output
+    assert sorted(p.name for p in mine.iterdir()) == ["model.pth"] and (mine / "model.pth").read_text() == "my model"
+
+
 def test_cuda_is_refused_clearly_without_a_gpu():
     if torch.cuda.is_available():
         pytest.skip("a GPU is present")

@@ -1,8 +1,10 @@
 import json
+import shutil
 
 import cv2
 import numpy as np
 import pytest
+from conftest import FR3
 from typer.testing import CliRunner
 
 from omslam.cli import app
@@ -201,3 +203,53 @@ def test_furniture_is_a_synth_option_named_on_error(tmp_path):
     res = CliRunner().invoke(app, ["synth", str(tmp_path / "r"), "--furniture", "dense", "--frames", "2"])
     assert res.exit_code == 2 and "--furniture: unknown furniture 'dense'" in res.output, res.output
     assert not (tmp_path / "r").exists()
+
+
+def test_a_new_rendering_replaces_an_earlier_one_whole_and_nothing_else(tmp_path):
+    """A second rendering into the same folder with fewer frames left the first one's last frames
+    beside its own (read as one 5-frame sequence, two rooms' poses); one into a capture's folder
+    overwrote its rgb.txt and groundtruth.txt."""
+    out = tmp_path / "room"
+    small = dict(width=W, height=H, fx=130, fy=130, layout="scannet")
+    generate(SynthConfig(scene_seed=1, frames=5, **small), out)
+    generate(SynthConfig(scene_seed=2, frames=3, **small), out)
+    assert len(open_sequence(out)) == 3 and sorted(p.name for p in (out / "pose").iterdir()) == [
+        "0.txt",
+        "1.txt",
+        "2.txt",
+    ]
+    assert json.loads((out / "synth.json").read_text())["config"]["scene_seed"] == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["room"]  # no temporary folder left beside it
+
+    capture = tmp_path / "fr3_capture"
+    shutil.copytree(FR3, capture)
+    before = {p: p.read_bytes() for p in capture.rglob("*") if p.is_file()}
+    res = CliRunner().invoke(app, ["synth", str(capture), "--frames", "1", "--width", "64", "--height", "48"])
+    assert res.exit_code == 2 and "not an omslam synth rendering (depth, depth.txt, groundtruth.txt, ...)" in res.output
+    assert {p: p.read_bytes() for p in capture.rglob("*") if p.is_file()} == before
+    (out / "notes.txt").write_text("mine")
+    res = CliRunner().invoke(app, ["synth", str(out), "--frames", "1", "--width", "64", "--height", "48"])
+    assert res.exit_code == 2 and "with other files in it, which a new one would delete (notes.txt)" in res.output
+    assert (out / "notes.txt").read_text() == "mine" and len(open_sequence(out)) == 3
+
+
+def test_a_rendering_that_fails_leaves_the_earlier_one_as_it_was(tmp_path, monkeypatch):
+    import omslam.synth.generate as gen
+
+    out = tmp_path / "room"
+    conf = SynthConfig(scene_seed=1, frames=2, width=W, height=H, fx=130, fy=130)
+    generate(conf, out)
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    real, written = gen._write_png, []
+
+    def fails_on_the_fifth(path, img):
+        written.append(path)
+        if len(written) == 5:
+            raise KeyboardInterrupt  # killed in the middle of the second frame
+        real(path, img)
+
+    monkeypatch.setattr(gen, "_write_png", fails_on_the_fifth)
+    with pytest.raises(KeyboardInterrupt):
+        generate(SynthConfig(scene_seed=2, frames=4, width=W, height=H, fx=130, fy=130), out)
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["room"]

@@ -22,7 +22,7 @@ import yaml
 
 from ..errors import ConfigError, InputError, OmslamError, UntrustedCheckpoint
 from ..geometry import backproject
-from ..io import write_json, write_text
+from ..io import ensure_writable_dir, write_json, write_text
 from . import checkpoints
 from .classes import SYMMETRIES
 from .dataset import Dataset, frame_truth
@@ -270,7 +270,7 @@ def train(
     # Long by design: the step loop with its seeding, checkpoints and validation kept together, so
     # that an interrupted and resumed run visibly repeats the uninterrupted one.
     """Train, checkpointing every ``save_every`` steps; ``resume`` continues from ``out/last.pth``."""
-    out.mkdir(parents=True, exist_ok=True)
+    _claim(out, resume)
     if conf.threads:
         torch.set_num_threads(conf.threads)
     torch.manual_seed(conf.seed)
@@ -342,6 +342,25 @@ def train(
     if not last.is_file() or checkpoints.read(last)["step"] != step:
         _save(out, conf, model, opt, step, history)
     return {"step": step, "history": history, "out": str(out)}
+
+
+# Written first (train_config.yaml) and at each checkpoint (train.json): a folder with either is
+# an earlier training's, which this one may overwrite.
+TRAIN_MARKERS = ("train_config.yaml", "train.json")
+
+
+def _claim(out: Path, resume: bool) -> None:
+    """Refuse a folder that holds files and is not an earlier training's: its model.pth, last.pth
+    or loss.png would be overwritten (a user's own model.pth was). One that ``resume`` is to
+    continue from (its last.pth) is named a training's by the user; last.pth is checked then."""
+    markers = (*TRAIN_MARKERS, "last.pth") if resume else TRAIN_MARKERS
+    if out.is_dir() and not any((out / name).is_file() for name in markers):
+        held = sorted(p.name for p in out.iterdir())
+        if held:
+            raise InputError(
+                out, f"is not empty and not an omslam train folder (it holds {held[0]!r}); train into a new folder"
+            )
+    ensure_writable_dir(out)
 
 
 def _save(out: Path, conf: TrainConfig, model, opt, step: int, history: list) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import cv2
 import numpy as np
 
 from ..errors import ConfigError, OmslamError
-from ..io import atomic_path, ensure_writable_dir, write_json, write_text
+from ..io import atomic_path, contents_replaced, write_json, write_text
 from ..trajectory import Trajectory, format_tum
 from .camera import PATHS, trajectory
 from .overlap import sample_pairs
@@ -150,11 +151,47 @@ def decode_noc(bgr16: np.ndarray) -> np.ndarray:
     return bgr16[..., ::-1].astype(np.float64) / 65535.0 - 0.5
 
 
+# What omslam synth writes at the top of its folder in any layout (frame_paths, write_index, generate).
+SYNTH_ENTRIES = frozenset(
+    "rgb depth color instance noc pose intrinsic rgb.txt depth.txt groundtruth.txt intrinsics.txt "
+    "camera_intrinsic.json config.json objects.json pairs.txt synth.json".split()
+)
+SEVEN_SCENES_FRAME = re.compile(r"frame-\d{6}\.(color\.png|depth\.png|pose\.txt)")
+
+
+def check_replaceable(out: Path) -> None:
+    """Raise unless ``out`` is missing, empty, or a whole earlier rendering with nothing else in
+    it: a new one replaces it, and must not mix its frames with those of a longer one (they were
+    read as one sequence) nor overwrite a capture's rgb.txt and groundtruth.txt (they were)."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise OmslamError(out, "is a file: give a folder to render into")
+    names = sorted(p.name for p in out.iterdir())
+    others = [n for n in names if n not in SYNTH_ENTRIES and not SEVEN_SCENES_FRAME.fullmatch(n)]
+    if names and "synth.json" not in names:
+        what, others = "holds files that are not an omslam synth rendering", names
+    elif others:
+        what = "is an omslam synth rendering with other files in it, which a new one would delete"
+    else:
+        return
+    listed = ", ".join(others[:3]) + (", ..." if len(others) > 3 else "")
+    raise OmslamError(out, f"{what} ({listed}); render into a new or empty folder")
+
+
 def generate(conf: SynthConfig, out: Path, progress=None) -> dict:
+    """Render the room into ``out``: a new folder, an empty one, or an earlier rendering that it
+    replaces whole once this one is complete (``check_replaceable``)."""
+    conf.check()
+    out = Path(out)
+    check_replaceable(out)
+    with contents_replaced(out, marker="synth.json") as tmp:
+        return _render(conf, tmp, progress)
+
+
+def _render(conf: SynthConfig, out: Path, progress) -> dict:
     # Long by design: one pass over the frames writing every file of the layout in order; the
     # per-file steps are already functions (render, sensor model, frame_paths, _write_png).
-    conf.check()
-    out = ensure_writable_dir(out)
     rng = np.random.default_rng(conf.scene_seed)
     room = make_room(conf.scene_seed, furniture=conf.furniture)
     poses = trajectory(room, conf.path, conf.frames, conf.fps, conf.speed, np.random.default_rng(conf.scene_seed + 1))
