@@ -918,6 +918,7 @@ def batch_cmd(
         results = batch.merge(out, job_list)
     else:
         index, count = batch.shard_from_env(shard, shards)
+        batch.check_summary_is_ours(out, stem := "summary" if count == 1 else f"summary-shard-{index}-of-{count}")
         mine = batch.shard_jobs(job_list, index, count)
         console.print(f"{len(mine)} of {len(job_list)} jobs" + (f" (shard {index}/{count})" if count > 1 else ""))
 
@@ -933,7 +934,7 @@ def batch_cmd(
             )
 
         results = batch.run_batch(mine, out, jobs, done)
-        batch.write_summary(out, results, "summary" if count == 1 else f"summary-shard-{index}-of-{count}")
+        batch.write_summary(out, results, stem)
     failed = [r for r in results if r.status == "failed"]
     console.print(f"{len(results) - len(failed)} ok/skipped, {len(failed)} failed; summary in {out}")
     if failed:

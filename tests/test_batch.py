@@ -157,3 +157,21 @@ def test_grid_and_yaml(tmp_path):
     y.write_text("jobs:\n  - just a string\n  - {name: two, data: x}\n")
     first, second = read_manifest(y)
     assert "expected a mapping" in first.problem and not second.problem
+
+
+def test_a_summary_that_is_not_batchs_is_not_overwritten(tmp_path):
+    """A user's own summary.csv in --out was replaced by the batch's."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.csv").write_text("my,own\n1,2\n")
+    manifest = tmp_path / "jobs.csv"
+    manifest.write_text("name,data,stride,options\nx,nowhere,1,\n")
+    for extra in ([], ["--merge"]):
+        res = runner.invoke(app, ["batch", str(manifest), "--out", str(out), *extra])
+        assert res.exit_code == 2 and "summary.csv: is not a batch summary" in res.output, res.output
+    assert (out / "summary.csv").read_text() == "my,own\n1,2\n" and not (out / "x").exists()
+    (out / "summary.csv").unlink()
+    res = runner.invoke(app, ["batch", str(manifest), "--out", str(out)])
+    assert res.exit_code == 1 and rows(out / "summary.csv")["x"]["status"] == "failed"
+    res = runner.invoke(app, ["batch", str(manifest), "--out", str(out)])  # its own summary is rewritten
+    assert res.exit_code == 1 and "not a batch summary" not in res.output

@@ -371,3 +371,14 @@ def test_the_joins_free_space_check_reads_the_keyframes_depth():
     turned = make_pose(Rotation.from_euler("y", 180, degrees=True).as_matrix(), [0.0, 0.0, 1.5])
     wrong = check(0, 4, turned)
     assert wrong.violating > 0.3, wrong
+
+
+def test_a_run_too_short_for_an_ate_says_why_not_that_there_is_no_ground_truth(tmp_path):
+    out = tmp_path / "r"
+    args = ["run", str(FR1), "--stride", "4", "--max-frames", "2", "--matcher", "sift", "--no-mesh", "--out", str(out)]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    summary = json.loads((out / "report.json").read_text())["summary"]
+    assert summary["ate_rmse_m"] is None and summary["registered"] == 2
+    why = "only 2 poses match ground truth within 0.02 s (offset 0.0 s); at least 3 are needed"
+    assert summary["ate_missing"] == why and f"| ATE rmse | n/a ({why}) |" in (out / "report.md").read_text()

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import yaml
 
-from ..errors import ConfigError, OmslamError
+from ..errors import ConfigError, InputError, OmslamError
 from ..io import write_json, write_text
 from .folder import is_complete
 
@@ -408,6 +408,22 @@ def summary_markdown(results: list[JobResult]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def check_summary_is_ours(root: Path, stem: str = "summary") -> None:
+    """Raise where DIR/<stem>.csv or .md exists and is not a batch summary (its first line): the
+    summary would overwrite it (a user's own summary.csv in --out was). Checked before any job runs."""
+    firsts = {f"{stem}.csv": ",".join(SUMMARY_COLUMNS), f"{stem}.md": summary_markdown([]).splitlines()[0]}
+    for name, first in firsts.items():
+        path = root / name
+        if path.exists():
+            try:
+                with path.open(encoding="utf-8") as fh:
+                    ours = fh.readline().rstrip("\r\n") == first
+            except (OSError, UnicodeDecodeError):
+                ours = False
+            if not ours:
+                raise InputError(path, "is not a batch summary, and the batch would overwrite it; choose another --out")
+
+
 def write_summary(root: Path, results: list[JobResult], stem: str = "summary") -> None:
     write_text(root / f"{stem}.csv", summary_csv(results))
     write_text(root / f"{stem}.md", summary_markdown(results))
@@ -418,6 +434,7 @@ def merge(root: Path, jobs: list[Job] | None = None) -> list[JobResult]:
     A job's row is the newest shard's; with ``jobs``, only rows of the job's own data, stride and
     options count: shard summaries of an earlier manifest (another shard count leaves other files)
     are not merged as this one's."""
+    check_summary_is_ours(root)
     # Oldest first, so that a newer shard's row replaces an older one's.
     parts = sorted(root.glob("summary-shard-*.csv"), key=lambda p: (p.stat().st_mtime_ns, p.name))
     if not parts:

@@ -160,6 +160,7 @@ def write_run_folder(
         try:
             evaluation = evaluate_result(result, gt)
         except OmslamError as exc:
+            result.summary.ate_missing = exc.problem
             warn(f"no ATE: {exc}")
     result.summary.timings["outputs"] = time.perf_counter() - t0
     if result.conf.mesh:
@@ -192,7 +193,7 @@ def summary_markdown(s: RunSummary) -> str:
 
 def ate_text(s: RunSummary) -> str:
     if s.ate_rmse_m is None:
-        return "n/a (no ground truth)"
+        return f"n/a ({s.ate_missing})"
     coverage = "" if s.registered == s.frames else f", the {s.registered} registered of {s.frames} keyframes"
     return f"{s.ate_rmse_m * 100:.2f} cm over {s.ate_count} poses{coverage} (se3 alignment)"
 

@@ -84,6 +84,7 @@ class RunSummary:
     refinement: dict | None = None  # graph.refine.Refinement of the global refinement (None: off)
     ate_rmse_m: float | None = None
     ate_count: int = 0
+    ate_missing: str = "no ground truth"  # why ate_rmse_m is None (e.g. too few registered poses)
     timings: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
