@@ -58,9 +58,16 @@ def test_bad_layouts_give_one_line_errors(layouts, tmp_path):
     shutil.copytree(layouts / "folder", folder)
     for p in (folder / "depth").iterdir():
         p.rename(p.with_name("d" + p.name.replace("0", "x")))  # no number, no matching name
+    bare = tmp_path / "bare"  # a user's own capture: neither the camera nor the depth unit known
+    shutil.copytree(layouts / "folder", bare)
+    (bare / "intrinsics.txt").unlink()
     cases = [
         (["info", str(o3d)], "camera_intrinsic.json: not an Open3D camera intrinsic JSON"),
         (["info", str(layouts / "folder")], "unknown depth unit: pass --depth-scale"),
+        (
+            ["info", str(bare)],
+            "unknown camera (no intrinsics.txt here) and depth unit: pass --intrinsics fx,fy,cx,cy and",
+        ),
         (["info", str(folder), "--depth-scale", "0.001"], "no colour image has a depth partner"),
         (["info", str(layouts / "folder"), "--depth-scale", "1000"], "looks like units per metre: pass 0.001"),
         (["info", str(FR1), "--fps", "10"], "--fps is for layouts without timestamps"),

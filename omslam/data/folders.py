@@ -236,10 +236,16 @@ def open_image_folder(
         k_from = "--intrinsics"
     elif (root / "intrinsics.txt").is_file():
         K, k_from = read_intrinsics_file(root / "intrinsics.txt"), str(root / "intrinsics.txt")
-    else:
+    depth_flag = "--depth-scale (metres per depth unit, 0.001 for millimetres)"
+    if K is None and depth_scale is None:  # both named at once: one command to fix, not two
+        raise OmslamError(
+            root,
+            f"unknown camera (no intrinsics.txt here) and depth unit: pass --intrinsics fx,fy,cx,cy and {depth_flag}",
+        )
+    if K is None:
         raise OmslamError(root, "unknown camera: no intrinsics.txt here; pass --intrinsics fx,fy,cx,cy")
     if depth_scale is None:
-        raise OmslamError(root, "unknown depth unit: pass --depth-scale (metres per depth unit, 0.001 for millimetres)")
+        raise OmslamError(root, f"unknown depth unit: pass {depth_flag}")
     rate, f_from = _fps(fps, {}, root)
     pairs, c_only, d_only = pair_images(_images(color_dir), _images(root / "depth"), root)
     stamps = [k / rate for k in range(len(pairs))]
