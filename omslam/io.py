@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import re
@@ -130,3 +131,37 @@ def ensure_writable_dir(path: str | Path) -> Path:
     except OSError as exc:
         raise OmslamError(path, f"output folder is not writable ({exc.strerror or exc})") from None
     return path
+
+
+# Folders whose lock this process holds (the open file descriptor of the lock file).
+_LOCKS: dict[Path, int] = {}
+LOCK_FILE = ".omslam.lock"
+
+
+def lock_folder(folder: str | Path) -> None:
+    """Hold ``folder``'s lock until ``unlock_folder`` or the end of the process (a kill included:
+    the system drops it), or raise if another process holds it: two runs writing into one folder
+    leave one run's results under the other's record. Taking it again in this process is a no-op
+    (a run that raised in the middle and is started again here)."""
+    key = Path(folder).resolve()
+    if key in _LOCKS:
+        return
+    fd = os.open(key / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise OmslamError(
+            folder, "another omslam process is writing into this folder; wait for it to finish or choose another folder"
+        ) from None
+    _LOCKS[key] = fd
+
+
+def holds_lock(folder: str | Path) -> bool:
+    return Path(folder).resolve() in _LOCKS
+
+
+def unlock_folder(folder: str | Path) -> None:
+    fd = _LOCKS.pop(Path(folder).resolve(), None)
+    if fd is not None:
+        os.close(fd)

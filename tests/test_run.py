@@ -2,6 +2,8 @@ import csv
 import json
 import os
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -13,6 +15,7 @@ from omslam.config import GraphConfig, preset
 from omslam.data import open_sequence
 from omslam.geometry import make_pose
 from omslam.graph.posegraph import Edge, optimize
+from omslam.io import LOCK_FILE
 from omslam.pipeline import run as run_mod
 from omslam.pipeline.folder import RUN_OUTPUTS
 from omslam.pipeline.outputs import write_run_folder
@@ -382,3 +385,38 @@ def test_a_run_too_short_for_an_ate_says_why_not_that_there_is_no_ground_truth(t
     assert summary["ate_rmse_m"] is None and summary["registered"] == 2
     why = "only 2 poses match ground truth within 0.02 s (offset 0.0 s); at least 3 are needed"
     assert summary["ate_missing"] == why and f"| ATE rmse | n/a ({why}) |" in (out / "report.md").read_text()
+
+
+def test_a_rerun_that_cannot_start_leaves_the_earlier_run_as_it_was(tmp_path):
+    """A rerun refused before it began (a stride that leaves one frame) marked the earlier complete
+    run failed with no outputs, its results still there; a run into a folder another process is
+    writing into mixed the two runs' results under one record."""
+    out = tmp_path / "r"
+    args = ["run", str(FR1), "--matcher", "sift", "--no-mesh", "--out", str(out)]
+    assert runner.invoke(app, [*args, "--stride", "2"]).exit_code == 0
+    before = {name: (out / name).read_bytes() for name in ("run.json", "trajectory.txt", "report.json")}
+    res = runner.invoke(app, [*args, "--stride", "100"])
+    assert res.exit_code == 2 and "leaves 1 of 9 frames" in res.output, res.output
+    assert {name: (out / name).read_bytes() for name in before} == before
+    holder = subprocess.Popen(  # another process writing into the folder: it holds the lock
+        [sys.executable, "-c", HOLD_LOCK, str(out / LOCK_FILE)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        res = runner.invoke(app, [*args, "--stride", "4"])
+        assert res.exit_code == 2 and "another omslam process is writing into this folder" in res.output, res.output
+        assert {name: (out / name).read_bytes() for name in before} == before
+    finally:
+        holder.kill()
+        holder.wait()
+    assert runner.invoke(app, [*args, "--stride", "4"]).exit_code == 0  # the system let the lock go with it
+    assert json.loads((out / "run.json").read_text())["keyframes"] == 3
+
+
+HOLD_LOCK = """
+import fcntl, os, sys, time
+fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT)
+fcntl.flock(fd, fcntl.LOCK_EX)
+print("locked", flush=True)
+time.sleep(60)
+"""

@@ -5,7 +5,8 @@ stamps), the resolved configuration's digest, ``status`` (``running``, ``complet
 with the error) and the outputs of a complete run. A run starts by removing the outputs an earlier
 run left (caches stay: they are keyed by what they depend on) and the temporary files of a killed
 one, so a failed or changed rerun never leaves old results beside new ones. A folder that is not
-empty and holds no ``run.json`` is not omslam's: it is refused unless ``force``.
+empty and holds no ``run.json`` is not omslam's: it is refused unless ``force``. A run holds the
+folder's lock (``io.lock_folder``) from ``start`` to ``finish``: a second run into it is refused.
 """
 
 from __future__ import annotations
@@ -24,7 +25,15 @@ from ..data import open_sequence
 from ..data.frame import Sequence
 from ..data.open import detect_layout
 from ..errors import CacheWarning, InputError
-from ..io import ensure_writable_dir, remove_temporaries, write_json, write_text
+from ..io import (
+    ensure_writable_dir,
+    holds_lock,
+    lock_folder,
+    remove_temporaries,
+    unlock_folder,
+    write_json,
+    write_text,
+)
 
 RUN_OUTPUTS = (
     "trajectory.txt",
@@ -90,6 +99,7 @@ def start(conf: RunConfig, keyframes: Sequence, out: Path, K: np.ndarray | None,
                 "choose another --out, or pass --force to write into it",
             )
     out = ensure_writable_dir(out)
+    lock_folder(out)
     for name in RUN_OUTPUTS:
         (out / name).unlink(missing_ok=True)
     record, ident = read_record(out), identity(conf, keyframes, K)
@@ -123,15 +133,18 @@ def _drop_caches_of_other_data(out: Path, record: dict, ident: dict) -> None:
 
 
 def finish(out: Path, error: str | None = None) -> None:
-    """Mark the run ``complete`` with the outputs it wrote, or ``failed`` with ``error`` (nothing
-    happens where the run never started)."""
+    """Mark the run ``complete`` with the outputs it wrote, or ``failed`` with ``error``, and let
+    the folder go. Nothing happens where this process did not start a run in ``out``: a rerun
+    refused before it began (a bad stride) marked the earlier complete run failed, its results
+    left in place; one refused by the lock would mark the run that holds it."""
     record = read_record(out)
-    if record is None:
+    if record is None or not holds_lock(out):
         return
     record["status"] = "failed" if error else "complete"
     record["error"] = error
     record["outputs"] = [] if error else [name for name in RUN_OUTPUTS if (out / name).is_file()]
     write_json(out / "run.json", record)
+    unlock_folder(out)
 
 
 def add_output(out: Path, name: str) -> None:
