@@ -508,6 +508,15 @@ def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_pat
     other = tmp_path / "elsewhere"
     shutil.copytree(tiny_synth, other)
     assert isinstance(runner.invoke(app, [argv[0], str(other), *argv[2:]]).exception, AssertionError)
+    # what the command's help shows next: a run into the same folder, from those predictions (it was
+    # refused: "not an omslam run folder (it holds 'objects')")
+    weights = ["--noc-weights", str(noc), "--id-weights", str(idw)]
+    res = runner.invoke(
+        app,
+        ["run", str(tiny_synth), "--out", str(tmp_path / "r"), "--objects", "network", *weights]
+        + ["--stride", "1", "--max-frames", "3", "--matcher", "sift", "--no-mesh"],
+    )
+    assert res.exit_code == 0, res.output
     from omslam.data.open import open_sequence
 
     seq = open_sequence(tiny_synth)

@@ -91,7 +91,8 @@ def start(conf: RunConfig, keyframes: Sequence, out: Path, K: np.ndarray | None,
     write config.yaml and run.json (``running``)."""
     out = Path(out)
     if out.is_dir() and read_record(out) is None and not force:
-        foreign = [p.name for p in out.iterdir() if p.name not in BATCH_FILES]
+        # omslam objects --out DIR caches its predictions for the run that follows in DIR
+        foreign = [p.name for p in out.iterdir() if p.name not in (*BATCH_FILES, *CACHES)]
         if foreign:
             raise InputError(
                 out,
