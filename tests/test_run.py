@@ -215,6 +215,9 @@ def test_pairs_command(tmp_path):
     bad.write_text("0 99\n")
     res = runner.invoke(app, ["pairs", str(FR1), "--pairs", str(bad), "--matcher", "sift"])
     assert res.exit_code == 2 and "outside 0..8" in res.output
+    bad.write_text("0 2\n3 3\n")  # counted as a correct registration, it raised the recall
+    res = runner.invoke(app, ["pairs", str(FR1), "--pairs", str(bad), "--matcher", "sift"])
+    assert res.exit_code == 2 and "bad.txt: line 2: frame 3 is paired with itself" in res.output, res.output
 
 
 def test_loop_closure_must_agree_with_the_chain():

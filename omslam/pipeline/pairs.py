@@ -55,6 +55,8 @@ def parse_pairs(text: str, path: str | Path) -> list[PairSpec]:
                 )
         except ValueError:
             raise OmslamError(path, f"line {lineno}: expected 'i j [overlap]' or 'scene id0 id1 [overlap]'") from None
+        if out[-1].a == out[-1].b:  # it registers to the identity, a free hit in the recall
+            raise OmslamError(path, f"line {lineno}: frame {out[-1].a} is paired with itself")
     if not out:
         raise OmslamError(path, "lists no pairs")
     return out
