@@ -912,6 +912,8 @@ def batch_cmd(
     from .io import ensure_writable_dir
     from .pipeline import batch
 
+    if jobs < 1:
+        raise OmslamError("--jobs", f"must be at least 1, got {jobs}")
     job_list = batch.read_manifest(manifest)
     ensure_writable_dir(out)
     if merge:

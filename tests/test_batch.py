@@ -94,6 +94,9 @@ def test_batch_runs_skips_and_reports(manifest, tmp_path):
 
 
 def test_one_bad_row_in_the_environment_or_a_shard_summary_is_one_line(manifest, tmp_path, monkeypatch):
+    res = runner.invoke(app, ["batch", str(manifest), "--out", str(tmp_path / "o"), "--jobs", "0"])
+    assert res.exit_code == 2 and "--jobs: must be at least 1, got 0" in res.output, res.output
+    assert not (tmp_path / "o").exists()  # it ran one job at a time instead
     monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "x")
     res = runner.invoke(app, ["batch", str(manifest), "--out", str(tmp_path / "o")])
     assert res.exit_code == 2 and "SLURM_ARRAY_TASK_ID: is 'x' in the environment" in res.output, res.output
