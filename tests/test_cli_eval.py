@@ -79,6 +79,9 @@ def test_eval_fewer_than_three(tmp_path):
 def test_eval_unknown_alignment(est_file):
     res = runner.invoke(app, ["eval", str(est_file), str(FR1 / "groundtruth.txt"), "--align", "weird"])
     assert res.exit_code == 2 and "unknown alignment" in res.output
+    # nan matched no pose, and the error blamed the files ("only 0 poses match")
+    res = runner.invoke(app, ["eval", str(est_file), str(FR1 / "groundtruth.txt"), "--offset", "nan"])
+    assert res.exit_code == 2 and "--offset: must be a finite number of seconds, got nan" in res.output, res.output
 
 
 def test_version():

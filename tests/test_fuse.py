@@ -113,11 +113,20 @@ def test_fuse_run_folder_and_compare_gt(demo_run, tmp_path):
     assert res.exit_code == 2 and "run.json" in res.output
 
 
-@pytest.mark.parametrize("flag, value", [("--voxel", "-0.01"), ("--trunc", "0"), ("--depth-max", "nan")])
-def test_nonpositive_fusion_sizes_are_refused(tmp_path, flag, value):
+@pytest.mark.parametrize(
+    "flag, value, message",
+    [
+        ("--voxel", "-0.01", "must be a positive number"),
+        ("--trunc", "0", "must be a positive number"),
+        ("--depth-max", "nan", "must be a positive number"),
+        ("--every", "0", "must be at least 1, got 0"),  # these two fused every frame
+        ("--max-gap", "nan", "must be a number of seconds >= 0, got nan"),
+    ],
+)
+def test_nonpositive_fusion_sizes_are_refused(tmp_path, flag, value, message):
     res = runner.invoke(
         app,
         ["fuse", str(FR1), "--trajectory", str(FR1 / "groundtruth.txt"), "--out", str(tmp_path / "m.ply"), flag, value],
     )
-    assert res.exit_code == 2 and f"{flag}: must be a positive number" in res.output
+    assert res.exit_code == 2 and f"{flag}: {message}" in res.output, res.output
     assert not (tmp_path / "m.ply").exists()

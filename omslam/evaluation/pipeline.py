@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.text import Text
 
@@ -39,6 +40,8 @@ def evaluate(
     gt_name="ground truth",
 ):
     check_options(align, association, max_diff)
+    if not np.isfinite(offset):  # nan matched no pose, and the error blamed the files
+        raise ConfigError("offset", f"must be a finite number of seconds, got {offset}")
     m = match(gt, est, max_diff, offset, association, gt_name=gt_name, est_name=est_name)
     a = ate(m, align)
     r = rpe(m, delta, delta_unit, all_pairs) if len(m.gt) > 1 else None

@@ -29,15 +29,23 @@ class FuseConfig:
     max_gap: float = 1.5  # s: frames between keyframes further apart than this are skipped
     every: int = 1  # fuse every n-th frame of the sequence
 
+    def check(self) -> None:
+        for name in ("voxel", "trunc", "depth_max"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ConfigError(name, f"must be a positive number of metres, got {value}")
+        if self.integrator not in INTEGRATORS:
+            raise ConfigError("integrator", f"unknown integrator {self.integrator!r}; choose scalable or vbg")
+        # Both were taken silently: every 0 or -2 fused every frame, max_gap nan every frame too.
+        if not (np.isfinite(self.max_gap) and self.max_gap >= 0):
+            raise ConfigError("max_gap", f"must be a number of seconds >= 0, got {self.max_gap}")
+        if self.every < 1:
+            raise ConfigError("every", f"must be at least 1, got {self.every}")
+
 
 class Integrator:
     def __init__(self, conf: FuseConfig, K: np.ndarray, width: int, height: int):
-        for name in ("voxel", "trunc", "depth_max"):
-            value = getattr(conf, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ConfigError(name, f"must be a positive number of metres, got {value}")
-        if conf.integrator not in INTEGRATORS:
-            raise ConfigError("integrator", f"unknown integrator {conf.integrator!r}; choose scalable or vbg")
+        conf.check()
         self.conf, self.K = conf, K
         if conf.integrator == "scalable":
             self.vol = o3d.pipelines.integration.ScalableTSDFVolume(

@@ -24,8 +24,9 @@ from .folder import reopen
 
 def fuse(seq: Sequence, traj: Trajectory, conf: FuseConfig, progress=None, where: str = "--trajectory"):
     """Mesh of every frame of ``seq`` that the trajectory covers. Returns (mesh, poses used [M x 4 x 4])."""
+    conf.check()
     poses, ok = interpolate_poses(traj, seq.timestamps, conf.max_gap)
-    idx = np.flatnonzero(ok)[:: max(conf.every, 1)]
+    idx = np.flatnonzero(ok)[:: conf.every]
     if len(idx) == 0:
         raise OmslamError(
             where,
