@@ -72,6 +72,13 @@ FLAGS = {
     "every": "--every",
     "max_gap": "--max-gap",
     "offset": "--offset",
+    "lr": "--lr",
+    "iterations": "--iterations",
+    "batch": "--batch",
+    "seed": "--seed",
+    "threads": "--threads",
+    "min_gap": "--min-gap",
+    "scene_seed": "--scene-seed",
     "frames": "--frames",
     "fps": "--fps",
     "layout": "--layout",
@@ -674,8 +681,7 @@ def _train(
         **{k: v for k, v in changes.items() if v is not None},
         network_overrides={k: v for k, v in network_overrides.items() if v is not None},
     )
-    if conf.iterations < 1 or conf.batch < 1:
-        raise OmslamError("--iterations/--batch", "must be at least 1")
+    conf.check()
     ds = open_dataset(data, scan2cad)
     val_ds = open_dataset(val, scan2cad) if val else None
     with _progress() as progress:

@@ -340,10 +340,9 @@ def coerce(value: Any, tp, field_name: str) -> Any:
     return value
 
 
-# Settings with a lower bound (the rest are only type-checked).
+# Settings with a lower bound above 0.
 MINIMUMS = {
     "stride": 1,
-    "start": 0,
     "max_frames": 2,
     "features.max_keypoints": 1,
     "registration.min_inliers": 3,
@@ -351,26 +350,45 @@ MINIMUMS = {
     "registration.gn_reject_keypoints_min": 3,
     "registration.icp_voxel": 1e-4,
     "graph.bridge_gap": 1,
-    "graph.max_all_pairs": 0,
     "graph.candidates_per_frame": 1,
-    "graph.loop_enough": 0,
-    "graph.relocalization_pairs": 0,
-    "graph.join_single_min_inliers": 0,
-    "graph.odometry_link_min_inliers": 0,
-    "graph.agreement_inliers_ref": 0,
-    "graph.join_min_share": 0.0,
-    "graph.join_near_factor": 0.0,
-    "graph.edge_max_free_space": 0.0,
     "graph.join_check_frames": 1,
-    "graph.join_min_overlap": 0.0,
-    "graph.join_max_violation": 0.0,
-    "graph.join_contradicted_share": 0.0,
     "graph.edge_inliers_ref": 1,
-    "registration.object_alone_margin": 0.0,
-    "registration.object_reject_floor": 0.0,
-    "graph.edge_object_inliers": 0,
     "mesh_depth_max": 0.1,
 }
+
+
+# Every other number is at least 0 (none means anything below), except these.
+SIGNED = frozenset({"end"})  # a slice's end: -2 leaves out the last two frames
+# Shares, ratios and probabilities: at most 1 (above it a setting silently refuses or allows all).
+MAXIMUMS = dict.fromkeys(
+    (
+        "features.lightglue_filter_threshold",
+        "features.lightglue_depth_confidence",
+        "features.lightglue_width_confidence",
+        "features.sift_ratio",
+        "registration.icp_min_fitness",
+        "registration.max_free_space_violation",
+        "registration.object_alone_margin",
+        "graph.gnc_min_weight",
+        "graph.edge_max_free_space",
+        "graph.join_min_share",
+        "graph.join_min_overlap",
+        "graph.join_max_violation",
+        "graph.join_contradicted_share",
+        "objects.wrong_id_rate",
+    ),
+    1.0,
+)
+
+
+def _check_number(name: str, value) -> None:
+    """``value`` within its bounds (coerce has refused nan and infinity)."""
+    low = MINIMUMS.get(name, None if name in SIGNED else 0)
+    if low is not None and value < low:
+        raise ConfigError(name, f"must be at least {low}, got {value!r}")
+    high = MAXIMUMS.get(name)
+    if high is not None and value > high:
+        raise ConfigError(name, f"must be at most {high}, got {value!r}")
 
 
 def validate(obj, prefix: str = ""):
@@ -384,9 +402,10 @@ def validate(obj, prefix: str = ""):
             validate(value, name + ".")
         else:
             value = coerce(value, hints[f.name], name)
-            low = MINIMUMS.get(name)
-            if low is not None and value is not None and value < low:
-                raise ConfigError(name, f"must be at least {low}, got {value!r}")
+            numbers = value if isinstance(value, tuple) else (value,)
+            for v in numbers:
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    _check_number(name, v)
             setattr(obj, f.name, value)
     return obj
 

@@ -28,6 +28,11 @@ runner = CliRunner()
         ({"mesh": "yes"}, "mesh", "true or false"),
         ({"graph": 3}, "graph", "mapping"),
         ({"nonsense": 1}, "nonsense", "unknown setting"),
+        # a number below 0 or a share above 1 was taken, and silently refused or allowed everything
+        ({"graph": {"chain_drift": -1}}, "graph.chain_drift", "at least 0, got -1.0"),
+        ({"registration": {"gn_reject": [0.1, -0.05]}}, "registration.gn_reject", "at least 0, got -0.05"),
+        ({"graph": {"join_min_share": 5}}, "graph.join_min_share", "at most 1.0, got 5.0"),
+        ({"objects": {"seed": -1}}, "objects.seed", "at least 0"),
     ],
 )
 def test_bad_values_name_the_field(settings, field, expected):
@@ -40,6 +45,7 @@ def test_values_are_coerced_to_the_field_types():
     conf = apply_overrides(RunConfig(), {"registration": {"kabsch_pair": 1, "gn_reject": [0.2, 0.1]}, "end": None})
     assert conf.registration.kabsch_pair == 1.0 and isinstance(conf.registration.kabsch_pair, float)
     assert conf.registration.gn_reject == (0.2, 0.1)
+    assert apply_overrides(RunConfig(), {"end": -2}).end == -2  # a slice's end: all but the last two frames
 
 
 def test_config_file_errors_name_the_file_and_key(tmp_path):

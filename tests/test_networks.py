@@ -735,6 +735,18 @@ def test_cli_train_noc_runs(tiny_synth, tmp_path):
             app, ["train", "noc", str(tiny_synth), "--out", str(tmp_path / "b"), "--iterations", "1", *bad]
         )
         assert res.exit_code == 2 and "Traceback" not in res.output, res.output
+    # a learning rate of 0 trained nothing and said nothing; the others were tracebacks
+    for bad, message in (
+        (["--lr", "0"], "--lr: must be a positive number, got 0.0"),
+        (["--lr", "nan"], "--lr: must be a positive number, got nan"),
+        (["--seed", "-1"], "--seed: must be at least 0, got -1"),
+        (["--threads", "-1"], "--threads: must be at least 0, got -1"),
+    ):
+        res = runner.invoke(
+            app, ["train", "noc", str(tiny_synth), "--out", str(tmp_path / "b"), "--iterations", "1", *bad]
+        )
+        assert res.exit_code == 2 and message in res.output, res.output
+    assert not (tmp_path / "b").exists()
     res = runner.invoke(
         app, ["train", "noc", str(tiny_synth), "--out", str(tmp_path / "t"), "--recipe", "objectid-cpu"]
     )

@@ -134,6 +134,7 @@ def test_deterministic(tmp_path):
         (["--speed", "-1"], "--speed: must be a finite number >= 0"),
         (["--width", "100000", "--height", "100000"], "--width/--height: images must be at most 4096x4096"),
         (["--frames", "1000000000"], "--frames: at most 100000"),
+        (["--scene-seed", "-5"], "--scene-seed: must be at least 0, got -5"),
     ],
 )
 def test_bad_arguments(tmp_path, args, msg):

@@ -52,6 +52,23 @@ class TrainConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def check(self) -> None:
+        """Every number in range (a learning rate of 0 trained nothing and said nothing; a negative
+        one, a negative seed or thread count stopped with a traceback)."""
+        if self.optimizer not in ("adam", "sgd"):
+            raise ConfigError("optimizer", f"unknown optimizer {self.optimizer!r}; choose adam or sgd")
+        if not (np.isfinite(self.lr) and self.lr > 0):
+            raise ConfigError("lr", f"must be a positive number, got {self.lr}")
+        for name in ("momentum", "weight_decay"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ConfigError(name, f"must be a number >= 0, got {getattr(self, name)}")
+        for name, low in (("iterations", 1), ("batch", 1), ("save_every", 1), ("val_every", 1), ("val_frames", 1)):
+            if getattr(self, name) < low:
+                raise ConfigError(name, f"must be at least {low}, got {getattr(self, name)}")
+        for name in ("warmup", "min_gap", "seed", "threads"):
+            if getattr(self, name) < 0:
+                raise ConfigError(name, f"must be at least 0, got {getattr(self, name)}")
+
 
 TRAIN_PRESETS = {
     "noc-cpu": TrainConfig(),
@@ -145,9 +162,7 @@ def _optimizer(conf: TrainConfig, params):
     params = [p for p in params if p.requires_grad]
     if conf.optimizer == "sgd":
         return torch.optim.SGD(params, lr=conf.lr, momentum=conf.momentum, weight_decay=conf.weight_decay)
-    if conf.optimizer == "adam":
-        return torch.optim.AdamW(params, lr=conf.lr, weight_decay=conf.weight_decay)
-    raise ConfigError("optimizer", f"unknown optimizer {conf.optimizer!r}; choose adam or sgd")
+    return torch.optim.AdamW(params, lr=conf.lr, weight_decay=conf.weight_decay)  # "adam": check() refused others
 
 
 def _lr_at(conf: TrainConfig, step: int) -> float:
@@ -270,11 +285,12 @@ def train(
     # Long by design: the step loop with its seeding, checkpoints and validation kept together, so
     # that an interrupted and resumed run visibly repeats the uninterrupted one.
     """Train, checkpointing every ``save_every`` steps; ``resume`` continues from ``out/last.pth``."""
-    _claim(out, resume)
+    conf.check()
     if conf.threads:
         torch.set_num_threads(conf.threads)
     torch.manual_seed(conf.seed)
-    model = build_network(conf)
+    model = build_network(conf)  # before the folder: a bad network option leaves nothing behind
+    _claim(out, resume)
     opt = _optimizer(conf, model.parameters())
     step, history = 0, []
     last = out / "last.pth"

@@ -73,6 +73,8 @@ class SynthConfig:
             raise ConfigError("size", f"images must be at most {MAX_SIDE}x{MAX_SIDE}, got {self.width}x{self.height}")
         if self.pairs < 0:
             raise ConfigError("pairs", "must be >= 0")
+        if self.scene_seed < 0:  # numpy's generators take none: it was a traceback
+            raise ConfigError("scene_seed", f"must be at least 0, got {self.scene_seed}")
 
     @property
     def K(self) -> np.ndarray:
