@@ -73,6 +73,12 @@ def test_bad_layouts_give_one_line_errors(layouts, tmp_path):
         (["info", str(FR1), "--fps", "10"], "--fps is for layouts without timestamps"),
         (["info", str(layouts / "open3d"), "--poses", str(tmp_path / "nope.txt")], "nope.txt: poses file is missing"),
         (["info", str(tmp_path)], "not a sequence folder"),
+        # a mistyped file name was answered "intrinsics must be numbers"
+        (["info", str(bare), "--intrinsics", str(tmp_path / "cam.txt")], "cam.txt: intrinsics file is missing"),
+        (
+            ["info", str(bare), "--intrinsics", "500,500,80"],
+            "--intrinsics: intrinsics need 4, 9 or 16 numbers, found 3",
+        ),
     ]
     for argv, message in cases:
         res = runner.invoke(app, argv)

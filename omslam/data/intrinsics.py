@@ -61,4 +61,8 @@ def parse_intrinsics_option(value: str) -> np.ndarray:
     """``--intrinsics`` accepts ``fx,fy,cx,cy`` or the path of an intrinsics file."""
     if Path(value).is_file():
         return read_intrinsics_file(value)
+    separated = any(c in value for c in ", \t")
+    if "/" in value or value.endswith((".txt", ".json")) or not (separated or any(c.isdigit() for c in value)):
+        # no numbers: a file's path, mistyped ("must be numbers" sent users looking at the values)
+        raise OmslamError(value, "intrinsics file is missing (--intrinsics takes fx,fy,cx,cy or a file)")
     return parse_intrinsics_text(value, "--intrinsics")
