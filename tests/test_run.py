@@ -396,7 +396,7 @@ def test_a_rerun_that_cannot_start_leaves_the_earlier_run_as_it_was(tmp_path):
     writing into mixed the two runs' results under one record."""
     out = tmp_path / "r"
     args = ["run", str(FR1), "--matcher", "sift", "--no-mesh", "--out", str(out)]
-    assert runner.invoke(app, [*args, "--stride", "2"]).exit_code == 0
+    assert runner.invoke(app, [*args, "--stride", "4"]).exit_code == 0
     before = {name: (out / name).read_bytes() for name in ("run.json", "trajectory.txt", "report.json")}
     res = runner.invoke(app, [*args, "--stride", "100"])
     assert res.exit_code == 2 and "leaves 1 of 9 frames" in res.output, res.output
@@ -406,14 +406,14 @@ def test_a_rerun_that_cannot_start_leaves_the_earlier_run_as_it_was(tmp_path):
     )
     try:
         assert holder.stdout.readline().strip() == "locked"
-        res = runner.invoke(app, [*args, "--stride", "4"])
+        res = runner.invoke(app, [*args, "--stride", "2"])
         assert res.exit_code == 2 and "another omslam process is writing into this folder" in res.output, res.output
         assert {name: (out / name).read_bytes() for name in before} == before
     finally:
         holder.kill()
         holder.wait()
-    assert runner.invoke(app, [*args, "--stride", "4"]).exit_code == 0  # the system let the lock go with it
-    assert json.loads((out / "run.json").read_text())["keyframes"] == 3
+    assert runner.invoke(app, [*args, "--stride", "4", "--max-frames", "2"]).exit_code == 0  # the lock went with it
+    assert json.loads((out / "run.json").read_text())["keyframes"] == 2
 
 
 HOLD_LOCK = """
