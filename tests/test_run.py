@@ -423,3 +423,26 @@ fcntl.flock(fd, fcntl.LOCK_EX)
 print("locked", flush=True)
 time.sleep(60)
 """
+
+
+def test_data_rewritten_in_place_is_not_read_from_the_cache(tmp_path):
+    """A capture exported again into its folder keeps its frame names: a rerun into the same run
+    folder took the earlier images' features and pairs from the cache (every pair cached, the old
+    poses). A rerun with other frames of unchanged data keeps the cache."""
+    from omslam.errors import CacheWarning
+
+    data = tmp_path / "fr1_desk9"
+    shutil.copytree(FR1, data)
+    conf = sift_conf(stride=4)
+    run(conf, open_sequence(data), tmp_path / "r")
+    again = run(sift_conf(stride=2), open_sequence(data), tmp_path / "r")  # other keyframes, same files
+    assert again.summary.pairs_cached > 0
+    images = sorted((data / "rgb").glob("*.png"))
+    contents = [p.read_bytes() for p in images]
+    for p, c in zip(images, contents[::-1]):
+        p.write_bytes(c)
+    with pytest.warns(CacheWarning, match="of its data changed on disk since its cache was made"):
+        changed = run(conf, open_sequence(data), tmp_path / "r")
+    assert changed.summary.pairs_cached == 0
+    fresh = run(conf, open_sequence(data), tmp_path / "fresh")
+    np.testing.assert_array_equal(changed.trajectory.poses(), fresh.trajectory.poses())

@@ -133,7 +133,9 @@ def _sequence(
         poses_file=str(gt_path) if gt_path is not None and gt_path.is_file() else None,
     )
     gt = None if gt_path is None else str(gt_path)
-    return Sequence(root.resolve().name, str(root), K, records, load, layout, scale, gt, source)
+    return Sequence(
+        root.resolve().name, str(root), K, records, load, layout, scale, gt, source, lambda rec: pairs[rec.index]
+    )
 
 
 def _fps(fps: float | None, config: dict, where: Path) -> tuple[float, str]:

@@ -73,6 +73,9 @@ class Sequence:
     depth_scale: float = 5000.0
     groundtruth_path: str | None = None
     source: Source = field(default_factory=Source)
+    # The files a record's images are read from (a container's one file for .sens and .bag): their
+    # sizes and times tell a cache made from them whether they were rewritten since.
+    files: Callable[[FrameRecord], tuple] | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return len(self.records)

@@ -396,4 +396,6 @@ def open_realsense_bag(
         poses_file=None if poses_file is None else str(poses_file),
     )
     gt = None if poses_file is None else str(poses_file)
-    return Sequence(path.stem, str(path), depth_cam.K, records, load, "realsense", scale, gt, source)
+    return Sequence(
+        path.stem, str(path), depth_cam.K, records, load, "realsense", scale, gt, source, lambda rec: (path,)
+    )

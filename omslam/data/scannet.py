@@ -89,6 +89,7 @@ def open_scannet_export(root: str | Path, K: np.ndarray | None = None) -> Sequen
         DEPTH_SCALE,
         str(pose_dir) if any(r.pose is not None for r in records) else None,
         source,
+        lambda rec: (color_files[rec.index], depth_files[rec.index]),
     )
 
 
@@ -242,6 +243,7 @@ def open_sens(path: str | Path, K: np.ndarray | None = None) -> Sequence:
         header.depth_shift,
         str(path),
         source,
+        lambda rec: (path,),
     )
 
 

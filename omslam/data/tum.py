@@ -100,6 +100,7 @@ def open_tum(root: str | Path, K: np.ndarray | None = None, depth_scale: float |
         color_size=image_size(files[0][0]),
         depth_size=image_size(files[0][1]),
     )
+    gt_file = str(gt_path) if gt is not None else None
     return Sequence(
-        root.resolve().name, str(root), K, records, load, "tum", scale, str(gt_path) if gt is not None else None, source
+        root.resolve().name, str(root), K, records, load, "tum", scale, gt_file, source, lambda rec: files[rec.index]
     )

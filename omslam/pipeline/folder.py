@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import warnings
 from pathlib import Path
@@ -72,7 +73,24 @@ def identity(conf: RunConfig, keyframes: Sequence, K: np.ndarray | None) -> dict
         "keyframes_digest": digest(frames),
         "keyframe_names": [r.name for r in keyframes.records],
         "config_digest": digest(dump_config(conf)),
+        "frame_files": frame_files(keyframes),
     }
+
+
+def frame_files(keyframes: Sequence) -> dict[str, str]:
+    """Each keyframe's name -> the size and modification time of the files it is read from: a
+    capture exported again into the same folder keeps its frame names."""
+    if keyframes.files is None:
+        return {}
+
+    def stamp(path) -> str:
+        try:
+            st = os.stat(path)
+        except OSError:
+            return "missing"
+        return f"{st.st_size}:{st.st_mtime_ns}"
+
+    return {r.name: " ".join(stamp(f) for f in keyframes.files(r)) for r in keyframes.records}
 
 
 def read_record(out: Path) -> dict | None:
@@ -106,7 +124,8 @@ def start(conf: RunConfig, keyframes: Sequence, out: Path, K: np.ndarray | None,
     record, ident = read_record(out), identity(conf, keyframes, K)
     if record is not None:  # omslam's folder: what a killed run was writing goes too
         remove_temporaries(out)
-        _drop_caches_of_other_data(out, record, ident)
+        if not _drop_caches_of_other_data(out, record, ident):  # what the caches may hold, all runs
+            ident["frame_files"] = {**record.get("frame_files", {}), **ident["frame_files"]}
     write_text(out / "config.yaml", dump_config(conf))
     write_json(out / "run.json", {**ident, "status": "running", "error": None, "outputs": []})
     return out
@@ -116,21 +135,32 @@ def start(conf: RunConfig, keyframes: Sequence, out: Path, K: np.ndarray | None,
 CACHES = ("cache", "objects")
 
 
-def _drop_caches_of_other_data(out: Path, record: dict, ident: dict) -> None:
+def _drop_caches_of_other_data(out: Path, record: dict, ident: dict) -> bool:
     """The caches name entries by frame (their keys hold the settings and the calibration, not the
     images), and frames of other data can have the same names (a colour + depth folder's
-    000000.png): a run of other data in this folder starts without them (it was given the earlier
-    data's features and pairs, and their poses)."""
+    000000.png), as can the same data written again (a capture exported anew into its folder): a
+    run of other or rewritten data in this folder starts without them (it was given the earlier
+    data's features and pairs, and their poses). Returns whether they were dropped."""
     present = [out / name for name in CACHES if (out / name).exists()]
-    if record.get("data") == ident["data"] or not present:
-        return
-    message = f"{out}: its cache was made from data {record.get('data')}; this run starts without it"
+    earlier = record.get("frame_files") or {}
+    rewritten = [name for name, stamp in ident["frame_files"].items() if earlier.get(name, stamp) != stamp]
+    if not present or (record.get("data") == ident["data"] and not rewritten):
+        return False
+    if record.get("data") != ident["data"]:
+        message = f"{out}: its cache was made from data {record.get('data')}; this run starts without it"
+    else:
+        more = f" and {len(rewritten) - 1} more" if len(rewritten) > 1 else ""
+        message = (
+            f"{out}: frame {rewritten[0]}{more} of its data changed on disk since its cache was made; "
+            "this run starts without it"
+        )
     warnings.warn(message, CacheWarning, stacklevel=3)
     for path in present:
         if path.is_dir():
             shutil.rmtree(path)
         else:
             path.unlink()
+    return True
 
 
 def finish(out: Path, error: str | None = None) -> None:
