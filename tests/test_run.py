@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from omslam.cli import app
 from omslam.config import GraphConfig, preset
 from omslam.data import open_sequence
+from omslam.errors import CacheWarning
 from omslam.geometry import make_pose
 from omslam.graph.posegraph import Edge, optimize
 from omslam.io import LOCK_FILE
@@ -446,3 +447,23 @@ def test_data_rewritten_in_place_is_not_read_from_the_cache(tmp_path):
     assert changed.summary.pairs_cached == 0
     fresh = run(conf, open_sequence(data), tmp_path / "fresh")
     np.testing.assert_array_equal(changed.trajectory.poses(), fresh.trajectory.poses())
+
+
+def test_pairs_cache_of_data_rewritten_in_place_is_emptied(tmp_path):
+    data = tmp_path / "fr1_desk9"
+    shutil.copytree(FR1, data)
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("0 2\n3 7\n")
+    args = ["pairs", str(data), "--pairs", str(pairs), "--matcher", "sift", "--cache", str(tmp_path / "cache")]
+    assert runner.invoke(app, [*args, "--json", str(tmp_path / "a.json")]).exit_code == 0
+    images = sorted((data / "rgb").glob("*.png"))
+    for path, content in zip(images, [p.read_bytes() for p in images][::-1]):
+        path.write_bytes(content)
+    with pytest.warns(CacheWarning, match="changed on disk since it was cached; emptied"):
+        res = runner.invoke(app, [*args, "--json", str(tmp_path / "b.json")])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(
+        app, ["pairs", str(data), "--pairs", str(pairs), "--matcher", "sift", "--json", str(tmp_path / "c.json")]
+    )
+    rewritten, fresh = (json.loads((tmp_path / n).read_text())["pairs"] for n in ("b.json", "c.json"))
+    assert [{**p, "timings": None} for p in rewritten] == [{**p, "timings": None} for p in fresh]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from collections.abc import Sequence as Seq
 from dataclasses import dataclass, field, replace
@@ -73,8 +74,7 @@ class Sequence:
     depth_scale: float = 5000.0
     groundtruth_path: str | None = None
     source: Source = field(default_factory=Source)
-    # The files a record's images are read from (a container's one file for .sens and .bag): their
-    # sizes and times tell a cache made from them whether they were rewritten since.
+    # The files a record's images are read from (a container's one file for .sens and .bag).
     files: Callable[[FrameRecord], tuple] | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
@@ -88,6 +88,22 @@ class Sequence:
     def __iter__(self):
         for i in range(len(self)):
             yield self[i]
+
+    def file_stamps(self) -> dict[str, str]:
+        """Each record's name -> the size and modification time of the files it is read from
+        (``files``; none known: empty). A capture exported again into its folder keeps its frame
+        names; these tell a cache made from the earlier files that they changed."""
+        if self.files is None:
+            return {}
+
+        def stamp(path) -> str:
+            try:
+                st = os.stat(path)
+            except OSError:
+                return "missing"
+            return f"{st.st_size}:{st.st_mtime_ns}"
+
+        return {r.name: " ".join(stamp(f) for f in self.files(r)) for r in self.records}
 
     @property
     def timestamps(self) -> np.ndarray:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import warnings
 import zipfile
 from collections import OrderedDict
@@ -35,9 +36,23 @@ PAIR_FORMAT = 3
 def data_cache(cache: Path, seq: Sequence) -> Path:
     """The folder under a cache shared by many sequences (``omslam pairs --cache``) for ``seq``'s
     entries: its folder's name and a digest of its full path, since entries are named by frame and
-    frames of other data can have the same names."""
+    frames of other data can have the same names. Emptied, with a warning, where frames of ``seq``
+    changed on disk since they were cached (``frames.json`` holds their ``Sequence.file_stamps``)."""
     root = Path(seq.root).resolve()
-    return Path(cache) / f"{root.name}-{hashlib.sha1(str(root).encode()).hexdigest()[:8]}"
+    folder = Path(cache) / f"{root.name}-{hashlib.sha1(str(root).encode()).hexdigest()[:8]}"
+    now, record = seq.file_stamps(), folder / "frames.json"
+    try:
+        earlier = json.loads(record.read_text()) if record.is_file() else {}
+    except (ValueError, UnicodeDecodeError):
+        earlier = {}
+    rewritten = [name for name, stamp in now.items() if earlier.get(name, stamp) != stamp]
+    if rewritten:
+        message = f"{folder}: frame {rewritten[0]} of {seq.root} changed on disk since it was cached; emptied"
+        warnings.warn(message, CacheWarning, stacklevel=2)
+        shutil.rmtree(folder)
+        earlier = {}
+    write_json(record, {**earlier, **now})
+    return folder
 
 
 def calibration_key(seq: Sequence) -> str:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 import warnings
 from pathlib import Path
@@ -73,24 +72,8 @@ def identity(conf: RunConfig, keyframes: Sequence, K: np.ndarray | None) -> dict
         "keyframes_digest": digest(frames),
         "keyframe_names": [r.name for r in keyframes.records],
         "config_digest": digest(dump_config(conf)),
-        "frame_files": frame_files(keyframes),
+        "frame_files": keyframes.file_stamps(),
     }
-
-
-def frame_files(keyframes: Sequence) -> dict[str, str]:
-    """Each keyframe's name -> the size and modification time of the files it is read from: a
-    capture exported again into the same folder keeps its frame names."""
-    if keyframes.files is None:
-        return {}
-
-    def stamp(path) -> str:
-        try:
-            st = os.stat(path)
-        except OSError:
-            return "missing"
-        return f"{st.st_size}:{st.st_mtime_ns}"
-
-    return {r.name: " ".join(stamp(f) for f in keyframes.files(r)) for r in keyframes.records}
 
 
 def read_record(out: Path) -> dict | None:
