@@ -696,7 +696,9 @@ def _train(
 
 
 TrainData = typer.Argument(..., help="omslam synth folders (or ScanNet scenes with --scan2cad).")
-TrainOut = typer.Option(..., help="Output folder: model.pth, last.pth, train.json, loss.png.")
+TrainOut = typer.Option(
+    ..., help="Output folder (new, empty or an earlier training's): model.pth, last.pth, train.json, loss.png."
+)
 ValOpt = typer.Option(None, "--val", help="Held-out folders for periodic validation (repeatable).")
 RecipeOpt = typer.Option(None, "--recipe", help="Training recipe: <network>-cpu (default) or <network>-paper.")
 PresetOpt = typer.Option(None, "--preset", help="Network size: cpu_small or release.")
@@ -799,7 +801,9 @@ def train_objectid_cmd(
 @app.command("synth")
 @cli_errors
 def synth_cmd(
-    out: Path = typer.Argument(..., help="Output folder."),
+    out: Path = typer.Argument(
+        ..., help="Output folder: new, empty, or an earlier rendering (replaced once this one is complete)."
+    ),
     scene_seed: int = typer.Option(0, help="Seed of the room, furniture, path and noise (same seed, same data)."),
     frames: int = typer.Option(60, help="Number of frames."),
     fps: float = typer.Option(30.0, help="Frame rate of the rendered sequence."),
