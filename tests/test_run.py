@@ -31,6 +31,22 @@ def run_folder(conf, seq, out):
     return write_run_folder(run(conf, seq, out), out)
 
 
+def reverse_images(folder):
+    """fr1_desk9's colour images written back in reverse order: the same frame names, other images."""
+    images = sorted((folder / "rgb").glob("*.png"))
+    for path, content in zip(images, [p.read_bytes() for p in images][::-1]):
+        path.write_bytes(content)
+
+
+def assert_starts_afresh(conf, seq, out, elsewhere, warning):
+    """A run of ``seq`` into ``out`` warns, takes nothing from the folder's cache and gives the
+    trajectory of a run into an empty folder."""
+    with pytest.warns(CacheWarning, match=warning):
+        again = run(conf, seq, out)
+    assert again.summary.pairs_cached == 0
+    np.testing.assert_array_equal(again.trajectory.poses(), run(conf, seq, elsewhere).trajectory.poses())
+
+
 def sift_conf(stride=2):
     conf = preset("tum")
     conf.stride = stride
@@ -203,9 +219,7 @@ def test_pairs_command(tmp_path):
     # cache: registered, not read back as fr1_desk9's pairs (as it was).
     other = tmp_path / "fr1_other"
     shutil.copytree(FR1, other)
-    images = sorted((other / "rgb").glob("*.png"))
-    for path, content in zip(images, [p.read_bytes() for p in images][::-1]):
-        path.write_bytes(content)
+    reverse_images(other)
     for name, extra in (("shared.json", cache), ("own.json", [])):
         args = ["pairs", str(other), "--pairs", str(pairs), "--matcher", "sift", "--json", str(tmp_path / name)]
         assert runner.invoke(app, [*args, *extra]).exit_code == 0
@@ -330,21 +344,14 @@ def test_a_run_of_other_data_in_the_same_folder_does_not_use_its_cache(tmp_path)
     """Frames of other data can have the same names (here: fr1_desk9's colour images in another
     order); a run of them into the folder of an earlier run must not be given the earlier
     features and pairs by name (it was: every pair from the cache, the earlier data's poses)."""
-    from omslam.errors import CacheWarning
 
     other = tmp_path / "fr1_other"  # a freiburg1 camera, by its name
     shutil.copytree(FR1, other)
-    images = sorted((other / "rgb").glob("*.png"))
-    contents = [p.read_bytes() for p in images]
-    for p, c in zip(images, contents[::-1]):
-        p.write_bytes(c)
+    reverse_images(other)
     conf = sift_conf(stride=4)
     run(conf, open_sequence(FR1), tmp_path / "r")
-    with pytest.warns(CacheWarning, match="its cache was made from data .*fr1_desk9; this run starts without it"):
-        again = run(conf, open_sequence(other), tmp_path / "r")
-    assert again.summary.pairs_cached == 0
-    fresh = run(conf, open_sequence(other), tmp_path / "fresh")
-    np.testing.assert_array_equal(again.trajectory.poses(), fresh.trajectory.poses())
+    warning = "its cache was made from data .*fr1_desk9; this run starts without it"
+    assert_starts_afresh(conf, open_sequence(other), tmp_path / "r", tmp_path / "fresh", warning)
 
 
 def test_open3d_backend_from_the_command_line(tmp_path):
@@ -430,7 +437,6 @@ def test_data_rewritten_in_place_is_not_read_from_the_cache(tmp_path):
     """A capture exported again into its folder keeps its frame names: a rerun into the same run
     folder took the earlier images' features and pairs from the cache (every pair cached, the old
     poses). A rerun with other frames of unchanged data keeps the cache."""
-    from omslam.errors import CacheWarning
 
     data = tmp_path / "fr1_desk9"
     shutil.copytree(FR1, data)
@@ -438,15 +444,9 @@ def test_data_rewritten_in_place_is_not_read_from_the_cache(tmp_path):
     run(conf, open_sequence(data), tmp_path / "r")
     again = run(sift_conf(stride=2), open_sequence(data), tmp_path / "r")  # other keyframes, same files
     assert again.summary.pairs_cached > 0
-    images = sorted((data / "rgb").glob("*.png"))
-    contents = [p.read_bytes() for p in images]
-    for p, c in zip(images, contents[::-1]):
-        p.write_bytes(c)
-    with pytest.warns(CacheWarning, match="of its data changed on disk since its cache was made"):
-        changed = run(conf, open_sequence(data), tmp_path / "r")
-    assert changed.summary.pairs_cached == 0
-    fresh = run(conf, open_sequence(data), tmp_path / "fresh")
-    np.testing.assert_array_equal(changed.trajectory.poses(), fresh.trajectory.poses())
+    reverse_images(data)
+    warning = "of its data changed on disk since its cache was made"
+    assert_starts_afresh(conf, open_sequence(data), tmp_path / "r", tmp_path / "fresh", warning)
 
 
 def test_pairs_cache_of_data_rewritten_in_place_is_emptied(tmp_path):
@@ -456,9 +456,7 @@ def test_pairs_cache_of_data_rewritten_in_place_is_emptied(tmp_path):
     pairs.write_text("0 2\n3 7\n")
     args = ["pairs", str(data), "--pairs", str(pairs), "--matcher", "sift", "--cache", str(tmp_path / "cache")]
     assert runner.invoke(app, [*args, "--json", str(tmp_path / "a.json")]).exit_code == 0
-    images = sorted((data / "rgb").glob("*.png"))
-    for path, content in zip(images, [p.read_bytes() for p in images][::-1]):
-        path.write_bytes(content)
+    reverse_images(data)
     with pytest.warns(CacheWarning, match="changed on disk since it was cached; emptied"):
         res = runner.invoke(app, [*args, "--json", str(tmp_path / "b.json")])
     assert res.exit_code == 0, res.output
