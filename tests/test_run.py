@@ -322,8 +322,6 @@ def test_user_text_is_printed_literally(tmp_path):
 
 
 def test_a_broken_cache_entry_is_recomputed_with_a_warning(tmp_path):
-    from omslam.errors import CacheWarning
-
     full = open_sequence(FR1)
     first = run_folder(sift_conf(), full, tmp_path / "r")
     trajectory = (tmp_path / "r" / "trajectory.txt").read_text()
