@@ -291,7 +291,7 @@ def run_job(job: Job, root: Path) -> JobResult:
     out = root / job.name
     if (done := complete(job, out)) is not None:
         return _from_report(job, done, "skipped", 0.0)
-    if not Path(job.data).exists():  # what `omslam run` would say, without its 5 s of start-up
+    if not Path(job.data).exists():  # what `omslam run` would say, without starting a process for it
         return _failed(job, 0.0, f"{job.data}: does not exist")
     t0 = time.perf_counter()
     recorded = out / "job.json"
