@@ -176,5 +176,6 @@ def test_a_summary_that_is_not_batchs_is_not_overwritten(tmp_path):
     (out / "summary.csv").unlink()
     res = runner.invoke(app, ["batch", str(manifest), "--out", str(out)])
     assert res.exit_code == 1 and rows(out / "summary.csv")["x"]["status"] == "failed"
+    assert "nowhere: does not exist (a relative path is taken from " in rows(out / "summary.csv")["x"]["error"]
     res = runner.invoke(app, ["batch", str(manifest), "--out", str(out)])  # its own summary is rewritten
     assert res.exit_code == 1 and "not a batch summary" not in res.output

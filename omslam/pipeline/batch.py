@@ -292,7 +292,8 @@ def run_job(job: Job, root: Path) -> JobResult:
     if (done := complete(job, out)) is not None:
         return _from_report(job, done, "skipped", 0.0)
     if not Path(job.data).exists():  # what `omslam run` would say, without starting a process for it
-        return _failed(job, 0.0, f"{job.data}: does not exist")
+        where = "" if Path(job.data).is_absolute() else f" (a relative path is taken from {os.getcwd()})"
+        return _failed(job, 0.0, f"{job.data}: does not exist{where}")
     t0 = time.perf_counter()
     recorded = out / "job.json"
     try:
