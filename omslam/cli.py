@@ -166,7 +166,9 @@ def eval_cmd(
         False, help="RPE from every pose (TUM evaluate_rpe.py) instead of a chain of poses delta apart (evo's default)."
     ),
     json_path: Path | None = typer.Option(None, "--json", help="Write all numbers and settings as JSON."),
-    plot: Path | None = typer.Option(None, help="Write a PNG: top view and error along the path."),
+    plot: Path | None = typer.Option(
+        None, help="Write a plot (.png, .pdf or .svg): top view and error along the path."
+    ),
     evo_zip: Path | None = typer.Option(None, help="Write an evo result zip (for evo_res)."),
 ):
     """ATE and RPE of a trajectory against ground truth, with the numbers evo and the TUM tools give.

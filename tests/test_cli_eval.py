@@ -117,3 +117,16 @@ def test_an_output_path_that_is_a_folder_is_an_error_not_a_traceback(est_file, t
         app, ["eval", str(est_file), str(FR1 / "groundtruth.txt"), "--json", str(tmp_path / "out.json")]
     )
     assert res.exit_code == 2 and "is a folder" in res.output and "Traceback" not in res.output
+
+
+def test_the_plot_is_written_in_the_format_its_name_says(est_file, tmp_path):
+    """--plot ate.pdf wrote PNG bytes into a .pdf (no viewer opens it)."""
+    gt = str(FR1 / "groundtruth.txt")
+    for name, head in (("ate.pdf", b"%PDF"), ("ate.svg", b"<?xml"), ("ate.png", b"\x89PNG")):
+        assert runner.invoke(app, ["eval", str(est_file), gt, "--plot", str(tmp_path / name)]).exit_code == 0
+        assert (tmp_path / name).read_bytes().startswith(head), name
+    res = runner.invoke(
+        app, ["eval", str(est_file), gt, "--plot", str(tmp_path / "ate.txt"), "--json", str(tmp_path / "j.json")]
+    )
+    assert res.exit_code == 2 and "ate.txt: a plot is written as PNG, PDF or SVG" in res.output, res.output
+    assert not (tmp_path / "ate.txt").exists() and not (tmp_path / "j.json").exists()  # nothing half-written

@@ -13,7 +13,7 @@ from ..io import write_json
 from ..trajectory import ASSOCIATIONS, Trajectory, read_tum
 from .alignment import ALIGNMENTS
 from .metrics import AteResult, ate, match, rpe
-from .report import plot_ate, result_dict, stats_table, write_evo_zip
+from .report import plot_ate, plot_format, result_dict, stats_table, write_evo_zip
 
 
 def check_options(align: str, association: str, max_diff: float) -> None:
@@ -51,6 +51,8 @@ def evaluate(
 
 
 def evaluate_files(est_path: Path, gt_path: Path, *, json_path=None, plot=None, evo_zip=None, **kw):
+    if plot:  # before anything is written: a bad name must not leave the JSON without its plot
+        plot_format(plot)
     est, gt = read_tum(est_path), read_tum(gt_path)
     d, a, r = evaluate(est, gt, est_name=str(est_path), gt_name=str(gt_path), **kw)
     if json_path:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 from rich.table import Table
 
+from ..errors import InputError
 from ..io import atomic_path
 from .metrics import AteResult, RpeResult, Stats
 
@@ -77,8 +78,20 @@ def write_evo_zip(path: str | Path, ate: AteResult, gt_name: str, est_name: str)
                 zf.writestr(f"{name}.npy", buf.getvalue())
 
 
+PLOT_FORMATS = ("png", "pdf", "svg")
+
+
+def plot_format(path: str | Path) -> str:
+    """The format a plot at ``path`` is written in, from its suffix (a .pdf got PNG bytes)."""
+    fmt = Path(path).suffix.lower().lstrip(".")
+    if fmt not in PLOT_FORMATS:
+        raise InputError(path, "a plot is written as PNG, PDF or SVG: end its name in .png, .pdf or .svg")
+    return fmt
+
+
 def plot_ate(path: str | Path, ate: AteResult, title: str = "") -> None:
     """Top view (x-y of the ground-truth frame) of estimate vs ground truth, and error along the path."""
+    fmt = plot_format(path)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -109,7 +122,7 @@ def plot_ate(path: str | Path, ate: AteResult, title: str = "") -> None:
     fig.suptitle(title or f"ATE ({ate.align_method} alignment)")
     fig.tight_layout()
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+        fig.savefig(tmp, dpi=110, format=fmt)
     plt.close(fig)
 
 
