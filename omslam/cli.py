@@ -528,13 +528,13 @@ def pairs_cmd(
     wrong_id_rate: float = typer.Option(0.0, help="Give this fraction of observations a wrong identity."),
 ):
     """Register frame pairs and report pose recall at 5/10, 10/20 and 15/30 (deg/cm), by overlap."""
-    from .io import write_json
+    from .io import check_file_target, write_json
     from .pipeline.pairs import json_ready, parse_pairs, recall_table, run_pairs
 
     if not pairs.is_file():
         raise OmslamError(pairs, "pairs file is missing")
-    if json_path is not None and json_path.is_dir():  # refused before the work, not after it
-        raise OmslamError(json_path, "is a folder: give the path of a file to write")
+    if json_path is not None:  # refused before the work, not after it
+        check_file_target(json_path)
     specs = parse_pairs(pairs.read_text(), pairs)
     layout_probe = data if specs[0].scene is None else data / specs[0].scene
     conf = build_config(

@@ -30,6 +30,14 @@ def _fsync(path: Path, directory: bool = False) -> None:
         os.close(fd)
 
 
+def check_file_target(path: str | Path) -> Path:
+    """``path`` as a Path, or an error if it is a folder (checked before work whose result it is to hold)."""
+    path = Path(path)
+    if path.is_dir():
+        raise OmslamError(path, "is a folder: give the path of a file to write")
+    return path
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it onto ``path`` only on success.
@@ -37,9 +45,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     The file gets the mode a plain ``open()`` would give it (0666 less the umask: mkstemp's 0600
     would hide results from the other users of a shared machine), is flushed to disk before the
     rename, and the folder after it, so a crash leaves the old file or the new one, never a part."""
-    path = Path(path)
-    if path.is_dir():
-        raise OmslamError(path, "is a folder: give the path of a file to write")
+    path = check_file_target(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp", dir=path.parent)

@@ -117,6 +117,10 @@ def test_an_output_path_that_is_a_folder_is_an_error_not_a_traceback(est_file, t
         app, ["eval", str(est_file), str(FR1 / "groundtruth.txt"), "--json", str(tmp_path / "out.json")]
     )
     assert res.exit_code == 2 and "is a folder" in res.output and "Traceback" not in res.output
+    (tmp_path / "ate.png").mkdir()  # the JSON was written, then the plot refused
+    argv = ["--json", str(tmp_path / "a.json"), "--plot", str(tmp_path / "ate.png")]
+    res = runner.invoke(app, ["eval", str(est_file), str(FR1 / "groundtruth.txt"), *argv])
+    assert res.exit_code == 2 and "ate.png: is a folder" in res.output and not (tmp_path / "a.json").exists()
 
 
 def test_the_plot_is_written_in_the_format_its_name_says(est_file, tmp_path):

@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.text import Text
 
 from ..errors import ConfigError
-from ..io import write_json
+from ..io import check_file_target, write_json
 from ..trajectory import ASSOCIATIONS, Trajectory, read_tum
 from .alignment import ALIGNMENTS
 from .metrics import AteResult, ate, match, rpe
@@ -51,7 +51,11 @@ def evaluate(
 
 
 def evaluate_files(est_path: Path, gt_path: Path, *, json_path=None, plot=None, evo_zip=None, **kw):
-    if plot:  # before anything is written: a bad name must not leave the JSON without its plot
+    # Before anything is written: a bad name must not leave the JSON without its plot.
+    for target in (json_path, plot, evo_zip):
+        if target:
+            check_file_target(target)
+    if plot:
         plot_format(plot)
     est, gt = read_tum(est_path), read_tum(gt_path)
     d, a, r = evaluate(est, gt, est_name=str(est_path), gt_name=str(gt_path), **kw)
