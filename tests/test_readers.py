@@ -145,6 +145,10 @@ def test_info_warns_about_a_wrong_depth_scale_a_size_mismatch_and_lost_frames(tm
         "timestamps go backwards 1 times (frames are used in file order)",
         "1 duplicate timestamps",
     ]
+    # a dropped depth frame (all zero): hidden in the share over all sampled frames
+    cv2.imwrite(str(folder / "depth" / "000001.png"), np.zeros((120, 160), np.uint16))
+    res = runner.invoke(app, ["info", str(folder), "--depth-scale", "0.001", "--fps", "2"])
+    assert "1 of 2 sampled frames have (almost) no depth reading: 000001" in res.output, res.output
 
 
 def test_a_run_on_an_open3d_recorder_folder_equals_the_same_room_in_tum_layout(tmp_path):

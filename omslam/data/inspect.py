@@ -65,6 +65,16 @@ def depth_warnings(median: float | None, valid_share: float) -> list[str]:
     return out
 
 
+def empty_depth_warnings(names: list[str], shares: list[float]) -> list[str]:
+    """The sampled frames whose depth holds (almost) no reading: a dropped depth frame registers to
+    nothing, and the share over all sampled frames hides it (one of six empty is still 83 %)."""
+    empty = [name for name, share in zip(names, shares) if share < 0.01]
+    if not empty or len(empty) == len(names):  # all empty: depth_warnings says so
+        return []
+    listed = ", ".join(empty[:5]) + (", ..." if len(empty) > 5 else "")
+    return [f"{len(empty)} of {len(names)} sampled frames have (almost) no depth reading: {listed}"]
+
+
 def source_warnings(seq: Sequence) -> list[str]:
     src, out = seq.source, []
     if src.color_size and src.depth_size and src.color_size != src.depth_size and not src.separate_intrinsics:
@@ -97,7 +107,14 @@ def describe(seq: Sequence, depth_frames: int = 8) -> SequenceInfo:
         else {}
     )
     K = seq.K
-    warnings = source_warnings(seq) + stamp_warnings(stamps) + depth_warnings(pct.get("p50"), share)
+    shares = [float((d > 0).mean()) for d in depths]
+    names = [seq.records[int(k)].name for k in picked]
+    warnings = (
+        source_warnings(seq)
+        + stamp_warnings(stamps)
+        + depth_warnings(pct.get("p50"), share)
+        + empty_depth_warnings(names, shares)
+    )
     return SequenceInfo(
         path=seq.root,
         layout=seq.source.layout or seq.dataset,
