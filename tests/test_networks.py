@@ -22,7 +22,7 @@ import torch
 from typer.testing import CliRunner
 
 from omslam.cli import app
-from omslam.errors import OmslamError
+from omslam.errors import CacheWarning, OmslamError
 from omslam.objects import checkpoints as ck
 from omslam.objects.idnet import IDNet, IDNetConfig, crop_window, crops
 from omslam.objects.nocnet import NOC_PRESETS, LevelROIAlign, NOCNet, UnroundedAnchors
@@ -523,6 +523,25 @@ def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_pat
     net = NetworkObjects(noc, idw, tmp_path / "r" / "objects", data=seq)
     obs = net(seq[0], seq.records[0].name)
     assert obs and obs[0].embedding.shape == (1024,) and obs[0].grid_uv.shape == (1024, 2)
+
+
+def test_predictions_of_a_capture_rewritten_in_place_are_made_again(tiny_synth, tiny_weights, tmp_path, monkeypatch):
+    """The predictions are named by frame: a capture exported again into its folder was given the
+    earlier images' objects."""
+    from omslam.objects.network import NetworkObjects
+
+    data = tmp_path / "room"
+    shutil.copytree(tiny_synth, data)
+    noc, idw = tiny_weights
+    argv = ["objects", str(data), "--out", str(tmp_path / "r"), "--noc-weights", str(noc), "--id-weights", str(idw)]
+    assert runner.invoke(app, [*argv, "--max-frames", "2"]).exit_code == 0
+    images = sorted((data / "rgb").glob("*.png"))
+    for path, content in zip(images, [p.read_bytes() for p in images][::-1]):
+        path.write_bytes(content)
+    monkeypatch.setattr(NetworkObjects, "predict", lambda self, frames: (_ for _ in ()).throw(AssertionError))
+    with pytest.warns(CacheWarning, match="changed on disk since it was cached; emptied"):
+        res = runner.invoke(app, [*argv, "--max-frames", "2"])
+    assert isinstance(res.exception, AssertionError)  # predicted again, not read from the cache
 
 
 def test_objects_command_reads_a_colour_and_depth_folder_with_its_depth_unit(tiny_weights, tmp_path, monkeypatch):

@@ -443,7 +443,7 @@ def test_data_rewritten_in_place_is_not_read_from_the_cache(tmp_path):
     again = run(sift_conf(stride=2), open_sequence(data), tmp_path / "r")  # other keyframes, same files
     assert again.summary.pairs_cached > 0
     reverse_images(data)
-    warning = "of its data changed on disk since its cache was made"
+    warning = "changed on disk since it was cached; emptied"
     assert_starts_afresh(conf, open_sequence(data), tmp_path / "r", tmp_path / "fresh", warning)
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from ..data.frame import Frame, Sequence
+from ..data.stamps import empty_if_rewritten
 from ..errors import ConfigError, OmslamError
 from ..io import atomic_path
 from .checkpoints import GET_WEIGHTS, load_id, load_noc
@@ -90,6 +91,8 @@ class NetworkObjects:
         )
         self.key = hashlib.sha1(key.encode()).hexdigest()[:12]
         self.cache = None if cache is None else Path(cache) / self.key
+        if self.cache is not None and data is not None:  # predictions are named by frame too
+            empty_if_rewritten(self.cache, data)
 
     # ------------------------------------------------------------------------------ prediction
     @torch.no_grad()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 import warnings
 import zipfile
 from collections import OrderedDict
@@ -22,6 +21,7 @@ import numpy as np
 
 from ..config import FeatureConfig, RegistrationConfig
 from ..data.frame import Sequence
+from ..data.stamps import empty_if_rewritten
 from ..errors import CacheWarning
 from ..features import Features, extract, feature_key, matcher_settings
 from ..io import atomic_path, write_json
@@ -36,22 +36,11 @@ PAIR_FORMAT = 3
 def data_cache(cache: Path, seq: Sequence) -> Path:
     """The folder under a cache shared by many sequences (``omslam pairs --cache``) for ``seq``'s
     entries: its folder's name and a digest of its full path, since entries are named by frame and
-    frames of other data can have the same names. Emptied, with a warning, where frames of ``seq``
-    changed on disk since they were cached (``frames.json`` holds their ``Sequence.file_stamps``)."""
+    frames of other data can have the same names; emptied where its frames changed on disk
+    (``data.stamps``)."""
     root = Path(seq.root).resolve()
     folder = Path(cache) / f"{root.name}-{hashlib.sha1(str(root).encode()).hexdigest()[:8]}"
-    now, record = seq.file_stamps(), folder / "frames.json"
-    try:
-        earlier = json.loads(record.read_text()) if record.is_file() else {}
-    except (ValueError, UnicodeDecodeError):
-        earlier = {}
-    rewritten = [name for name, stamp in now.items() if earlier.get(name, stamp) != stamp]
-    if rewritten:
-        message = f"{folder}: frame {rewritten[0]} of {seq.root} changed on disk since it was cached; emptied"
-        warnings.warn(message, CacheWarning, stacklevel=2)
-        shutil.rmtree(folder)
-        earlier = {}
-    write_json(record, {**earlier, **now})
+    empty_if_rewritten(folder, seq)
     return folder
 
 

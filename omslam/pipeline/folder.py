@@ -24,6 +24,7 @@ from ..config import RunConfig, dump_config
 from ..data import open_sequence
 from ..data.frame import Sequence
 from ..data.open import detect_layout
+from ..data.stamps import empty_if_rewritten
 from ..errors import CacheWarning, InputError
 from ..io import (
     ensure_writable_dir,
@@ -72,7 +73,6 @@ def identity(conf: RunConfig, keyframes: Sequence, K: np.ndarray | None) -> dict
         "keyframes_digest": digest(frames),
         "keyframe_names": [r.name for r in keyframes.records],
         "config_digest": digest(dump_config(conf)),
-        "frame_files": keyframes.file_stamps(),
     }
 
 
@@ -107,8 +107,8 @@ def start(conf: RunConfig, keyframes: Sequence, out: Path, K: np.ndarray | None,
     record, ident = read_record(out), identity(conf, keyframes, K)
     if record is not None:  # omslam's folder: what a killed run was writing goes too
         remove_temporaries(out)
-        if not _drop_caches_of_other_data(out, record, ident):  # what the caches may hold, all runs
-            ident["frame_files"] = {**record.get("frame_files", {}), **ident["frame_files"]}
+        _drop_caches_of_other_data(out, record, ident)
+    empty_if_rewritten(out / "cache", keyframes)  # the same data exported again: the same names
     write_text(out / "config.yaml", dump_config(conf))
     write_json(out / "run.json", {**ident, "status": "running", "error": None, "outputs": []})
     return out
@@ -118,32 +118,21 @@ def start(conf: RunConfig, keyframes: Sequence, out: Path, K: np.ndarray | None,
 CACHES = ("cache", "objects")
 
 
-def _drop_caches_of_other_data(out: Path, record: dict, ident: dict) -> bool:
+def _drop_caches_of_other_data(out: Path, record: dict, ident: dict) -> None:
     """The caches name entries by frame (their keys hold the settings and the calibration, not the
     images), and frames of other data can have the same names (a colour + depth folder's
-    000000.png), as can the same data written again (a capture exported anew into its folder): a
-    run of other or rewritten data in this folder starts without them (it was given the earlier
-    data's features and pairs, and their poses). Returns whether they were dropped."""
+    000000.png): a run of other data in this folder starts without them (it was given the earlier
+    data's features and pairs, and their poses)."""
     present = [out / name for name in CACHES if (out / name).exists()]
-    earlier = record.get("frame_files") or {}
-    rewritten = [name for name, stamp in ident["frame_files"].items() if earlier.get(name, stamp) != stamp]
-    if not present or (record.get("data") == ident["data"] and not rewritten):
-        return False
-    if record.get("data") != ident["data"]:
-        message = f"{out}: its cache was made from data {record.get('data')}; this run starts without it"
-    else:
-        more = f" and {len(rewritten) - 1} more" if len(rewritten) > 1 else ""
-        message = (
-            f"{out}: frame {rewritten[0]}{more} of its data changed on disk since its cache was made; "
-            "this run starts without it"
-        )
+    if record.get("data") == ident["data"] or not present:
+        return
+    message = f"{out}: its cache was made from data {record.get('data')}; this run starts without it"
     warnings.warn(message, CacheWarning, stacklevel=3)
     for path in present:
         if path.is_dir():
             shutil.rmtree(path)
         else:
             path.unlink()
-    return True
 
 
 def finish(out: Path, error: str | None = None) -> None:
