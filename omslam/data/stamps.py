@@ -20,12 +20,12 @@ from .frame import Sequence
 STAMPS_FILE = "frames.json"
 
 
-def empty_if_rewritten(folder: Path, seq: Sequence) -> bool:
+def empty_if_rewritten(folder: Path, seq: Sequence) -> None:
     """Empty ``folder`` (with a warning) where a frame of ``seq`` changed on disk since the folder
-    recorded it, then record ``seq``'s frames. Returns whether it was emptied."""
+    recorded it, then record ``seq``'s frames."""
     now = seq.file_stamps()
     if not now:
-        return False
+        return
     record = Path(folder) / STAMPS_FILE
     try:
         earlier = json.loads(record.read_text()) if record.is_file() else {}
@@ -40,4 +40,3 @@ def empty_if_rewritten(folder: Path, seq: Sequence) -> bool:
         shutil.rmtree(folder)
         earlier = {}
     write_json(record, {**earlier, **now})
-    return bool(rewritten)

@@ -7,6 +7,8 @@ run left (caches stay: they are keyed by what they depend on) and the temporary 
 one, so a failed or changed rerun never leaves old results beside new ones. A folder that is not
 empty and holds no ``run.json`` is not omslam's: it is refused unless ``force``. A run holds the
 folder's lock (``io.lock_folder``) from ``start`` to ``finish``: a second run into it is refused.
+(A library caller of ``pipeline.run.run`` that never writes the run folder keeps the lock until
+its process ends; ``outputs.write_run_folder`` ends with ``finish``.)
 """
 
 from __future__ import annotations
