@@ -958,8 +958,56 @@ def batch_cmd(
         raise typer.Exit(1)
 
 
+def defer_open3d_ml() -> None:
+    """Run Open3D's ``open3d.ml`` (its point-cloud learning datasets) only when something uses it.
+
+    ``import open3d`` imports it, and with it scikit-learn and scipy.stats: 1.4-1.6 s of every
+    omslam process's start (measured with ``-X importtime`` on this CPU), for a package omslam never
+    touches. The module object is the real one, with its ``__file__`` and ``__path__`` (code that
+    walks ``sys.modules``, as ``inspect.getmodule`` does, reads those and no more); its code runs
+    on the first access of any other name. Call before anything imports Open3D; a process that
+    already did keeps its module."""
+    import importlib.abc
+    import importlib.util
+    import sys
+
+    if "open3d" in sys.modules or "open3d.ml" in sys.modules:
+        return
+
+    class _OnFirstUse(importlib.abc.Loader):
+        def __init__(self, real: importlib.abc.Loader):
+            self.real = real
+
+        def create_module(self, spec):
+            return self.real.create_module(spec)
+
+        def exec_module(self, module):
+            def first_use(name: str):
+                del module.__dict__["__getattr__"]
+                module.__loader__ = module.__spec__.loader = self.real
+                self.real.exec_module(module)
+                return getattr(module, name)
+
+            module.__getattr__ = first_use
+
+    class _Finder:
+        @staticmethod
+        def find_spec(name, path=None, target=None):
+            if name != "open3d.ml":
+                return None
+            sys.meta_path.remove(_Finder)  # find the real spec, once
+            spec = importlib.util.find_spec(name)
+            if spec is not None and spec.loader is not None:
+                spec.loader = _OnFirstUse(spec.loader)
+            return spec
+
+    sys.meta_path.insert(0, _Finder)
+
+
 def main() -> None:
     import warnings
+
+    defer_open3d_ml()
 
     # torch's forward-mode autodiff (the LM energy's Jacobian of a block without a closed form,
     # registration/energy.py) scripts its decompositions on first use and warns that

@@ -11,6 +11,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from omslam.cli import defer_open3d_ml
+
+defer_open3d_ml()  # as the omslam command does; collection imports Open3D next
+
 REPO = Path(__file__).resolve().parents[1]
 FR1 = REPO / "data" / "tum" / "fr1_desk9"
 FR3 = REPO / "data" / "tum" / "fr3_cabinet6"

@@ -134,3 +134,17 @@ def test_the_plot_is_written_in_the_format_its_name_says(est_file, tmp_path):
     )
     assert res.exit_code == 2 and "ate.txt: a plot is written as PNG, PDF or SVG" in res.output, res.output
     assert not (tmp_path / "ate.txt").exists() and not (tmp_path / "j.json").exists()  # nothing half-written
+
+
+def test_open3d_ml_is_not_loaded_until_used():
+    """The omslam command (and this suite, through conftest) defers ``open3d.ml``: 1.4-1.6 s of
+    scikit-learn and scipy.stats at every process's start, for datasets omslam never reads. The
+    module is still there, the real one, for anything that touches it."""
+    import importlib.util
+    import sys
+
+    import open3d  # noqa: F401  (imported by collection already: this is the state it left)
+
+    assert "open3d.ml" in sys.modules and "open3d._ml3d" not in sys.modules
+    assert "sklearn" not in sys.modules
+    assert importlib.util.find_spec("open3d._ml3d") is not None
