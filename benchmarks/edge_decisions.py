@@ -1,6 +1,7 @@
 """Edge decisions against ground truth: for a finished run folder, every registered pair is correct
 (within 15 deg / 30 cm of the true relative pose, the issue's criterion) or wrong, and accepted or
-rejected by some rule. Reads run.json, config.yaml, edges.csv and the pair cache, so it also reads
+rejected by some rule, or kept in a segment apart from the trajectory (wrong there counts as wrong
+accepted). Reads run.json, config.yaml, edges.csv and the pair cache, so it also reads
 run folders of older omslam versions (their rule is recovered from the decided_by text).
 
     python3 benchmarks/edge_decisions.py RUN_DIR [RUN_DIR ...] [--json out.json]
@@ -19,6 +20,7 @@ import yaml
 from omslam.data.frame import groundtruth
 from omslam.fusion.interpolate import interpolate_poses
 from omslam.geometry import pose_error, relative
+from omslam.graph.filters import Rule
 from omslam.pipeline.folder import reopen
 
 MAX_T_CM, MAX_R_DEG = 30.0, 15.0
@@ -57,17 +59,24 @@ def table(run: Path) -> dict:
         correct = dt <= MAX_T_CM and dr <= MAX_R_DEG
         registered += 1
         correct_total += correct
-        key = ("accepted" if r["accepted"] == "1" else "rejected") + f" by {rule_of(r)}"
+        rule = rule_of(r)
+        if rule == Rule.SEGMENT:  # the poses of a segment apart from the trajectory rest on it
+            key = "kept in a segment"
+        else:
+            key = ("accepted" if r["accepted"] == "1" else "rejected") + f" by {rule}"
         cell = confusion.setdefault(key, {"correct": 0, "wrong": 0})
         cell["correct" if correct else "wrong"] += 1
     rejected_correct = sum(v["correct"] for k, v in confusion.items() if k.startswith("rejected"))
-    accepted_wrong = sum(v["wrong"] for k, v in confusion.items() if k.startswith("accepted"))
+    accepted_wrong = sum(v["wrong"] for k, v in confusion.items() if k.startswith(("accepted", "kept")))
     report = json.loads((run / "report.json").read_text())
     s = report["summary"]
     return {
         "run": str(run),
         "keyframes": len(seq),
         "registered_keyframes": s.get("registered", len(seq)),
+        "segments": [
+            {"keyframes": len(g["keyframes"]), "ate_rmse_m": g.get("ate_rmse_m")} for g in s.get("segments", [])
+        ],
         "ate_rmse_m": s.get("ate_rmse_m"),
         "pairs_registered": registered,
         "correct": correct_total,

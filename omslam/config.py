@@ -158,6 +158,11 @@ class GraphConfig:
     information_scale: float = 1.0
     bridge_gap: int = 2  # a failed odometry pair is bridged by trying frames up to this far ahead
     relocalization_pairs: int = 20  # a keyframe no verified edge reaches is tried against this many more
+    # Chains that no verified edge links to the registered keyframes (the largest chain), of two
+    # keyframes or more, are each optimized as a segment of their own (segments/segment-K.txt, in
+    # its first keyframe's frame): a capture paused and resumed elsewhere, or a room walked at
+    # 0.5 Hz whose two halves never share a view. Off: their keyframes are only unregistered.
+    segments: bool = True
     # A loop closure or bridge that alone joins two chains, and a bridge that links its frames into
     # a chain unchecked, must carry at least this many keypoint inliers (wrong low-overlap poses
     # come from a handful of matches; 0 trusts every edge).

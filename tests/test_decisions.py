@@ -439,3 +439,22 @@ def test_a_doubtful_edge_that_agrees_with_a_join_is_still_no_edge():
     assert res.decisions[(0, 5)].rule is Rule.FREE_SPACE and not res.decisions[(0, 5)].accepted
     _, res = _case(loops, inliers=counts)
     assert res.decisions[(0, 5)].rule is Rule.JOIN and "3 of 3" in res.decisions[(0, 5)].message
+
+
+def test_chains_apart_from_the_registered_ones_are_segments_split_where_one_weak_edge_holds_them():
+    """Keyframes 0-4 are the registered chain; 5-6 and 7-8 are chains of their own that weak
+    odometry (6, 7) joins. Beside the trajectory a join is weighed against it; a segment has
+    nothing to weigh it against, so the weak edge alone does not make 5-8 one segment."""
+    from omslam.graph.consensus import segments
+
+    P = _poses(9)
+    conf = GraphConfig(min_fitness_ratio=0)
+    for weak, expected in ((7, [[5, 6], [7, 8]]), (100, [[5, 6, 7, 8]])):
+        results = _odometry(P, [0, 1, 2, 3, 5, 7])
+        results[(4, 5)] = PairResult(4, 5, np.eye(4), False, "no matches")
+        results[(6, 7)] = PairResult(6, 7, relative(P[6], P[7]), True, inliers={"keypoints": weak})
+        gated = {p: gate(p[0], p[1], r, conf) for p, r in results.items()}
+        res = resolve(9, results, gated, conf)
+        assert res.registered == [0, 1, 2, 3, 4]
+        assert res.outside[(6, 7)].accepted  # it joined 5-6 and 7-8 (odometry may, alone)
+        assert segments(res, results, conf) == expected

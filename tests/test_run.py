@@ -61,9 +61,10 @@ def test_end_to_end_fr1_desk9_aliked(demo_run):
     (peers.md) and a motionless camera 3.6 cm; 1 cm separates working from broken with margin.
     """
     out, output = demo_run
-    for name in ("config.yaml", "run.json", *RUN_OUTPUTS):  # every output a complete run lists
+    listed = [name for name in RUN_OUTPUTS if name != "segments"]  # every keyframe registered: none
+    for name in ("config.yaml", "run.json", *listed):  # every output a complete run lists
         assert (out / name).is_file(), name
-    assert json.loads((out / "run.json").read_text())["outputs"] == list(RUN_OUTPUTS)
+    assert json.loads((out / "run.json").read_text())["outputs"] == listed and not (out / "segments").exists()
     traj = read_tum(out / "trajectory.txt")
     assert len(traj) == 5
     seq = open_sequence(FR1)

@@ -2,6 +2,7 @@
 nothing but keyframes a sweep apart do. Every correct edge should be kept, no wrong one, and no
 keyframe guessed."""
 
+import json
 import shutil
 
 import cv2
@@ -206,3 +207,59 @@ def test_a_keyframe_the_back_end_cuts_off_is_not_in_the_trajectory(sweep, sweep_
     assert result.summary.unregistered == [seq.records[last].name]
     theirs = [d for (i, j), d in result.decisions.items() if last in (i, j)]
     assert any(d.rule is Rule.GNC for d in theirs) and not any(d.accepted for d in theirs)
+
+
+def _two_rooms(root):
+    """A capture paused in one synthetic room and resumed in another (its stamps 100 s later, its
+    ground truth in that room's frame): keyframes 0-5 and 6-9 share nothing."""
+    both = root / "two_rooms"
+    (both / "rgb").mkdir(parents=True)
+    (both / "depth").mkdir()
+    lists: dict[str, list[str]] = {"rgb.txt": [], "depth.txt": [], "groundtruth.txt": []}
+    for seed, frames, shift in ((2, 6, 0.0), (5, 4, 100.0)):
+        room = root / f"room{seed}"
+        generate(SynthConfig(scene_seed=seed, frames=frames, fps=3.0, width=320, height=240, fx=262.5, fy=262.5), room)
+        shutil.copy(room / "intrinsics.txt", both)
+        for name, lines in lists.items():
+            for line in (room / name).read_text().splitlines():
+                if line.startswith("#"):
+                    continue
+                stamp, *rest = line.split()
+                stamp = f"{float(stamp) + shift:.6f}"
+                if name != "groundtruth.txt":
+                    rest = [f"{rest[0].split('/')[0]}/{stamp}.png"]
+                    shutil.copy(room / line.split()[1], both / rest[0])
+                lines.append(" ".join([stamp, *rest]))
+    for name, lines in lists.items():
+        (both / name).write_text("\n".join(lines) + "\n")
+    return both
+
+
+def test_a_chain_apart_from_the_trajectory_is_a_segment_of_its_own(tmp_path):
+    """The second room's keyframes are registered to each other, not to the first room's: they
+    are not in trajectory.txt (unregistered there, never guessed) but optimized on their own into
+    segments/segment-1.txt, in their own frame, and evaluated on their own."""
+    data = _two_rooms(tmp_path)
+    seq = open_sequence(data)
+    conf = sift_conf()
+    result = run(conf, seq, tmp_path / "r")
+    s = write_run_folder(result, tmp_path / "r")
+    second = [r.name for r in seq.records[6:]]
+    assert s.unregistered == second and s.registered == 6
+    assert len(s.segments) == 1 and s.segments[0]["keyframes"] == second
+    assert s.segments[0]["edges"] >= 3 and s.segments[0]["ate_rmse_m"] < 0.02 and s.ate_rmse_m < 0.02
+    across = [d for (i, j), d in result.decisions.items() if i < 6 <= j]
+    assert across and not any(d.accepted or d.rule == Rule.SEGMENT for d in across)
+    assert read_tum(tmp_path / "r" / "trajectory.txt").stamps.tolist() == seq.timestamps[:6].tolist()
+    segment = read_tum(tmp_path / "r" / "segments" / "segment-1.txt")
+    assert segment.stamps.tolist() == seq.timestamps[6:].tolist()
+    assert np.allclose(segment.poses()[0], np.eye(4), atol=1e-6)  # its first keyframe's frame
+    assert "segments apart | 1 in segments/, not linked" in (tmp_path / "r" / "report.md").read_text()
+    assert "segments" in json.loads((tmp_path / "r" / "run.json").read_text())["outputs"]
+    # Off: the same decisions otherwise, the second room only unregistered; the earlier run's
+    # segments/ goes with the rest of its outputs.
+    conf.graph.segments = False
+    result = run(conf, seq, tmp_path / "r")
+    s = write_run_folder(result, tmp_path / "r")
+    assert s.segments == [] and s.unregistered == second and not (tmp_path / "r" / "segments").exists()
+    assert not any(d.rule == Rule.SEGMENT for d in result.decisions.values())

@@ -26,7 +26,9 @@
    (``Rule.JOIN_CONTRADICTED``) and the two chains' other edges are weighed again.
 4. The registered keyframes are the largest chain. Edges outside it are ``Rule.UNREGISTERED``: a
    keyframe no verified edge reaches is reported, never placed by a motion model. After the back
-   end, so is one whose edges it all turned down (``after_backend``).
+   end, so is one whose edges it all turned down (``after_backend``). The other chains of two
+   keyframes or more are segments (``segments``): each can be optimized on its own, in its own
+   frame, over the edges its chain accepted (``Resolution.outside``).
 """
 
 from __future__ import annotations
@@ -198,8 +200,11 @@ def free_space_bound(r: PairResult, conf: GraphConfig) -> float:
 class Resolution:
     decisions: dict[Pair, EdgeDecision]
     registered: list[int]  # keyframes of the largest chain, in order
-    initial: np.ndarray  # [N x 4 x 4] poses in that chain's frame (meaningful for registered frames)
+    initial: np.ndarray  # [N x 4 x 4] poses in each keyframe's chain's frame (its first keyframe's)
     chains: Chains  # after every join
+    # The accepted decisions of the edges outside the registered keyframes, as they were before
+    # Rule.UNREGISTERED replaced them (a segment's edges).
+    outside: dict[Pair, EdgeDecision] = field(default_factory=dict)
 
 
 def _proposal(chains: Chains, i: int, j: int, T_ij: np.ndarray) -> np.ndarray:
@@ -335,7 +340,8 @@ def resolve(
         joined = set(group)
         pending = [p for p in between if p not in joined]
     registered = _largest(chains.label, range(n))
-    return Resolution(_outside_unregistered(decisions, registered), registered, chains.poses.copy(), chains)
+    decisions, outside = _outside_unregistered(decisions, registered)
+    return Resolution(decisions, registered, chains.poses.copy(), chains, outside)
 
 
 def _doubtful_why(r: PairResult, conf: GraphConfig) -> str:
@@ -376,14 +382,62 @@ def _largest(label: np.ndarray, among) -> list[int]:
     return [int(k) for k in among[label[among] == main]]
 
 
-def _outside_unregistered(decisions: dict[Pair, EdgeDecision], registered: list[int]) -> dict[Pair, EdgeDecision]:
+def _outside_unregistered(
+    decisions: dict[Pair, EdgeDecision], registered: list[int]
+) -> tuple[dict[Pair, EdgeDecision], dict[Pair, EdgeDecision]]:
+    """The decisions with the accepted edges outside ``registered`` refused, and those edges'
+    accepted decisions."""
     inside = set(registered)
     out = dict(decisions)
+    outside = {}
     for p, d in decisions.items():
         if d.accepted and not (p[0] in inside and p[1] in inside):
-            message = "outside the registered keyframes"
-            out[p] = _refused(d, Rule.UNREGISTERED, message)
-    return out
+            out[p] = _refused(d, Rule.UNREGISTERED, "outside the registered keyframes")
+            outside[p] = d
+    return out, outside
+
+
+def segments(resolution: Resolution, results: dict[Pair, PairResult], conf: GraphConfig) -> list[list[int]]:
+    """The chains other than the registered keyframes' with two keyframes or more, largest first
+    (ties: the earliest first keyframe first), each in order. A chain that one edge under
+    ``join_single_min_inliers`` alone holds together is split there: within the registered
+    keyframes such an edge (odometry) is weighed against the rest of the trajectory, a segment has
+    nothing else to weigh it against (the 0.5 Hz walk: odometry of 7 inliers, 4 m and 127 deg off,
+    joined two halves of a chain apart from the trajectory)."""
+    label = resolution.chains.label
+    # Keyframes the back end cut off the registered ones stay in their chain: not a segment.
+    main = {int(label[k]) for k in resolution.registered}
+    edges = [p for p in resolution.outside if int(label[p[0]]) not in main and label[p[0]] == label[p[1]]]
+    weak = [p for p in edges if edge_evidence(results[p], conf) < conf.join_single_min_inliers]
+    held = [p for p in edges if p not in _cut_edges(edges, weak)]
+    n = len(label)
+    parts = build_chains(n, {p: np.eye(4) for p in held}).label  # only which keyframes connect matters
+    others: dict[tuple[int, int], list[int]] = {}
+    for k in range(n):
+        if int(label[k]) not in main:
+            others.setdefault((int(label[k]), int(parts[k])), []).append(k)
+    found = [frames for frames in others.values() if len(frames) >= 2]
+    return sorted(found, key=lambda frames: (-len(frames), frames[0]))
+
+
+def _cut_edges(edges: list[Pair], candidates: list[Pair]) -> set[Pair]:
+    """The ``candidates`` without which their two keyframes no longer connect over ``edges``."""
+    cut = set()
+    for c in candidates:
+        adjacent: dict[int, set[int]] = {}
+        for i, j in edges:
+            if (i, j) != c:
+                adjacent.setdefault(i, set()).add(j)
+                adjacent.setdefault(j, set()).add(i)
+        seen, todo = {c[0]}, [c[0]]
+        while todo:
+            for m in adjacent.get(todo.pop(), ()):
+                if m not in seen:
+                    seen.add(m)
+                    todo.append(m)
+        if c[1] not in seen:
+            cut.add(c)
+    return cut
 
 
 def after_backend(resolution: Resolution, overturned: dict[Pair, EdgeDecision]) -> Resolution:
@@ -394,7 +448,8 @@ def after_backend(resolution: Resolution, overturned: dict[Pair, EdgeDecision]) 
     n = len(resolution.chains.label)
     kept = {p: np.eye(4) for p, d in decisions.items() if d.accepted}  # only which frames connect matters
     registered = _largest(build_chains(n, kept).label, resolution.registered)
-    return replace(resolution, decisions=_outside_unregistered(decisions, registered), registered=registered)
+    decisions, outside = _outside_unregistered(decisions, registered)
+    return replace(resolution, decisions=decisions, registered=registered, outside={**resolution.outside, **outside})
 
 
 def _best_join(

@@ -37,6 +37,7 @@ class Rule(StrEnum):
     LOOP_CERTAIN = "loop closure certain"
     LOOP_ROBUST = "loop closure"
     UNREGISTERED = "frames not registered"
+    SEGMENT = "kept in a segment apart from the trajectory"
     GNC = "GNC rejected"
     LINE_PROCESS = "pruned by Open3D's line process"
 

@@ -50,6 +50,7 @@ RUN_OUTPUTS = (
     "mesh.png",
     "mesh_report.json",
     "run.rrd",  # the viewer's recording, written after the run completes (omslam view, --rerun)
+    "segments",  # a folder: segment-K.txt, the verified chains apart from the trajectory
 )
 # Files a batch job writes beside a run (omslam.log before it starts, job.json once it finished): a
 # folder with only these is still a fresh one.
@@ -105,7 +106,10 @@ def start(conf: RunConfig, keyframes: Sequence, out: Path, K: np.ndarray | None,
     out = ensure_writable_dir(out)
     lock_folder(out)
     for name in RUN_OUTPUTS:
-        (out / name).unlink(missing_ok=True)
+        if (out / name).is_dir() and not (out / name).is_symlink():
+            shutil.rmtree(out / name)
+        else:
+            (out / name).unlink(missing_ok=True)
     record, ident = read_record(out), identity(conf, keyframes, K)
     if record is not None:  # omslam's folder: what a killed run was writing goes too
         remove_temporaries(out)
@@ -147,7 +151,7 @@ def finish(out: Path, error: str | None = None) -> None:
         return
     record["status"] = "failed" if error else "complete"
     record["error"] = error
-    record["outputs"] = [] if error else [name for name in RUN_OUTPUTS if (out / name).is_file()]
+    record["outputs"] = [] if error else [name for name in RUN_OUTPUTS if (out / name).exists()]
     write_json(out / "run.json", record)
     unlock_folder(out)
 

@@ -89,7 +89,10 @@ def edges_csv(seq: Sequence, result: RunResult) -> str:
 
 
 def write_results(result: RunResult, out: Path) -> None:
-    """trajectory.txt, pose_graph.g2o and edges.csv."""
+    """trajectory.txt, pose_graph.g2o, edges.csv and segments/segment-K.txt (one per segment)."""
+    for number, segment in enumerate(result.segments, 1):
+        (out / "segments").mkdir(exist_ok=True)
+        write_tum(out / "segments" / f"segment-{number}.txt", segment.trajectory)
     write_tum(out / "trajectory.txt", result.trajectory)
     write_g2o(out / "pose_graph.g2o", result.graph)
     write_text(out / "edges.csv", edges_csv(result.sequence, result))
@@ -105,6 +108,12 @@ def evaluate_result(result: RunResult, gt: Trajectory) -> RunEvaluation:
     """ATE/RPE of the run's trajectory against ``gt``, as ``omslam eval`` computes them."""
     from ..evaluation.pipeline import evaluate
 
+    for number, (segment, record) in enumerate(zip(result.segments, result.summary.segments), 1):
+        try:  # each in its own frame: aligned to the ground truth on its own
+            e, _, _ = evaluate(segment.trajectory, gt, est_name=f"segment-{number}.txt", gt_name="ground truth")
+            record["ate_rmse_m"], record["ate_count"] = e["ate_m"]["rmse"], e["ate_m"]["count"]
+        except OmslamError as exc:
+            record["ate_missing"] = exc.problem
     d, ate_res, _ = evaluate(result.trajectory, gt, est_name="trajectory.txt", gt_name="ground truth")
     result.summary.ate_rmse_m, result.summary.ate_count = d["ate_m"]["rmse"], d["ate_m"]["count"]
     return RunEvaluation(d, ate_res)
@@ -198,6 +207,16 @@ def ate_text(s: RunSummary) -> str:
     return f"{s.ate_rmse_m * 100:.2f} cm over {s.ate_count} poses{coverage} (se3 alignment)"
 
 
+def segments_text(found: list[dict]) -> str:
+    """The segments in one line: keyframes, edges and ATE of each (segments/segment-K.txt)."""
+    parts = []
+    for number, seg in enumerate(found, 1):
+        ate = seg.get("ate_rmse_m")
+        ate = f", ATE {ate * 100:.2f} cm over {seg['ate_count']}" if ate is not None else ""
+        parts.append(f"segment-{number}.txt: {len(seg['keyframes'])} keyframes, {seg['edges']} edges{ate}")
+    return f"{len(found)} in segments/, not linked to the trajectory by any verified edge ({'; '.join(parts)})"
+
+
 def summary_rows(s: RunSummary) -> list[tuple[str, str]]:
     rej = ", ".join(f"{k}: {v}" for k, v in sorted(s.loops_rejected.items())) or "none"
     unregistered = f" (unregistered: {', '.join(s.unregistered)})" if s.unregistered else ""
@@ -214,6 +233,8 @@ def summary_rows(s: RunSummary) -> list[tuple[str, str]]:
         ("loop closures rejected", rej),
         ("ATE rmse", ate_text(s)),
     ]
+    if s.segments:
+        rows.insert(2, ("segments apart", segments_text(s.segments)))
     if s.refinement is not None:
         r = s.refinement
         text = f"{r['tracks']} keypoint tracks, {r['observations']} observations, {r['between']} edges kept"

@@ -4,8 +4,9 @@ Each stage is a function from its config and inputs to a result, in the order ``
 ``extract_features`` -> ``register_odometry`` -> ``register_bridges`` -> ``select_loop_candidates``
 -> ``register_loops`` -> ``decide_edges`` (gates, verified chains and joins: ``graph.consensus``)
 -> ``relocalize`` (keyframes nothing verified reaches) -> ``optimize_graph`` -> with ``graph.refine``,
-``refine_globally`` (every pose over the keypoint tracks, ``graph.refine``). No keyframe is placed
-by a motion model: one that no verified edge reaches is reported as unregistered.
+``refine_globally`` (every pose over the keypoint tracks, ``graph.refine``) -> with
+``graph.segments``, ``optimize_segments`` (the other verified chains, each on its own). No keyframe
+is placed by a motion model: one that no verified edge reaches is reported as unregistered.
 ``run()`` returns a ``RunResult``; writing the run folder, evaluation and fusion take that result
 (``pipeline.outputs``).
 """
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from ..graph.consensus import (
     build_chains,
     doubtful,
     resolve,
+    segments,
 )
 from ..graph.filters import EdgeDecision, Rule, gate, rejected_by_gnc
 from ..graph.information import edge_information, inlier_weight
@@ -85,6 +87,9 @@ class RunSummary:
     ate_rmse_m: float | None = None
     ate_count: int = 0
     ate_missing: str = "no ground truth"  # why ate_rmse_m is None (e.g. too few registered poses)
+    # Per segment apart from the trajectory (RunResult.segments): its keyframes' names, its edges,
+    # and once evaluated ate_rmse_m / ate_count (or ate_missing).
+    segments: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -107,6 +112,16 @@ class RunResult:
     graph: GraphResult
     summary: RunSummary
     started: float  # time.perf_counter() when the run began (for the total time)
+    segments: list[Segment] = field(default_factory=list)  # the other verified chains, largest first
+
+
+@dataclass
+class Segment:
+    """A chain of keyframes that no verified edge links to the trajectory, optimized on its own."""
+
+    graph: GraphResult  # poses in the frame of its first keyframe
+    trajectory: Trajectory
+    edges: int  # the edges its poses were optimized over
 
 
 def select_keyframes(seq: Sequence, conf: RunConfig) -> Sequence:
@@ -343,6 +358,36 @@ def refine_globally(
     return refine(graph, build_tracks(matches), pixels, depths, K, edges, matched, conf.graph)
 
 
+def optimize_segments(
+    resolution: Resolution, decisions: dict[Pair, EdgeDecision], results: dict[Pair, PairResult], conf: GraphConfig
+) -> tuple[list[GraphResult], dict[Pair, EdgeDecision]]:
+    """The back end over each segment (``graph.consensus.segments``) of the resolution, as over the
+    registered keyframes; returns the segments' graphs (two keyframes or more left, largest first)
+    and ``decisions`` with each segment's edges as it decided them (``Rule.SEGMENT`` for the
+    edges its poses rest on)."""
+    out = dict(decisions)
+    graphs, edges_of = [], []
+    for frames in segments(resolution, results, conf):
+        inside = set(frames)
+        edges = {p: d for p, d in resolution.outside.items() if p[0] in inside and p[1] in inside}
+        part = Resolution(edges, frames, resolution.initial, resolution.chains)
+        graph, decided = optimize_registered(part, results, conf)
+        if len(graph.frames) >= 2:
+            graphs.append(graph)
+            edges_of.append(decided)
+        else:
+            out.update(decided)  # the back end left one keyframe: its edges stay unregistered
+    order = sorted(range(len(graphs)), key=lambda s: (-len(graphs[s].frames), graphs[s].frames[0]))
+    graphs = [graphs[s] for s in order]
+    for number, s in enumerate(order, 1):
+        for p, d in edges_of[s].items():
+            if d.accepted:
+                where = f"in segment {number} of {len(order)} ({len(graphs[number - 1].frames)} keyframes)"
+                d = replace(d, accepted=False, certain=False, rule=Rule.SEGMENT, message=f"{where}: {d.message}")
+            out[p] = d
+    return graphs, out
+
+
 # ----------------------------------------------------------------------------------------------- wiring
 
 
@@ -356,7 +401,7 @@ def count(
     inside = set(registered)
     summary.unregistered = [r.name for k, r in enumerate(seq.records) if k not in inside]
     for d in decisions.values():
-        if d.kind in ("loop", "relocalization"):
+        if d.kind in ("loop", "relocalization") and d.rule != Rule.SEGMENT:
             if d.accepted:
                 summary.loops_kept += 1
             else:
@@ -426,10 +471,18 @@ def run(
         with _timed(timings, "refine"):
             graph, refinement = refine_globally(graph, decisions, reg.results, frames, conf)
         summary.refinement = asdict(refinement)
+    apart: list[Segment] = []
+    if conf.graph.segments:
+        with _timed(timings, "segments"):
+            graphs, decisions = optimize_segments(resolution, decisions, reg.results, conf.graph)
+        for g in graphs:
+            used = sum(1 for p, d in decisions.items() if d.rule == Rule.SEGMENT and p[0] in g.frames)
+            apart.append(Segment(g, Trajectory.from_poses(seq.timestamps[g.frames], g.poses), used))
     count(summary, seq, reg, decisions, graph.frames)
+    summary.segments = [{"keyframes": [seq.records[k].name for k in s.graph.frames], "edges": s.edges} for s in apart]
     summary.odometry_failed, summary.loop_candidates = len(failed), len(candidates)
     trajectory = Trajectory.from_poses(seq.timestamps[graph.frames], graph.poses)
-    return RunResult(conf, seq, sequence, trajectory, reg.results, decisions, graph, summary, t_start)
+    return RunResult(conf, seq, sequence, trajectory, reg.results, decisions, graph, summary, t_start, apart)
 
 
 __all__ = ["RunResult", "RunSummary", "run", "select_keyframes", "Rule"]
