@@ -114,6 +114,12 @@ class GraphConfig:
     huber_k: float = 1.345
     dcs_phi: float = 1.0
     gnc_min_weight: float = 0.5  # an uncertain edge GNC weighs below this is reported as rejected
+    # An uncertain edge that the optimized poses miss by more than the chain base (widened for weak
+    # edges, filters.edge_spread) is rejected and the back end runs again without it: a weak
+    # edge's small information lets GNC keep it however far off it is. Off: on the 100-keyframe
+    # walk 3.56 -> 1.97 cm and no wrong edge kept, but fr3_cabinet58 stride 1 2.56 -> 2.62 cm and
+    # the 200-keyframe walk 4.44 -> 5.01 (BENCHMARKS.md, 2026-12-18, session 13).
+    solution_check: bool = False
     edge_sigma_t: float = 0.05  # m, translation tolerance of an edge (of one with edge_inliers_ref inliers)
     # inliers: an edge's information grows with its inlier count, edge_sigma_t at edge_inliers_ref
     # (400 inliers weigh 4 times as much, 25 a quarter; the scale itself hardly matters, measured

@@ -458,3 +458,26 @@ def test_chains_apart_from_the_registered_ones_are_segments_split_where_one_weak
         assert res.registered == [0, 1, 2, 3, 4]
         assert res.outside[(6, 7)].accepted  # it joined 5-6 and 7-8 (odometry may, alone)
         assert segments(res, results, conf) == expected
+
+
+def test_a_weak_edge_far_off_the_optimized_poses_is_rejected_with_the_solution_check():
+    """GNC weighs an edge's residual by its information, and five inliers give little: a loop
+    closure 0.6 m off keeps a full weight. ``graph.solution_check`` measures it against the
+    optimized poses in metres and degrees instead, rejects it and optimizes again without it."""
+    from omslam.graph.consensus import Resolution, build_chains
+    from omslam.pipeline.run import optimize_registered
+
+    P = _poses(6)
+    results = _odometry(P, range(5))
+    off = make_pose(np.eye(3), [0.6, 0, 0])
+    results[(1, 4)] = PairResult(1, 4, relative(P[1], P[4]) @ off, True, inliers={"keypoints": 5})
+    results[(0, 3)] = PairResult(0, 3, relative(P[0], P[3]), True, inliers={"keypoints": 80})
+    for check in (False, True):
+        conf = GraphConfig(min_fitness_ratio=0, solution_check=check)
+        decisions = {p: gate(p[0], p[1], r, conf) for p, r in results.items()}
+        assert decisions[(1, 4)].accepted and not decisions[(1, 4)].certain
+        chains = build_chains(6, {p: r.T_ij for p, r in results.items() if p[1] == p[0] + 1})
+        graph, decided = optimize_registered(Resolution(decisions, list(range(6)), chains.poses, chains), results, conf)
+        assert decided[(1, 4)].accepted != check and decided[(0, 3)].accepted
+        assert (decided[(1, 4)].rule is Rule.SOLUTION) == check
+        assert check or graph.weights[(1, 4)] >= conf.gnc_min_weight  # GNC alone keeps it

@@ -39,6 +39,7 @@ class Rule(StrEnum):
     UNREGISTERED = "frames not registered"
     SEGMENT = "kept in a segment apart from the trajectory"
     GNC = "GNC rejected"
+    SOLUTION = "off the optimized poses"
     LINE_PROCESS = "pruned by Open3D's line process"
 
 
@@ -58,6 +59,19 @@ def rejected_by_gnc(d: EdgeDecision, weight: float, backend: str = "gtsam") -> E
     if backend == "open3d":
         return replace(d, accepted=False, rule=Rule.LINE_PROCESS, message="pruned by Open3D's line process")
     return replace(d, accepted=False, rule=Rule.GNC, message=f"GNC rejected (weight {weight:.2f})")
+
+
+def off_the_solution(d: EdgeDecision, r: PairResult, optimized: np.ndarray, conf: GraphConfig) -> EdgeDecision | None:
+    """The decision rejecting an accepted uncertain edge that the optimized relative pose
+    ``optimized`` misses by more than the chain base widened for the edge, or None."""
+    if d.certain or not d.accepted:
+        return None
+    dt, dr = chain_disagreement(r.T_ij, optimized)
+    max_t, max_r = drift_allowance(conf, 0.0, 0.0, edge_spread(conf, r))
+    if dt <= max_t and dr <= max_r:
+        return None
+    message = f"{dt:.2f} m / {dr:.0f} deg off the optimized poses (allowed {max_t:.2f} m / {max_r:.0f} deg)"
+    return replace(d, accepted=False, rule=Rule.SOLUTION, message=message)
 
 
 def chain_disagreement(T_ij: np.ndarray, expected: np.ndarray) -> tuple[float, float]:

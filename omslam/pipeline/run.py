@@ -24,6 +24,7 @@ import numpy as np
 from ..config import FeatureConfig, GraphConfig, RegistrationConfig, RunConfig
 from ..data.frame import Sequence
 from ..errors import ConfigError, InputError
+from ..geometry import relative
 from ..graph.consensus import (
     CHAIN_KINDS,
     Chains,
@@ -35,7 +36,7 @@ from ..graph.consensus import (
     resolve,
     segments,
 )
-from ..graph.filters import EdgeDecision, Rule, gate, rejected_by_gnc
+from ..graph.filters import EdgeDecision, Rule, gate, off_the_solution, rejected_by_gnc
 from ..graph.information import edge_information, inlier_weight
 from ..graph.pairs import (
     Appearance,
@@ -320,6 +321,14 @@ def optimize_graph(
         for p, w in graph.weights.items()
         if p in decisions and w < conf.gnc_min_weight
     }
+    if conf.solution_check:
+        row = {k: n for n, k in enumerate(graph.frames)}
+        for (i, j), d in decisions.items():
+            if (i, j) in overturned or i not in row or j not in row:
+                continue
+            off = off_the_solution(d, results[(i, j)], relative(graph.poses[row[i]], graph.poses[row[j]]), conf)
+            if off is not None:
+                overturned[(i, j)] = off
     return graph, overturned
 
 
@@ -330,7 +339,8 @@ def optimize_registered(
     theirs turned down), until none is; returns the graph and the final decisions."""
     graph, overturned = optimize_graph(resolution, results, conf)
     kept = after_backend(resolution, overturned)
-    while len(kept.registered) < len(graph.frames):
+    # Again while it cut off keyframes, or rejected edges that were still in effect (off the poses)
+    while len(kept.registered) < len(graph.frames) or any(d.rule == Rule.SOLUTION for d in overturned.values()):
         graph, overturned = optimize_graph(kept, results, conf)
         kept = after_backend(kept, overturned)
     return graph, kept.decisions
