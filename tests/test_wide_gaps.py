@@ -12,6 +12,7 @@ import pytest
 from omslam.config import preset
 from omslam.data import open_sequence
 from omslam.data.frame import groundtruth
+from omslam.evaluation.report import plot_ate
 from omslam.geometry import make_pose, pose_error, relative
 from omslam.graph.filters import Rule
 from omslam.pipeline import run as run_mod
@@ -256,6 +257,9 @@ def test_a_chain_apart_from_the_trajectory_is_a_segment_of_its_own(tmp_path):
     assert np.allclose(segment.poses()[0], np.eye(4), atol=1e-6)  # its first keyframe's frame
     assert "segments apart | 1 in segments/, not linked" in (tmp_path / "r" / "report.md").read_text()
     assert "segments" in json.loads((tmp_path / "r" / "run.json").read_text())["outputs"]
+    evaluation = evaluate_result(result, groundtruth(seq))  # the plot draws the segment beside the trajectory
+    plot_ate(tmp_path / "t.svg", evaluation.ate, segments=evaluation.segments)
+    assert len(evaluation.segments) == 1 and "segment 1 (aligned alone" in (tmp_path / "t.svg").read_text()
     # Off: the same decisions otherwise, the second room only unregistered; the earlier run's
     # segments/ goes with the rest of its outputs.
     conf.graph.segments = False

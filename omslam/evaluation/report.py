@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -89,8 +90,10 @@ def plot_format(path: str | Path) -> str:
     return fmt
 
 
-def plot_ate(path: str | Path, ate: AteResult, title: str = "") -> None:
-    """Top view (x-y of the ground-truth frame) of estimate vs ground truth, and error along the path."""
+def plot_ate(path: str | Path, ate: AteResult, title: str = "", segments: Sequence[AteResult] = ()) -> None:
+    """Top view (x-y of the ground-truth frame) of estimate vs ground truth, and error along the
+    path; ``segments`` (trajectories apart from the estimate, each aligned on its own) are drawn
+    beside it, dashed."""
     fmt = plot_format(path)
     import matplotlib
 
@@ -107,6 +110,13 @@ def plot_ate(path: str | Path, ate: AteResult, title: str = "") -> None:
     a1.plot(est[:, ax_ids[0]], est[:, ax_ids[1]], "-", color="tab:blue", lw=1.2, label="estimate (aligned)")
     for g, e in zip(gt, est):
         a1.plot([g[ax_ids[0]], e[ax_ids[0]]], [g[ax_ids[1]], e[ax_ids[1]]], "-", color="tab:red", lw=0.5, alpha=0.6)
+    colours = ("tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+    for number, seg in enumerate(segments, 1):
+        p, g = seg.est_positions_aligned, seg.gt_positions
+        a1.plot(g[:, ax_ids[0]], g[:, ax_ids[1]], "k:", lw=1.0)
+        label = f"segment {number} (aligned alone, rmse {seg.stats.rmse * 100:.2f} cm)"
+        colour = colours[(number - 1) % len(colours)]
+        a1.plot(p[:, ax_ids[0]], p[:, ax_ids[1]], "--", marker=".", color=colour, lw=1.2, label=label)
     a1.set_xlabel(f"{names[ax_ids[0]]} [m]")
     a1.set_ylabel(f"{names[ax_ids[1]]} [m]")
     a1.set_aspect("equal", adjustable="datalim")

@@ -9,7 +9,7 @@ import csv
 import io
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -102,21 +102,24 @@ def write_results(result: RunResult, out: Path) -> None:
 class RunEvaluation:
     report: dict  # what ``omslam eval`` writes as JSON
     ate: AteResult
+    segments: list[AteResult] = field(default_factory=list)  # each segment's, aligned on its own
 
 
 def evaluate_result(result: RunResult, gt: Trajectory) -> RunEvaluation:
     """ATE/RPE of the run's trajectory against ``gt``, as ``omslam eval`` computes them."""
     from ..evaluation.pipeline import evaluate
 
+    segments = []
     for number, (segment, record) in enumerate(zip(result.segments, result.summary.segments), 1):
         try:  # each in its own frame: aligned to the ground truth on its own
-            e, _, _ = evaluate(segment.trajectory, gt, est_name=f"segment-{number}.txt", gt_name="ground truth")
+            e, a, _ = evaluate(segment.trajectory, gt, est_name=f"segment-{number}.txt", gt_name="ground truth")
             record["ate_rmse_m"], record["ate_count"] = e["ate_m"]["rmse"], e["ate_m"]["count"]
+            segments.append(a)
         except OmslamError as exc:
             record["ate_missing"] = exc.problem
     d, ate_res, _ = evaluate(result.trajectory, gt, est_name="trajectory.txt", gt_name="ground truth")
     result.summary.ate_rmse_m, result.summary.ate_count = d["ate_m"]["rmse"], d["ate_m"]["count"]
-    return RunEvaluation(d, ate_res)
+    return RunEvaluation(d, ate_res, segments)
 
 
 def fuse_result(result: RunResult, out: Path, progress: ProgressLike = NO_PROGRESS) -> dict:
@@ -144,7 +147,8 @@ def write_reports(result: RunResult, evaluation: RunEvaluation | None, out: Path
     report: dict = {"sequence": result.full_sequence.root, "frames": s.frames, "summary": None}
     if evaluation is not None:
         report["evaluation"] = evaluation.report
-        plot_ate(out / "trajectory.png", evaluation.ate, title=f"{result.sequence.name}, stride {result.conf.stride}")
+        title = f"{result.sequence.name}, stride {result.conf.stride}"
+        plot_ate(out / "trajectory.png", evaluation.ate, title=title, segments=evaluation.segments)
         write_text(out / "report.md", markdown_report(evaluation.report) + "\n" + summary_markdown(s))
     else:
         write_text(out / "report.md", summary_markdown(s))
