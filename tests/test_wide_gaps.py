@@ -2,6 +2,7 @@
 nothing but keyframes a sweep apart do. Every correct edge should be kept, no wrong one, and no
 keyframe guessed."""
 
+import dataclasses
 import json
 import shutil
 
@@ -16,7 +17,7 @@ from omslam.evaluation.report import plot_ate
 from omslam.geometry import make_pose, pose_error, relative
 from omslam.graph.filters import Rule
 from omslam.pipeline import run as run_mod
-from omslam.pipeline.outputs import evaluate_result, write_run_folder
+from omslam.pipeline.outputs import evaluate_result, write_results, write_run_folder
 from omslam.pipeline.run import run
 from omslam.registration.verify import project
 from omslam.synth.generate import SynthConfig, generate
@@ -263,7 +264,10 @@ def test_a_chain_apart_from_the_trajectory_is_a_segment_of_its_own(tmp_path):
     # Off: the same decisions otherwise, the second room only unregistered; the earlier run's
     # segments/ goes with the rest of its outputs.
     conf.graph.segments = False
-    result = run(conf, seq, tmp_path / "r")
+    first, result = result, run(conf, seq, tmp_path / "r")
     s = write_run_folder(result, tmp_path / "r")
     assert s.segments == [] and s.unregistered == second and not (tmp_path / "r" / "segments").exists()
     assert not any(d.rule == Rule.SEGMENT for d in result.decisions.values())
+    write_results(first, tmp_path / "r")  # results written again into one folder: no stale segment
+    write_results(dataclasses.replace(first, segments=[]), tmp_path / "r")
+    assert not (tmp_path / "r" / "segments").exists()

@@ -90,6 +90,12 @@ def edges_csv(seq: Sequence, result: RunResult) -> str:
 
 def write_results(result: RunResult, out: Path) -> None:
     """trajectory.txt, pose_graph.g2o, edges.csv and segments/segment-K.txt (one per segment)."""
+    written = {f"segment-{number}.txt" for number in range(1, len(result.segments) + 1)}
+    for stale in (out / "segments").glob("segment-*.txt"):  # written here before, by other results
+        if stale.name not in written:
+            stale.unlink()
+    if not written and (out / "segments").is_dir() and not any((out / "segments").iterdir()):
+        (out / "segments").rmdir()
     for number, segment in enumerate(result.segments, 1):
         (out / "segments").mkdir(exist_ok=True)
         write_tum(out / "segments" / f"segment-{number}.txt", segment.trajectory)
