@@ -481,3 +481,18 @@ def test_a_weak_edge_far_off_the_optimized_poses_is_rejected_with_the_solution_c
         assert decided[(1, 4)].accepted != check and decided[(0, 3)].accepted
         assert (decided[(1, 4)].rule is Rule.SOLUTION) == check
         assert check or graph.weights[(1, 4)] >= conf.gnc_min_weight  # GNC alone keeps it
+
+
+def test_a_join_that_puts_consecutive_keyframes_metres_apart_is_refused_with_the_step_check():
+    """Three loop closures agree on placing keyframe 5 three metres past where the verified
+    odometry (0.2 m a step) could have taken the camera from keyframe 4, as a symmetric object's
+    flip does. ``graph.join_step_factor`` refuses that join; off (the default) it joins."""
+    P = _poses(6)
+    flipped = P[5] @ make_pose(np.eye(3), [3.0, 0, 0])
+    loops = {(k, 5): relative(P[k], flipped) for k in (0, 1, 2)}
+    _, res = _case(loops)
+    assert 5 in res.registered and all(res.decisions[p].rule is Rule.JOIN for p in loops)
+    _, res = _case(loops, conf=GraphConfig(min_fitness_ratio=0, join_step_factor=2.0))
+    assert 5 not in res.registered
+    assert all(res.decisions[p].rule is Rule.JOIN_STEP and not res.decisions[p].accepted for p in loops)
+    assert "puts keyframes 4 and 5 2.97 m apart" in res.decisions[(0, 5)].message

@@ -296,6 +296,7 @@ def resolve(
     accepted = {p: d for p, d in decisions.items() if d.accepted}
     links = {p for p, d in accepted.items() if d.kind in CHAIN_KINDS and links_chain(d, results[p], conf)}
     chains = build_chains(n, {p: results[p].T_ij for p in links})
+    steps = np.array([np.linalg.norm(results[p].T_ij[:3, 3]) for p in links if p[1] == p[0] + 1])
     pending = sorted((p for p in accepted if p not in links), key=lambda p: (p[1], p[0]))
     while True:
         travel = chains.travel()
@@ -321,10 +322,14 @@ def resolve(
             break
         a, b, group, agree, X, (i, j, T_ij) = best
         spread = edge_spread(conf, *(results[p] for p in agree))
-        contradiction = _contradiction(chains, a, b, X, len(agree), spread, check, conf)
-        if contradiction is not None:
+        refusal: tuple[Rule, str] | None = None
+        if (leap := _leap(chains, a, b, X, steps, conf)) is not None:
+            refusal = (Rule.JOIN_STEP, leap)
+        elif (contradiction := _contradiction(chains, a, b, X, len(agree), spread, check, conf)) is not None:
+            refusal = (Rule.JOIN_CONTRADICTED, contradiction)
+        if refusal is not None:
             refused = set(agree)
-            decisions.update({p: _refused(decisions[p], Rule.JOIN_CONTRADICTED, contradiction) for p in refused})
+            decisions.update({p: _refused(decisions[p], *refusal) for p in refused})
             pending = [p for p in pending if p not in refused]
             continue
         for p in group:
@@ -351,6 +356,27 @@ def _doubtful_why(r: PairResult, conf: GraphConfig) -> str:
 
 def _refused(d: EdgeDecision, rule: Rule, message: str) -> EdgeDecision:
     return replace(d, accepted=False, certain=False, rule=rule, message=message)
+
+
+def _leap(chains: Chains, a: int, b: int, X: np.ndarray, steps: np.ndarray, conf: GraphConfig) -> str | None:
+    """Why the verified odometry steps ``steps`` [M] (m) refuse chain b at X in chain a:
+    consecutive keyframes, one in each, put further apart than ``join_step_factor`` times the
+    longest step (or than the factor times ``chain_base_m``, the least it allows); None without
+    enough steps (or with the factor 0). Only the length: a fast turn is what odometry misses most
+    (a 1 Hz sweep: verified steps up to 31 deg, unverified ones of 73 deg)."""
+    if conf.join_step_factor <= 0 or len(steps) < max(1, conf.join_step_min_links):
+        return None
+    bound = conf.join_step_factor * max(float(steps.max()), conf.chain_base_m)
+    for k in range(len(chains.label) - 1):
+        ends = int(chains.label[k]), int(chains.label[k + 1])
+        if ends not in ((a, b), (b, a)):
+            continue
+        first, second = (X @ chains.poses[q] if chains.label[q] == b else chains.poses[q] for q in (k, k + 1))
+        length = float(np.linalg.norm(relative(first, second)[:3, 3]))
+        if length > bound:
+            longest = float(steps.max())
+            return f"puts keyframes {k} and {k + 1} {length:.2f} m apart (verified odometry: up to {longest:.2f} m)"
+    return None
 
 
 def _contradiction(

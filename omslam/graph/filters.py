@@ -32,6 +32,7 @@ class Rule(StrEnum):
     JOIN_AMBIGUOUS = "two chains joined two ways"
     JOIN_CONTESTED = "the edges joining two chains mostly disagree"
     JOIN_CONTRADICTED = "free space contradicts a join"
+    JOIN_STEP = "a join's step between consecutive keyframes"
     OBJECT_FILTER = "object filter"
     TRANSLATION_FILTER = "translation filter"
     LOOP_CERTAIN = "loop closure certain"
