@@ -322,11 +322,7 @@ def resolve(
             break
         a, b, group, agree, X, (i, j, T_ij) = best
         spread = edge_spread(conf, *(results[p] for p in agree))
-        refusal: tuple[Rule, str] | None = None
-        if (leap := _leap(chains, a, b, X, steps, conf)) is not None:
-            refusal = (Rule.JOIN_STEP, leap)
-        elif (contradiction := _contradiction(chains, a, b, X, len(agree), spread, check, conf)) is not None:
-            refusal = (Rule.JOIN_CONTRADICTED, contradiction)
+        refusal = _refusal(chains, a, b, X, len(agree), spread, steps, check, conf)
         if refusal is not None:
             refused = set(agree)
             decisions.update({p: _refused(decisions[p], *refusal) for p in refused})
@@ -358,6 +354,30 @@ def _refused(d: EdgeDecision, rule: Rule, message: str) -> EdgeDecision:
     return replace(d, accepted=False, certain=False, rule=rule, message=message)
 
 
+def _refusal(
+    chains: Chains,
+    a: int,
+    b: int,
+    X: np.ndarray,
+    n_edges: int,
+    spread: float,
+    steps: np.ndarray,
+    check: FreeSpaceCheck | None,
+    conf: GraphConfig,
+) -> tuple[Rule, str] | None:
+    """What refuses chain b at X in chain a, and why: the odometry's steps (``_leap``), then free
+    space (without ``check``, or with ``join_contradicted_share`` 0, it refuses nothing)."""
+    if (leap := _leap(chains, a, b, X, steps, conf)) is not None:
+        return Rule.JOIN_STEP, leap
+    if check is None or conf.join_contradicted_share <= 0:
+        return None
+    bad, overlapping = placement_contradictions(chains, a, b, X, check, conf, conf.join_max_violation * spread)
+    if bad >= 2 and bad >= conf.join_contradicted_share * overlapping:
+        pairs = f"{bad} of {overlapping} overlapping frame pairs"
+        return Rule.JOIN_CONTRADICTED, f"free space contradicts where its {n_edges} edges put the two chains ({pairs})"
+    return None
+
+
 def _leap(chains: Chains, a: int, b: int, X: np.ndarray, steps: np.ndarray, conf: GraphConfig) -> str | None:
     """Why the verified odometry steps ``steps`` [M] (m) refuse chain b at X in chain a:
     consecutive keyframes, one in each, put further apart than ``join_step_factor`` times the
@@ -376,27 +396,6 @@ def _leap(chains: Chains, a: int, b: int, X: np.ndarray, steps: np.ndarray, conf
         if length > bound:
             longest = float(steps.max())
             return f"puts keyframes {k} and {k + 1} {length:.2f} m apart (verified odometry: up to {longest:.2f} m)"
-    return None
-
-
-def _contradiction(
-    chains: Chains,
-    a: int,
-    b: int,
-    X: np.ndarray,
-    n_edges: int,
-    spread: float,
-    check: FreeSpaceCheck | None,
-    conf: GraphConfig,
-) -> str | None:
-    """Why free space refuses chain b at X in chain a, or None (also without ``check``, or with
-    ``join_contradicted_share`` 0)."""
-    if check is None or conf.join_contradicted_share <= 0:
-        return None
-    bad, overlapping = placement_contradictions(chains, a, b, X, check, conf, conf.join_max_violation * spread)
-    if bad >= 2 and bad >= conf.join_contradicted_share * overlapping:
-        pairs = f"{bad} of {overlapping} overlapping frame pairs"
-        return f"free space contradicts where its {n_edges} edges put the two chains ({pairs})"
     return None
 
 

@@ -398,6 +398,25 @@ def optimize_segments(
     return graphs, out
 
 
+def segments_apart(
+    seq: Sequence,
+    resolution: Resolution,
+    decisions: dict[Pair, EdgeDecision],
+    results: dict[Pair, PairResult],
+    conf: GraphConfig,
+) -> tuple[list[Segment], dict[Pair, EdgeDecision]]:
+    """``optimize_segments`` as ``Segment``s of the keyframes ``seq``, and the decisions (none,
+    and the decisions as given, with ``graph.segments`` off)."""
+    if not conf.segments:
+        return [], decisions
+    graphs, decisions = optimize_segments(resolution, decisions, results, conf)
+    apart = []
+    for g in graphs:
+        used = sum(1 for p, d in decisions.items() if d.rule == Rule.SEGMENT and p[0] in g.frames)
+        apart.append(Segment(g, Trajectory.from_poses(seq.timestamps[g.frames], g.poses), used))
+    return apart, decisions
+
+
 # ----------------------------------------------------------------------------------------------- wiring
 
 
@@ -481,13 +500,8 @@ def run(
         with _timed(timings, "refine"):
             graph, refinement = refine_globally(graph, decisions, reg.results, frames, conf)
         summary.refinement = asdict(refinement)
-    apart: list[Segment] = []
-    if conf.graph.segments:
-        with _timed(timings, "segments"):
-            graphs, decisions = optimize_segments(resolution, decisions, reg.results, conf.graph)
-        for g in graphs:
-            used = sum(1 for p, d in decisions.items() if d.rule == Rule.SEGMENT and p[0] in g.frames)
-            apart.append(Segment(g, Trajectory.from_poses(seq.timestamps[g.frames], g.poses), used))
+    with _timed(timings, "segments"):
+        apart, decisions = segments_apart(seq, resolution, decisions, reg.results, conf.graph)
     count(summary, seq, reg, decisions, graph.frames)
     summary.segments = [{"keyframes": [seq.records[k].name for k in s.graph.frames], "edges": s.edges} for s in apart]
     summary.odometry_failed, summary.loop_candidates = len(failed), len(candidates)
