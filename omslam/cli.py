@@ -356,7 +356,8 @@ def run_cmd(
     ),
 ):
     # Long only by its options (one typer parameter each); the body is five calls.
-    """Register a sequence at a low frame rate: trajectory, pose graph, edges, ATE report.
+    """Register a sequence at a low frame rate: trajectory, pose graph, edges, ATE report (and
+    segments/: verified keyframes that nothing links to the trajectory, each on its own).
 
     Example: omslam run rgbd_dataset_freiburg1_desk --stride 30
     A rerun with the same --out reuses cached features and pair results (resume after a kill).

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from omslam.graph.filters import Rule
 from omslam.pipeline.html import decision_of, fragment, render_report
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -65,3 +66,13 @@ def test_inlined_pictures_decode(demo_run):
     for b64 in images:
         img = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.size > 0
+
+
+def test_a_segments_edges_are_their_own_decision_on_the_page():
+    """A segment's edges are kept (its poses rest on them), not rejected, though the trajectory
+    does not use them: the page shows and filters them as such."""
+    edge = {"i": "6", "j": "7", "kind": "odometry", "success": "1", "accepted": "0", "rule": Rule.SEGMENT.value}
+    assert decision_of(edge) == "segment"
+    assert decision_of({**edge, "rule": Rule.UNREGISTERED.value}) == "rejected"
+    page = render_report("r", [], None, [edge], "", {})
+    assert 'data-decision="segment"' in page and "<option>segment</option>" in page

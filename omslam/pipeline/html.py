@@ -12,6 +12,8 @@ import base64
 import html
 from pathlib import Path
 
+from ..graph.filters import Rule
+
 EDGE_COLUMNS_SHOWN = ("i", "j", "kind", "context", "success", "inliers", "overlap", "accepted", "rule", "decided_by")
 STAT_KEYS = ("rmse", "mean", "median", "std", "min", "max", "count")
 
@@ -21,6 +23,7 @@ h1 { font-size: 1.5em; } h2 { font-size: 1.2em; margin-top: 1.6em; border-bottom
 table { border-collapse: collapse; font-size: 0.9em; } td, th { padding: 2px 8px; border-bottom: 1px solid #eee; }
 th { text-align: left; background: #f4f4f4; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
 tr.accepted td { background: #eefbea; } tr.rejected td { background: #fdeeee; } tr.failed td { color: #999; }
+tr.segment td { background: #eef3fb; }
 img { max-width: 100%; border: 1px solid #ddd; } pre { background: #f7f7f7; padding: 1em; overflow-x: auto; }
 #filters { margin: 0.5em 0; } #filters label { margin-right: 1em; }
 """
@@ -81,8 +84,12 @@ def _number(v) -> str:
 
 
 def decision_of(edge: dict) -> str:
+    """failed, accepted, segment (the poses of a segment apart from the trajectory rest on it) or
+    rejected."""
     if edge.get("success") != "1":
         return "failed"
+    if edge.get("rule") == Rule.SEGMENT:
+        return "segment"
     return "accepted" if edge.get("accepted") == "1" else "rejected"
 
 
@@ -93,7 +100,7 @@ def _edges_table(edges: list[dict]) -> str:
         '<div id="filters">'
         f'<label>kind <select id="kind"><option value="all">all</option>{options}</select></label>'
         '<label>decision <select id="decision"><option value="all">all</option><option>accepted</option>'
-        "<option>rejected</option><option>failed</option></select></label>"
+        "<option>segment</option><option>rejected</option><option>failed</option></select></label>"
         '<label>rule or reason contains <input id="rule" type="text"></label>'
         '<span id="shown"></span></div>'
     )
