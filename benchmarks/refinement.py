@@ -3,7 +3,7 @@ registered pairs and edge decisions (issue #17's table).
 
     python3 benchmarks/refinement.py --work /tmp/omslam-refine [--reuse DIR] [--only cab58-s1,...]
 
-Per sequence the pose-graph run goes first into a fresh folder (or a copy of ``--reuse``/<name>, a
+Per sequence the pose-graph run (``--no-refine``) goes first into a fresh folder (or a copy of ``--reuse``/<name>, a
 finished run of the same sequence with the defaults, whose pairs are then cached); the refined and
 the Open3D runs go into copies of it, so all three see the same pairs. Results:
 benchmarks/results/refinement.json (ATE, the back end's own time, keypoint tracks).
@@ -21,13 +21,11 @@ from datetime import date
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from wide_gaps import CAB58, SEQUENCES  # noqa: E402
+import wide_gaps  # noqa: E402
 
-FR1 = Path(__file__).resolve().parents[1] / "data" / "tum" / "fr1_desk9"
-# name -> (omslam synth options or None (fr3_cabinet58 / fr1_desk9), stride, extra run options)
+# name -> (omslam synth options or the name of a TUM sequence, stride, extra run options)
 ALL = {
-    **{k: (synth, stride, []) for k, (synth, stride) in SEQUENCES.items()},
-    "fr1_desk9-s1": (None, 1, []),
+    **{k: (synth, stride, []) for k, (synth, stride) in wide_gaps.SEQUENCES.items()},
     "orbit-gt": (
         [
             "--path",
@@ -47,13 +45,15 @@ ALL = {
         ["--objects", "gt"],
     ),
 }
-MODES = {"graph": [], "refine": ["--refine"], "open3d": ["--backend", "open3d"]}
+# The refinement is the default since session 14: "graph" turns it off, and the Open3D back end is
+# compared without it (pose graph beside pose graph).
+MODES = {"graph": ["--no-refine"], "refine": ["--refine"], "open3d": ["--backend", "open3d", "--no-refine"]}
 
 
 def data_for(name: str, work: Path) -> Path:
+    if name in wide_gaps.SEQUENCES:
+        return wide_gaps.data_for(name, work, wide_gaps.TUM)
     synth = ALL[name][0]
-    if synth is None:
-        return FR1 if name.startswith("fr1_desk9") else CAB58
     out = work / "data" / name
     if not (out / "rgb.txt").is_file():
         subprocess.run([sys.executable, "-m", "omslam", "synth", str(out), *synth], check=True, capture_output=True)
@@ -84,7 +84,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--work", type=Path, default=Path("/tmp/omslam-refine"))
     ap.add_argument("--reuse", type=Path, default=None)
-    ap.add_argument("--only", default="cab58-s1,cab58-s2,cab58-s3,fr1_desk9-s1,walk-1hz,sweep-1hz,orbit-gt")
+    ap.add_argument("--only", default="cab58-s1,cab58-s2,cab58-s3,desk9-s1,walk-1hz,sweep-1hz,orbit-gt")
+    ap.add_argument("--label", default="", help="results/refinement-LABEL.json (none: refinement.json)")
     args = ap.parse_args()
     rows = []
     for name in args.only.split(","):
@@ -101,7 +102,7 @@ def main():
                 shutil.copytree(first, out)
             rows.append({"sequence": name, "mode": mode, **run(data, stride, out, [*extra, *options])})
             print(json.dumps(rows[-1]), flush=True)
-    dst = Path(__file__).parent / "results" / "refinement.json"
+    dst = Path(__file__).parent / "results" / f"refinement{'-' + args.label if args.label else ''}.json"
     dst.write_text(json.dumps({"date": str(date.today()), "cpus": os.cpu_count(), "rows": rows}, indent=2))
     print("wrote", dst)
 

@@ -321,8 +321,8 @@ def run_cmd(
     refine: bool | None = typer.Option(
         None,
         "--refine/--no-refine",
-        help="After the pose graph, refine every pose over the keypoint tracks of the accepted edges "
-        "(off by default: it helps on some sequences and hurts on others, BENCHMARKS.md).",
+        help="After the pose graph, refine every pose over the keypoint tracks of the accepted edges, "
+        "the edges kept beside them (on by default; BENCHMARKS.md says where it helps and where not).",
     ),
     loop_enough: int | None = typer.Option(
         None,

@@ -231,7 +231,7 @@ class GraphConfig:
     # these sigmas), the refine_noise_rounds after it refine_kernel (width refine_kernel_k, in units
     # of the noise the residuals show). Tukey (redescending: an observation far off weighs nothing)
     # there beat Huber on fr3_cabinet58 (BENCHMARKS.md, 2026-12-17).
-    refine: bool = False
+    refine: bool = True
     refine_pixel_sigma: float = 1.0  # px
     refine_depth_sigma: float = 0.02  # m at 1 m depth
     refine_kernel: RefineKernel = "tukey"
@@ -243,6 +243,9 @@ class GraphConfig:
     # fr3_cabinet58 (the group weighted more fits closer, so its noise looks smaller each round;
     # BENCHMARKS.md, 2026-12-17).
     refine_noise_rounds: int = 1
+    # The accepted edges' own between factors kept beside their keypoints, information times this
+    # (0: only where no keypoints hold a frame; BENCHMARKS.md, session 14: 0, 10, 30 and 100 measured).
+    refine_edge_weight: float = 30.0
 
 
 @dataclass

@@ -108,9 +108,41 @@ def test_a_keyframe_few_observations_hold_keeps_its_pose_graph_edges(rng):
     assert not stats.failed and np.allclose(kept.poses[4], graph.poses[4])  # left where the pose graph put it
 
 
-def test_refine_flag_reruns_a_finished_run_from_its_cache(demo_run, tmp_path):
-    """``omslam run --refine`` on a copy of the demo run folder: every pair comes from the cache,
-    the refinement reports its tracks, the trajectory moves (the stage ran) and stays right."""
+def test_the_accepted_edges_pull_as_much_as_their_weight_says(rng):
+    """refine_edge_weight: every keypoint of frame 4 is 3 px off (a bias its tracks cannot see),
+    the edges carry the true relative poses. Without the edges' factors the refinement follows the
+    keypoints; the larger the weight, the nearer frame 4 stays to the truth (wiring: these edges'
+    information, 1e6, is set so that the weight shows; a real edge's is 400-2000 times its
+    weight); an edge GNC weighed out is not kept."""
+    from omslam.geometry import relative
+    from omslam.graph.posegraph import Edge
+
+    truth, pixels, depths = _scene(rng)
+    n = len(truth)
+    matches = _chain_matches(n)
+    pixels = {k: uv + rng.normal(0, 0.5, uv.shape) for k, uv in pixels.items()}  # a detector's noise
+    pixels[4] = pixels[4] + [3.0, 0.0]
+    edges = [Edge(i, i + 1, relative(truth[i], truth[i + 1]), np.eye(6) * 1e6, False, "odometry") for i in range(n - 1)]
+    graph = GraphResult(truth.copy(), list(range(n)))
+    errors = []
+    for weight in (0.0, 10.0, 1000.0):
+        out, stats = refine(
+            graph, build_tracks(matches), pixels, depths, K, edges, set(matches), GraphConfig(refine_edge_weight=weight)
+        )
+        assert stats.between == (n - 1 if weight else 0) and not stats.failed
+        errors.append(_error_cm(out.poses, truth))
+    # measured: 0.79, 0.58, 0.02 cm
+    assert errors[0] > 0.5 and errors[0] > errors[1] + 0.1 and errors[1] > 10 * errors[2], errors
+    weighed_out = GraphResult(truth.copy(), list(range(n)), weights={(3, 4): 0.0})
+    _, stats = refine(weighed_out, build_tracks(matches), pixels, depths, K, edges, set(matches), GraphConfig())
+    assert stats.between == n - 2
+
+
+def test_the_demo_is_refined_and_no_refine_reruns_it_from_its_cache(demo_run, tmp_path):
+    """The refinement is on by default: the demo run reports its tracks and the matches behind
+    each pose. ``omslam run --no-refine`` on a copy of the folder: every pair comes from the cache,
+    there is no refinement, and the trajectory is another (so the default's stage ran), both
+    right."""
     import json
     import shutil
 
@@ -123,22 +155,25 @@ def test_refine_flag_reruns_a_finished_run_from_its_cache(demo_run, tmp_path):
     from omslam.evaluation.pipeline import evaluate
     from omslam.trajectory import read_tum
 
-    src, _ = demo_run
-    out = tmp_path / "refined"
+    src, output = demo_run
+    assert "global refinement" in output
+    refined = json.loads((src / "report.json").read_text())["summary"]
+    assert refined["refinement"]["tracks"] > 100 and not refined["refinement"]["failed"], refined["refinement"]
+    assert refined["refinement"]["between"] > 0 and "refine" in refined["timings"]
+    assert "refine: true" in (src / "config.yaml").read_text()
+    out = tmp_path / "graph-only"
     shutil.copytree(src, out)
-    res = CliRunner().invoke(app, ["run", str(FR1), "--stride", "2", "--no-mesh", "--refine", "--out", str(out)])
+    res = CliRunner().invoke(app, ["run", str(FR1), "--stride", "2", "--no-mesh", "--no-refine", "--out", str(out)])
     assert res.exit_code == 0, res.output
-    assert "global refinement" in res.output
+    assert "global refinement" not in res.output
     summary = json.loads((out / "report.json").read_text())["summary"]
     assert summary["pairs_cached"] == summary["pairs_tried"] == 10
-    refinement = summary["refinement"]
-    assert refinement["tracks"] > 100 and not refinement["failed"], refinement
-    assert "refine" in summary["timings"]
+    assert summary["refinement"] is None and "refine" not in summary["timings"]
     before, after = read_tum(src / "trajectory.txt"), read_tum(out / "trajectory.txt")
     assert np.abs(before.positions - after.positions).max() > 1e-5
-    ate = evaluate(after, groundtruth(open_sequence(FR1)))[1].stats.rmse
-    assert ate < 0.01, ate
-    assert "refine: true" in (out / "config.yaml").read_text()
+    gt = groundtruth(open_sequence(FR1))
+    for trajectory in (before, after):
+        assert evaluate(trajectory, gt)[1].stats.rmse < 0.01
     for entry in sorted((out / "cache" / "pairs").glob("*/*.json")):  # the matches behind each pose
         pair = json.loads(entry.read_text())
         if pair["success"]:
@@ -158,3 +193,17 @@ def test_noise_estimate_recovers_pixel_and_disparity_noise_despite_outliers(rng)
     pixel, disp = robust_sigmas(errors)
     assert abs(pixel / 0.8 - 1) < 0.15 and abs(disp / 0.3 - 1) < 0.15, (pixel, disp)
     assert np.std(errors[:, 0]) > 5 * pixel
+
+
+def test_nothing_observed_keeps_the_pose_graph_without_a_noise_estimate_of_nothing(rng, recwarn):
+    """Edges held by objects alone (no keypoint matches): no track, the pose graph's poses stand,
+    and no noise is estimated from no residuals (it was NaN, with a numpy warning)."""
+    from omslam.geometry import relative
+    from omslam.graph.posegraph import Edge
+
+    truth, pixels, depths = _scene(rng)
+    graph = GraphResult(truth.copy(), list(range(len(truth))))
+    edges = [Edge(i, i + 1, relative(truth[i], truth[i + 1]), np.eye(6), False, "odometry") for i in range(4)]
+    out, stats = refine(graph, build_tracks({}), pixels, depths, K, edges, set(), GraphConfig())
+    assert out is graph and stats.tracks == 0 and stats.between == 4 and stats.pixel_sigma == 0.0
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]

@@ -11,8 +11,10 @@ light or stereo sensor's does. Each observation is robust (Huber, then Tukey at 
 residuals show), so a match the pairwise registration kept but the whole sequence contradicts
 loses its weight instead of bending the poses. Edges without keypoint matches (objects alone) stay
 in as their pose-graph between factors, as do the edges of a keyframe that too few observations
-hold. There is no dense term: the edges ICP refined enter through their keypoints only (why:
-BENCHMARKS.md, 2026-12-17).
+hold. The other accepted edges stay in too, as between factors beside their keypoints, their
+information times ``refine_edge_weight``: they carry what the keypoints do not (ICP's dense fit,
+the objects), and without them the refinement lost on sequences where the pose graph was already
+right (BENCHMARKS.md, session 14). There is no dense term of its own.
 """
 
 from __future__ import annotations
@@ -212,6 +214,19 @@ def _solve(values, measurements, fixed, K: np.ndarray, conf: GraphConfig, stats:
     return result
 
 
+def kept_edges(edges: list[Edge], held: set[tuple[int, int]], weights: dict, conf: GraphConfig) -> list[Edge]:
+    """The accepted edges not in ``held`` as between factors beside their own keypoints, their
+    information times ``refine_edge_weight`` (none at 0); an edge the back end's GNC weighed under
+    ``gnc_min_weight`` stays out. Why keep them: BENCHMARKS.md, session 14."""
+    if conf.refine_edge_weight <= 0:
+        return []
+    return [
+        Edge(e.i, e.j, e.T_ij, e.information * conf.refine_edge_weight, e.certain, e.kind)
+        for e in edges
+        if (e.i, e.j) not in held and weights.get((e.i, e.j), 1.0) >= conf.gnc_min_weight
+    ]
+
+
 def refine(
     graph: GraphResult,
     tracks: Tracks,
@@ -226,9 +241,10 @@ def refine(
     keypoints (x, y), ``depths[k]`` [N_k] their depths (0: none). ``edges`` are the accepted edges;
     those not in ``matched`` (no keypoint matches: objects alone) stay between factors, and so do
     the edges of a keyframe with fewer than ``refine_min_observations`` observations, whose
-    observations are left out. Returns the refined GraphResult (the first keyframe at the
-    identity; the pose graph's weights and factor graph) and what was done; a system GTSAM
-    refuses keeps the pose graph's poses and says why."""
+    observations are left out; the others are kept beside their keypoints (``kept_edges``).
+    Returns the refined GraphResult (the first keyframe at the identity; the pose graph's weights
+    and factor graph) and what was done; a system GTSAM refuses, or one with no observation at
+    all, keeps the pose graph's poses (``failed`` says why GTSAM refused)."""
     frames = graph.frames
     pose_of = {k: P for k, P in zip(frames, graph.poses)}
     observed = _observed(tracks, set(frames), depths)
@@ -236,7 +252,10 @@ def refine(
     if weak:  # held by their pose-graph edges alone: a handful of observations is no evidence
         observed = _observed(Tracks(observed), set(frames) - weak, depths)
     between = [e for e in edges if (e.i, e.j) not in matched or e.i in weak or e.j in weak]
+    between += kept_edges(edges, {(e.i, e.j) for e in between}, graph.weights, conf)
     stats = Refinement(len(observed), sum(_counts(observed, frames).values()), tracks.refused, len(between))
+    if not observed:  # nothing but the pose graph's own edges (objects alone): its poses stand
+        return graph, stats
     values, measurements, fixed = _problem(frames, pose_of, observed, pixels, depths, K, between)
     result = _solve(values, measurements, fixed, K, conf, stats)
     if result is None:
