@@ -246,6 +246,10 @@ class GraphConfig:
     # The accepted edges' own between factors kept beside their keypoints, information times this
     # (0: only where no keypoints hold a frame; BENCHMARKS.md, session 14: 0, 10, 30 and 100 measured).
     refine_edge_weight: float = 30.0
+    # At most this many observations, spread over the keyframes where there are more (the longest
+    # tracks first): about 3 KB each, so 0.75 GB. A synthetic 200-keyframe walk has 160 thousand,
+    # fr3_cabinet58 21 thousand; a cap of 400 a keyframe cost 0.05-0.4 cm (BENCHMARKS.md, session 14).
+    refine_max_observations: int = 250_000
 
 
 @dataclass

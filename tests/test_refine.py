@@ -207,3 +207,32 @@ def test_nothing_observed_keeps_the_pose_graph_without_a_noise_estimate_of_nothi
     out, stats = refine(graph, build_tracks({}), pixels, depths, K, edges, set(), GraphConfig())
     assert out is graph and stats.tracks == 0 and stats.between == 4 and stats.pixel_sigma == 0.0
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+def test_a_budget_of_observations_spreads_over_the_keyframes_and_still_refines(rng):
+    """refine_max_observations: 1900 observations (400 tracks in 5 keyframes) under a budget of
+    1000 keep the longest tracks, 200 a keyframe, and the perturbed poses still come back; a
+    budget they fit leaves every observation in."""
+    from omslam.graph.refine import within_budget
+
+    truth, pixels, depths = _scene(rng)
+    n = len(truth)
+    perturbed = truth.copy()
+    for k in range(1, n):
+        perturbed[k] = (
+            make_pose(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.03, 3)) @ truth[k]
+        )
+    matches = _chain_matches(n)
+    matches[(0, 1)] = matches[(0, 1)][:300]  # 100 tracks start at keyframe 1: four observations, not five
+    graph = GraphResult(perturbed, list(range(n)))
+    out, stats = refine(
+        graph, build_tracks(matches), pixels, depths, K, [], set(), GraphConfig(refine_max_observations=1000)
+    )
+    assert stats.observations <= 1000 and stats.over_budget == 1900 - stats.observations, stats
+    assert _error_cm(out.poses, truth) < 0.05, _error_cm(out.poses, truth)
+    kept = within_budget(build_tracks(matches).members, list(range(n)), 1000)
+    per_frame = np.bincount([k for t in kept for k, _ in t], minlength=n)
+    assert per_frame.max() <= 200 and per_frame.min() >= 150, per_frame
+    assert sorted(len(t) for t in kept)[-1] == 5 and len(kept[0]) == 5  # the longest tracks first
+    everything = build_tracks(matches).members
+    assert within_budget(everything, list(range(n)), 1900) is everything

@@ -123,6 +123,7 @@ class Refinement:
     observations: int = 0
     refused: int = 0  # matches refused while joining tracks
     between: int = 0  # edges kept as between factors
+    over_budget: int = 0  # observations left out (refine_max_observations, and weak keyframes' few)
     iterations: int = 0
     pixel_sigma: float = 0.0  # px, the noise of the last round
     depth_sigma: float = 0.0  # m at 1 m depth, the noise of the last round
@@ -137,6 +138,26 @@ def _observed(tracks: Tracks, frames: set[int], depths: dict[int, np.ndarray]) -
         if len(kept) >= 2:
             out.append(kept)
     return out
+
+
+def within_budget(observed: list[list[Observation]], frames: list[int], budget: int) -> list[list[Observation]]:
+    """At most ``budget`` observations (``refine_max_observations``): all of them where they fit;
+    otherwise the longest tracks first, each keyframe up to its share of the budget (a track keeps
+    its observations in keyframes under their share, if two or more). The refinement's memory,
+    about 3 KB an observation (BENCHMARKS.md, session 14), is then bounded by the setting, not by
+    the sequence's length."""
+    if sum(len(t) for t in observed) <= budget:
+        return observed
+    share = max(1, budget // max(1, len(frames)))
+    used = dict.fromkeys(frames, 0)
+    kept = []
+    for track in sorted(observed, key=lambda t: (-len(t), t)):
+        fits = [(k, n) for k, n in track if used[k] < share]
+        if len(fits) >= 2:
+            kept.append(fits)
+            for k, _ in fits:
+                used[k] += 1
+    return kept
 
 
 def _counts(observed: list[list[Observation]], frames: list[int]) -> dict[int, int]:
@@ -248,12 +269,15 @@ def refine(
     frames = graph.frames
     pose_of = {k: P for k, P in zip(frames, graph.poses)}
     observed = _observed(tracks, set(frames), depths)
+    available = sum(len(t) for t in observed)
+    observed = within_budget(observed, frames, conf.refine_max_observations)
     weak = {k for k, c in _counts(observed, frames).items() if c < conf.refine_min_observations}
     if weak:  # held by their pose-graph edges alone: a handful of observations is no evidence
         observed = _observed(Tracks(observed), set(frames) - weak, depths)
     between = [e for e in edges if (e.i, e.j) not in matched or e.i in weak or e.j in weak]
     between += kept_edges(edges, {(e.i, e.j) for e in between}, graph.weights, conf)
-    stats = Refinement(len(observed), sum(_counts(observed, frames).values()), tracks.refused, len(between))
+    used = sum(_counts(observed, frames).values())
+    stats = Refinement(len(observed), used, tracks.refused, len(between), over_budget=available - used)
     if not observed:  # nothing but the pose graph's own edges (objects alone): its poses stand
         return graph, stats
     values, measurements, fixed = _problem(frames, pose_of, observed, pixels, depths, K, between)

@@ -247,7 +247,8 @@ def summary_rows(s: RunSummary) -> list[tuple[str, str]]:
         rows.insert(2, ("segments apart", segments_text(s.segments)))
     if s.refinement is not None:
         r = s.refinement
-        text = f"{r['tracks']} keypoint tracks, {r['observations']} observations, {r['between']} edges kept"
+        left = f" ({r['over_budget']} more left out)" if r.get("over_budget") else ""
+        text = f"{r['tracks']} keypoint tracks, {r['observations']} observations{left}, {r['between']} edges kept"
         rows.insert(
             -1, ("global refinement", f"failed, the pose graph's poses kept: {r['failed']}" if r["failed"] else text)
         )
