@@ -53,6 +53,9 @@ def test_batch_runs_skips_and_reports(manifest, tmp_path):
     s = rows(out / "summary.csv")
     assert s["desk"]["status"] == "ok" and float(s["desk"]["ate_rmse_m"]) < 0.02
     assert s["synth"]["status"] == "ok" and int(s["synth"]["frames"]) == 4
+    # the ATE's coverage beside it: the keyframes in the trajectory, and the segments kept apart
+    assert (s["desk"]["frames"], s["desk"]["registered"], s["desk"]["segments"]) == ("5", "5", "0")
+    assert s["broken"]["registered"] == s["broken"]["segments"] == ""
     assert s["broken"]["status"] == "failed" and "does not exist" in s["broken"]["error"]
     for name, problem in BAD_ROWS.items():
         assert s[name]["status"] == "failed" and problem in s[name]["error"], s[name]
@@ -60,7 +63,7 @@ def test_batch_runs_skips_and_reports(manifest, tmp_path):
     assert s["row-8"]["status"] == "failed" and "name 'desk' is already job 1's" in s["row-8"]["error"]
     md = (out / "summary.md").read_text().splitlines()
     desk_row = next(line for line in md if line.startswith("| desk |"))
-    assert f"| {float(s['desk']['ate_rmse_m']) * 100:.2f} |" in desk_row and "| ok |" in desk_row
+    assert f"| {float(s['desk']['ate_rmse_m']) * 100:.2f} | 5 | 5 | 0 |" in desk_row and "| ok |" in desk_row
     assert next(line for line in md if line.startswith("| broken |")).count("does not exist") == 1
     res = runner.invoke(app, ["batch", str(manifest), "--out", str(out), "--jobs", "2"])
     s2 = rows(out / "summary.csv")
@@ -143,6 +146,30 @@ def test_shard_from_environment(monkeypatch):
     assert shard_from_env("2/3", None) == (2, 3)
     with pytest.raises(OmslamError):
         shard_from_env("3/3", None)
+
+
+def test_an_ate_over_part_of_a_sequence_says_so_and_an_earlier_summary_is_still_ours(tmp_path):
+    """Per setting, an ATE over 14 of 30 keyframes is not shown as if it covered them all; and a
+    summary.csv that batch wrote before the registered and segments columns is rewritten and
+    merged, not refused as a user's own file."""
+    from omslam.pipeline.batch import EARLIER_COLUMNS, JobResult, merge, summary_markdown
+
+    common = {"status": "ok", "frames": 30, "stride": 1, "options": ""}
+    results = [
+        JobResult("a", ate_rmse_m=0.0181, data="d/walk", setting="x", registered=14, segments=3, **common),
+        JobResult("b", ate_rmse_m=0.0102, data="d/walk", setting="y", registered=30, segments=0, **common),
+    ]
+    md = summary_markdown(results)
+    assert "| x | 1.81 (14 of 30) | 1.81 |" in md and "| y | 1.02 | 1.02 |" in md, md
+    assert "| a | ok | 1.81 | 30 | 14 | 3 |" in md
+    out = tmp_path / "out"
+    out.mkdir()
+    earlier = ",".join(EARLIER_COLUMNS) + "\n" + "a,ok,0.018100,30,25,4.0,,d/walk,1,,\n"
+    (out / "summary.csv").write_text(earlier)
+    (out / "summary-shard-0-of-1.csv").write_text(earlier)
+    merged = merge(out)
+    assert [(r.name, r.ate_rmse_m, r.registered) for r in merged] == [("a", 0.0181, None)]
+    assert rows(out / "summary.csv")["a"]["registered"] == ""
 
 
 def test_grid_and_yaml(tmp_path):

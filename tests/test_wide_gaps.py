@@ -250,6 +250,8 @@ def test_a_chain_apart_from_the_trajectory_is_a_segment_of_its_own(tmp_path):
     assert s.unregistered == second and s.registered == 6
     assert len(s.segments) == 1 and s.segments[0]["keyframes"] == second
     assert s.segments[0]["edges"] >= 3 and s.segments[0]["ate_rmse_m"] < 0.02 and s.ate_rmse_m < 0.02
+    refinement = s.segments[0]["refinement"]  # refined as the trajectory is (graph.refine, the default)
+    assert refinement["tracks"] > 50 and refinement["between"] >= 3 and not refinement["failed"], refinement
     across = [d for (i, j), d in result.decisions.items() if i < 6 <= j]
     assert across and not any(d.accepted or d.rule == Rule.SEGMENT for d in across)
     assert read_tum(tmp_path / "r" / "trajectory.txt").stamps.tolist() == seq.timestamps[:6].tolist()

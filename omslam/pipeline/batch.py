@@ -33,6 +33,8 @@ SUMMARY_COLUMNS = [
     "status",
     "ate_rmse_m",
     "frames",
+    "registered",
+    "segments",
     "loop_closures",
     "seconds",
     "error",
@@ -41,6 +43,9 @@ SUMMARY_COLUMNS = [
     "options",
     "setting",
 ]
+# What batch wrote before "registered" and "segments" (an ATE says nothing without the keyframes it
+# covers): its summaries are still batch's own, to overwrite and to merge.
+EARLIER_COLUMNS = [c for c in SUMMARY_COLUMNS if c not in ("registered", "segments")]
 GRID_OPTIONS = {
     "matcher": "--matcher",
     "max_keypoints": "--max-keypoints",
@@ -228,6 +233,8 @@ class JobResult:
     stride: int | None = None
     options: str = ""
     setting: str = ""
+    registered: int | None = None  # keyframes in the trajectory (the ATE's coverage)
+    segments: int | None = None  # chains kept apart from it (segments/)
 
 
 def _report_summary(out: Path) -> dict | None:
@@ -265,6 +272,8 @@ def _from_report(job: Job, s: dict, status: str, seconds: float) -> JobResult:
         job.stride,
         job.options,
         job.setting,
+        registered=_int(s, "registered"),
+        segments=len(s["segments"]) if isinstance(s.get("segments"), list) else None,
     )
 
 
@@ -359,11 +368,21 @@ def read_summary(path: Path) -> list[JobResult]:
                     number(r["stride"], int),
                     r["options"],
                     r["setting"],
+                    registered=number(r.get("registered") or "", int),
+                    segments=number(r.get("segments") or "", int),
                 )
             )
     except (KeyError, TypeError, ValueError, csv.Error) as e:
         raise OmslamError(path, f"not a batch summary ({type(e).__name__}: {e}); rerun that shard") from None
     return out
+
+
+def _coverage(r: JobResult) -> str:
+    """ " (14 of 30)" where the ATE covers only some keyframes: settings that register fewer are
+    not compared as if they had all."""
+    if r.registered is None or r.frames is None or r.registered == r.frames:
+        return ""
+    return f" ({r.registered} of {r.frames})"
 
 
 def _cell(text: str) -> str:
@@ -374,13 +393,14 @@ def summary_markdown(results: list[JobResult]) -> str:
     lines = [
         "# omslam batch summary",
         "",
-        "| job | status | ATE rmse (cm) | frames | loop closures | time (s) | error |",
-        "| --- | --- | ---: | ---: | ---: | ---: | --- |",
+        "| job | status | ATE rmse (cm) | frames | registered | segments | loop closures | time (s) | error |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for r in results:
         ate = "" if r.ate_rmse_m is None else f"{r.ate_rmse_m * 100:.2f}"
         lines.append(
             f"| {_cell(r.name)} | {r.status} | {ate} | {r.frames or ''} "
+            f"| {'' if r.registered is None else r.registered} | {'' if r.segments is None else r.segments} "
             f"| {r.loop_closures if r.loop_closures is not None else ''} "
             f"| {r.seconds:.1f} | {_cell(r.error)} |"
         )
@@ -397,13 +417,9 @@ def summary_markdown(results: list[JobResult]) -> str:
         for s in settings:
             cells, vals = [], []
             for d in datas:
-                v = [
-                    r.ate_rmse_m
-                    for r in results
-                    if r.setting == s and Path(r.data).name == d and r.ate_rmse_m is not None
-                ]
-                cells.append(f"{v[0] * 100:.2f}" if v else "failed")
-                vals += v
+                done = [r for r in results if r.setting == s and Path(r.data).name == d and r.ate_rmse_m is not None]
+                vals += [r.ate_rmse_m for r in done if r.ate_rmse_m is not None]
+                cells.append(f"{vals[-1] * 100:.2f}{_coverage(done[0])}" if done else "failed")
             mean = f"{100 * sum(vals) / len(vals):.2f}" if vals and len(vals) == len(datas) else "n/a"
             lines.append(f"| {s} | " + " | ".join(cells) + f" | {mean} |")
     return "\n".join(lines) + "\n"
@@ -412,13 +428,16 @@ def summary_markdown(results: list[JobResult]) -> str:
 def check_summary_is_ours(root: Path, stem: str = "summary") -> None:
     """Raise where DIR/<stem>.csv or .md exists and is not a batch summary (its first line): the
     summary would overwrite it (a user's own summary.csv in --out was). Checked before any job runs."""
-    firsts = {f"{stem}.csv": ",".join(SUMMARY_COLUMNS), f"{stem}.md": summary_markdown([]).splitlines()[0]}
+    firsts = {
+        f"{stem}.csv": {",".join(SUMMARY_COLUMNS), ",".join(EARLIER_COLUMNS)},
+        f"{stem}.md": {summary_markdown([]).splitlines()[0]},
+    }
     for name, first in firsts.items():
         path = root / name
         if path.exists():
             try:
                 with path.open(encoding="utf-8") as fh:
-                    ours = fh.readline().rstrip("\r\n") == first
+                    ours = fh.readline().rstrip("\r\n") in first
             except (OSError, UnicodeDecodeError):
                 ours = False
             if not ours:

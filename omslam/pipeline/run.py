@@ -14,6 +14,7 @@ is placed by a motion model: one that no verified edge reaches is reported as un
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
@@ -123,6 +124,7 @@ class Segment:
     graph: GraphResult  # poses in the frame of its first keyframe
     trajectory: Trajectory
     edges: int  # the edges its poses were optimized over
+    refinement: dict | None = None  # graph.refine.Refinement of its global refinement (None: off)
 
 
 def select_keyframes(seq: Sequence, conf: RunConfig) -> Sequence:
@@ -369,12 +371,16 @@ def refine_globally(
 
 
 def optimize_segments(
-    resolution: Resolution, decisions: dict[Pair, EdgeDecision], results: dict[Pair, PairResult], conf: GraphConfig
+    resolution: Resolution,
+    decisions: dict[Pair, EdgeDecision],
+    results: dict[Pair, PairResult],
+    conf: GraphConfig,
+    refined: Callable[[GraphResult, dict[Pair, EdgeDecision]], GraphResult] | None = None,
 ) -> tuple[list[GraphResult], dict[Pair, EdgeDecision]]:
     """The back end over each segment (``graph.consensus.segments``) of the resolution, as over the
-    registered keyframes; returns the segments' graphs (two keyframes or more left, largest first)
-    and ``decisions`` with each segment's edges as it decided them (``Rule.SEGMENT`` for the
-    edges its poses rest on)."""
+    registered keyframes (then ``refined``, the global refinement, where given); returns the
+    segments' graphs (two keyframes or more left, largest first) and ``decisions`` with each
+    segment's edges as it decided them (``Rule.SEGMENT`` for the edges its poses rest on)."""
     out = dict(decisions)
     graphs, edges_of = [], []
     for frames in segments(resolution, results, conf):
@@ -383,7 +389,7 @@ def optimize_segments(
         part = Resolution(edges, frames, resolution.initial, resolution.chains)
         graph, decided = optimize_registered(part, results, conf)
         if len(graph.frames) >= 2:
-            graphs.append(graph)
+            graphs.append(graph if refined is None else refined(graph, decided))
             edges_of.append(decided)
         else:
             out.update(decided)  # the back end left one keyframe: its edges stay unregistered
@@ -403,17 +409,29 @@ def segments_apart(
     resolution: Resolution,
     decisions: dict[Pair, EdgeDecision],
     results: dict[Pair, PairResult],
-    conf: GraphConfig,
+    frames: FrameProvider,
+    conf: RunConfig,
 ) -> tuple[list[Segment], dict[Pair, EdgeDecision]]:
-    """``optimize_segments`` as ``Segment``s of the keyframes ``seq``, and the decisions (none,
-    and the decisions as given, with ``graph.segments`` off)."""
-    if not conf.segments:
+    """``optimize_segments`` as ``Segment``s of the keyframes ``seq``, refined as the trajectory is
+    (``graph.refine``), and the decisions (none, and the decisions as given, with
+    ``graph.segments`` off)."""
+    if not conf.graph.segments:
         return [], decisions
-    graphs, decisions = optimize_segments(resolution, decisions, results, conf)
+    stats: dict[int, dict] = {}
+
+    def refined(graph: GraphResult, decided: dict[Pair, EdgeDecision]) -> GraphResult:
+        graph, refinement = refine_globally(graph, decided, results, frames, conf)
+        stats[graph.frames[0]] = asdict(refinement)
+        return graph
+
+    graphs, decisions = optimize_segments(
+        resolution, decisions, results, conf.graph, refined if conf.graph.refine else None
+    )
     apart = []
     for g in graphs:
         used = sum(1 for p, d in decisions.items() if d.rule == Rule.SEGMENT and p[0] in g.frames)
-        apart.append(Segment(g, Trajectory.from_poses(seq.timestamps[g.frames], g.poses), used))
+        trajectory = Trajectory.from_poses(seq.timestamps[g.frames], g.poses)
+        apart.append(Segment(g, trajectory, used, stats.get(g.frames[0])))
     return apart, decisions
 
 
@@ -501,9 +519,12 @@ def run(
             graph, refinement = refine_globally(graph, decisions, reg.results, frames, conf)
         summary.refinement = asdict(refinement)
     with _timed(timings, "segments"):
-        apart, decisions = segments_apart(seq, resolution, decisions, reg.results, conf.graph)
+        apart, decisions = segments_apart(seq, resolution, decisions, reg.results, frames, conf)
     count(summary, seq, reg, decisions, graph.frames)
-    summary.segments = [{"keyframes": [seq.records[k].name for k in s.graph.frames], "edges": s.edges} for s in apart]
+    summary.segments = [
+        {"keyframes": [seq.records[k].name for k in s.graph.frames], "edges": s.edges, "refinement": s.refinement}
+        for s in apart
+    ]
     summary.odometry_failed, summary.loop_candidates = len(failed), len(candidates)
     trajectory = Trajectory.from_poses(seq.timestamps[graph.frames], graph.poses)
     return RunResult(conf, seq, sequence, trajectory, reg.results, decisions, graph, summary, t_start, apart)
