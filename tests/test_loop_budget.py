@@ -72,7 +72,9 @@ def test_a_keyframe_with_enough_loop_closures_tries_no_more(tmp_path):
     assert all(v <= 1 for v in per_frame.values())  # none tried past its first that passed
     assert budget.summary.registered == len(budget.sequence)
     np.testing.assert_allclose(budget.trajectory.positions, full.trajectory.positions, atol=0.01)
-    assert progress.descriptions[-1].endswith(f"{s_budget.loops_skipped} skipped")
+    loop_stage = [d for d in progress.descriptions if d.startswith("loop closures:")]
+    assert loop_stage[-1].endswith(f"{s_budget.loops_skipped} skipped")
+    assert progress.descriptions[-1] == "global refinement"  # the stage after them shows too
 
 
 def test_the_budget_counts_only_loop_closures_that_can_be_edges():

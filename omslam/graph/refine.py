@@ -19,6 +19,7 @@ right (BENCHMARKS.md, session 14). There is no dense term of its own.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gtsam
@@ -202,10 +203,10 @@ def _problem(frames, pose_of, observed, pixels, depths, K, between):
     return values, measurements, fixed
 
 
-def _solve(values, measurements, fixed, K: np.ndarray, conf: GraphConfig, stats: Refinement):
+def _solve(values, measurements, fixed, K: np.ndarray, conf: GraphConfig, stats: Refinement, on_round=None):
     """Levenberg-Marquardt, then ``refine_noise_rounds`` times the noise re-estimated from the
-    residuals and solved again from where the last round ended. Returns the values (None: GTSAM
-    refused the system, ``stats.failed`` says why)."""
+    residuals and solved again from where the last round ended; ``on_round()`` after each. Returns
+    the values (None: GTSAM refused the system, ``stats.failed`` says why)."""
     fb = K[0, 0] * VIRTUAL_BASELINE
     cal = gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], VIRTUAL_BASELINE)
     pixel_sigma, disparity_sigma = conf.refine_pixel_sigma, conf.refine_depth_sigma * fb
@@ -231,6 +232,8 @@ def _solve(values, measurements, fixed, K: np.ndarray, conf: GraphConfig, stats:
             return None
         stats.iterations += lm.iterations()
         errors = np.array([f.unwhitenedError(result) for f in stereo]).reshape(-1, 3)
+        if on_round is not None:
+            on_round()
     stats.pixel_sigma, stats.depth_sigma = float(pixel_sigma), float(disparity_sigma / fb)
     return result
 
@@ -257,15 +260,17 @@ def refine(
     edges: list[Edge],
     matched: set[tuple[int, int]],
     conf: GraphConfig,
+    on_round: Callable[[], None] | None = None,
 ) -> tuple[GraphResult, Refinement]:
     """The poses of ``graph`` refined over ``tracks``. ``pixels[k]`` [N_k x 2] are keyframe k's
     keypoints (x, y), ``depths[k]`` [N_k] their depths (0: none). ``edges`` are the accepted edges;
     those not in ``matched`` (no keypoint matches: objects alone) stay between factors, and so do
     the edges of a keyframe with fewer than ``refine_min_observations`` observations, whose
     observations are left out; the others are kept beside their keypoints (``kept_edges``).
-    Returns the refined GraphResult (the first keyframe at the identity; the pose graph's weights
-    and factor graph) and what was done; a system GTSAM refuses, or one with no observation at
-    all, keeps the pose graph's poses (``failed`` says why GTSAM refused)."""
+    ``on_round()`` is called after each solve (progress). Returns the refined GraphResult (the
+    first keyframe at the identity; the pose graph's weights and factor graph) and what was done;
+    a system GTSAM refuses, or one with no observation at all, keeps the pose graph's poses
+    (``failed`` says why GTSAM refused)."""
     frames = graph.frames
     pose_of = {k: P for k, P in zip(frames, graph.poses)}
     observed = _observed(tracks, set(frames), depths)
@@ -281,7 +286,7 @@ def refine(
     if not observed:  # nothing but the pose graph's own edges (objects alone): its poses stand
         return graph, stats
     values, measurements, fixed = _problem(frames, pose_of, observed, pixels, depths, K, between)
-    result = _solve(values, measurements, fixed, K, conf, stats)
+    result = _solve(values, measurements, fixed, K, conf, stats, on_round)
     if result is None:
         return graph, stats
     poses = np.stack([result.atPose3(k).matrix() for k in frames])

@@ -354,9 +354,11 @@ def refine_globally(
     results: dict[Pair, PairResult],
     frames: FrameProvider,
     conf: RunConfig,
+    progress: ProgressLike = NO_PROGRESS,
 ) -> tuple[GraphResult, Refinement]:
     """The pose graph's poses refined over the keypoint matches of every accepted edge between
-    registered keyframes (``graph.refine``, ``graph.refine.refine``)."""
+    registered keyframes (``graph.refine``, ``graph.refine.refine``); ``progress`` counts its
+    solves (on 200 keyframes, a minute and more)."""
     inside = set(graph.frames)
     accepted = sorted(p for p, d in decisions.items() if d.accepted and p[0] in inside and p[1] in inside)
     matches = {p: np.asarray(results[p].keypoint_pairs, int).reshape(-1, 2) for p in accepted}
@@ -367,7 +369,9 @@ def refine_globally(
         depths[k] = depth_at(within_range(frames.depth_of(k), conf.registration.max_depth), pixels[k])
     K = frames.seq[graph.frames[0]].K
     matched = {p for p in accepted if len(matches[p])}
-    return refine(graph, build_tracks(matches), pixels, depths, K, edges, matched, conf.graph)
+    task = progress.add_task("global refinement", total=1 + conf.graph.refine_noise_rounds)
+    tracks = build_tracks(matches)
+    return refine(graph, tracks, pixels, depths, K, edges, matched, conf.graph, lambda: progress.advance(task))
 
 
 def optimize_segments(
@@ -516,7 +520,7 @@ def run(
         graph, decisions = optimize_registered(resolution, reg.results, conf.graph)
     if conf.graph.refine:
         with _timed(timings, "refine"):
-            graph, refinement = refine_globally(graph, decisions, reg.results, frames, conf)
+            graph, refinement = refine_globally(graph, decisions, reg.results, frames, conf, progress)
         summary.refinement = asdict(refinement)
     with _timed(timings, "segments"):
         apart, decisions = segments_apart(seq, resolution, decisions, reg.results, frames, conf)
