@@ -466,6 +466,8 @@ def _timed(timings: dict, name: str):
     timings[name] = time.perf_counter() - t0
 
 
+# Over 60 lines because it is the wiring: each stage once, in order, each timed, with nothing but
+# the passing of results between them; split, the order of the stages would no longer be read in one place.
 def run(
     conf: RunConfig,
     sequence: Sequence,
