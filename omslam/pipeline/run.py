@@ -140,9 +140,22 @@ def select_keyframes(seq: Sequence, conf: RunConfig) -> Sequence:
     if len(sub) < 2:
         raise InputError(
             seq.root,
-            f"stride {conf.stride} (start {conf.start}) leaves {len(sub)} of {len(seq)} frames; at least 2 are needed",
+            f"stride {conf.stride} (start {conf.start}) leaves {len(sub)} of {len(seq)} frames; at least 2 are "
+            f"needed{frame_rate_hint(seq.timestamps)}",
         )
     return sub
+
+
+def frame_rate_hint(timestamps: np.ndarray) -> str:
+    """What stride gives a keyframe a second, from the frames' median spacing ("" where the
+    timestamps do not say): the default stride (30) is TUM's 30 Hz, and a capture at another
+    rate (omslam synth writes 1 Hz) needs its own."""
+    dt = np.diff(np.asarray(timestamps, float))
+    dt = dt[np.isfinite(dt) & (dt > 0)]
+    if not len(dt):
+        return ""
+    spacing = float(np.median(dt))
+    return f" (the frames are {spacing:.3g} s apart: stride {max(1, round(1.0 / spacing))} keeps one a second)"
 
 
 @dataclass
