@@ -129,6 +129,8 @@ def write_json(path: str | Path, obj: Any) -> None:
 def ensure_writable_dir(path: str | Path) -> Path:
     """Create ``path`` if needed and prove it is writable, or raise a one-line error."""
     path = Path(path)
+    if path.exists() and not path.is_dir():  # mkdir would say "File exists", which reads as a clash
+        raise OmslamError(path, "is a file, not a folder; choose another output folder")
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / ".omslam-write-test"

@@ -93,7 +93,7 @@ def test_unwritable_and_wrong_suffix(tmp_path):
     res = runner.invoke(
         app, ["fuse", str(FR1), "--trajectory", str(FR1 / "groundtruth.txt"), "--out", str(f / "m.ply")]
     )
-    assert res.exit_code == 2 and "not writable" in res.output
+    assert res.exit_code == 2 and "is a file, not a folder" in res.output
     res = runner.invoke(
         app, ["fuse", str(FR1), "--trajectory", str(FR1 / "groundtruth.txt"), "--out", str(tmp_path / "m.obj")]
     )

@@ -199,6 +199,8 @@ def test_run_bad_inputs(tmp_path):
     blocker.write_text("x")
     res = runner.invoke(app, ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--out", str(blocker / "r")])
     assert res.exit_code == 2 and "not writable" in res.output
+    res = runner.invoke(app, ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--out", str(blocker)])
+    assert res.exit_code == 2 and "is a file, not a folder" in res.output and blocker.read_text() == "x"
     res = runner.invoke(app, ["run", str(tmp_path / "missing")])
     assert res.exit_code == 2 and "does not exist" in res.output
 

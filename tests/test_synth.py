@@ -147,7 +147,7 @@ def test_unwritable_output(tmp_path):
     f = tmp_path / "file"
     f.write_text("x")
     res = CliRunner().invoke(app, ["synth", str(f / "o"), "--frames", "1"])
-    assert res.exit_code == 2 and "not writable" in res.output
+    assert res.exit_code == 2 and "is a file, not a folder" in res.output
 
 
 def test_exposure_is_pulled_back_over_a_long_sequence():
