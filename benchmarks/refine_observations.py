@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import wide_gaps  # noqa: E402
 
 from omslam.data import open_sequence  # noqa: E402
-from omslam.evaluation.alignment import umeyama  # noqa: E402
+from omslam.evaluation.alignment import align  # noqa: E402
 from omslam.geometry import backproject  # noqa: E402
 from omslam.graph.refine import Tracks, build_tracks, refine  # noqa: E402
 from omslam.registration.lifting import within_range  # noqa: E402
@@ -74,9 +74,9 @@ def capture(data: str, folder: str, stride: str, out: str) -> None:
 
 
 def ate(poses: np.ndarray, gt: np.ndarray) -> float:
-    a = umeyama(poses[:, :3, 3], gt[:, :3, 3])
-    p = poses[:, :3, 3] @ a.R.T + a.t
-    return float(np.sqrt(np.mean(np.sum((p - gt[:, :3, 3]) ** 2, 1))))
+    """ATE RMSE (m) after the se3 alignment the run's own report uses."""
+    moved = align(poses, gt, "se3").apply_points(poses[:, :3, 3])
+    return float(np.sqrt(np.mean(np.sum((moved - gt[:, :3, 3]) ** 2, 1))))
 
 
 def reprojection(K, pose, X, uv):
@@ -147,6 +147,7 @@ def depth_bilinear(depth, xy, agree=0.02):
 
 def variants(A, seq, stride):
     conf = A["conf"]
+    # 4.0 m: registration.max_depth's default, which every run here used (only the graph config is saved)
     raw = {k: within_range(seq[k * stride].depth, 4.0) for k in A["graph"].frames}
     gt = np.stack([seq.records[k * stride].pose for k in A["graph"].frames])
     start = A["graph"].poses[0] @ np.linalg.inv(gt[0]) @ gt

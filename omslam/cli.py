@@ -299,7 +299,6 @@ PartialOpt = typer.Option(
 
 @app.command("run")
 @cli_errors
-# Over 60 lines for its signature: one typer option per flag (about 55 lines); the body is about 25.
 def run_cmd(
     data: Path = typer.Argument(
         ...,

@@ -206,3 +206,16 @@ def test_a_summary_that_is_not_batchs_is_not_overwritten(tmp_path):
     assert "nowhere: does not exist (a relative path is taken from " in rows(out / "summary.csv")["x"]["error"]
     res = runner.invoke(app, ["batch", str(manifest), "--out", str(out)])  # its own summary is rewritten
     assert res.exit_code == 1 and "not a batch summary" not in res.output
+
+
+def test_a_setting_run_twice_on_one_sequence_shows_one_jobs_ate_with_its_own_coverage():
+    """Two jobs of one setting on one sequence: the cell is the first job's ATE and the first job's
+    coverage, not one job's ATE beside the other's coverage; the mean says n/a (one cell, two ATEs)."""
+    from omslam.pipeline.batch import JobResult, summary_markdown
+
+    common = {"status": "ok", "frames": 30, "stride": 1, "options": "", "data": "d/walk", "setting": "x"}
+    results = [
+        JobResult("a", ate_rmse_m=0.0181, registered=14, segments=3, **common),
+        JobResult("b", ate_rmse_m=0.0102, registered=30, segments=0, **common),
+    ]
+    assert "| x | 1.81 (14 of 30) | n/a |" in summary_markdown(results)

@@ -419,7 +419,8 @@ def summary_markdown(results: list[JobResult]) -> str:
             for d in datas:
                 done = [r for r in results if r.setting == s and Path(r.data).name == d and r.ate_rmse_m is not None]
                 vals += [r.ate_rmse_m for r in done if r.ate_rmse_m is not None]
-                cells.append(f"{vals[-1] * 100:.2f}{_coverage(done[0])}" if done else "failed")
+                first = done[0].ate_rmse_m if done else None  # the cell and its coverage: one job's
+                cells.append("failed" if first is None else f"{first * 100:.2f}{_coverage(done[0])}")
             mean = f"{100 * sum(vals) / len(vals):.2f}" if vals and len(vals) == len(datas) else "n/a"
             lines.append(f"| {s} | " + " | ".join(cells) + f" | {mean} |")
     return "\n".join(lines) + "\n"
