@@ -46,8 +46,15 @@ ALL = {
     ),
 }
 # The refinement is the default since session 14: "graph" turns it off, and the Open3D back end is
-# compared without it (pose graph beside pose graph).
-MODES = {"graph": ["--no-refine"], "refine": ["--refine"], "open3d": ["--backend", "open3d", "--no-refine"]}
+# compared without it (pose graph beside pose graph). "refine-fixed-weight": the kept edges' weight
+# as set (graph.refine_weight_rounds 0, the default before session 16); its YAML is written into --work.
+FIXED_WEIGHT = "fixed-weight.yaml"
+MODES = {
+    "graph": ["--no-refine"],
+    "refine": ["--refine"],
+    "refine-fixed-weight": ["--refine", "--config", FIXED_WEIGHT],
+    "open3d": ["--backend", "open3d", "--no-refine"],
+}
 
 
 def data_for(name: str, work: Path) -> Path:
@@ -73,6 +80,7 @@ def run(data: Path, stride: int, out: Path, options: list[str]) -> dict:
         "refine_s": round(s["timings"].get("refine", 0.0), 2),
         "tracks": (s.get("refinement") or {}).get("tracks"),
         "observations": (s.get("refinement") or {}).get("observations"),
+        "edge_weight": (s.get("refinement") or {}).get("edge_weight"),
         "noise": None
         if not s.get("refinement")
         else [round(s["refinement"]["pixel_sigma"], 2), round(1000 * s["refinement"]["depth_sigma"], 1)],
@@ -88,6 +96,8 @@ def main():
     ap.add_argument("--label", default="", help="results/refinement-LABEL.json (none: refinement.json)")
     args = ap.parse_args()
     rows = []
+    args.work.mkdir(parents=True, exist_ok=True)
+    (args.work / FIXED_WEIGHT).write_text("graph:\n  refine_weight_rounds: 0\n")
     for name in args.only.split(","):
         synth, stride, extra = ALL[name]
         data = data_for(name, args.work)
@@ -100,6 +110,7 @@ def main():
             if mode != "graph":
                 shutil.rmtree(out, ignore_errors=True)
                 shutil.copytree(first, out)
+            options = [str(args.work / o) if o == FIXED_WEIGHT else o for o in options]
             rows.append({"sequence": name, "mode": mode, **run(data, stride, out, [*extra, *options])})
             print(json.dumps(rows[-1]), flush=True)
     dst = Path(__file__).parent / "results" / f"refinement{'-' + args.label if args.label else ''}.json"

@@ -246,6 +246,11 @@ class GraphConfig:
     # The accepted edges' own between factors kept beside their keypoints, information times this
     # (0: only where no keypoints hold a frame; BENCHMARKS.md, session 14: 0, 10, 30 and 100 measured).
     refine_edge_weight: float = 30.0
+    # Rounds after the noise rounds that re-estimate that weight from the solution (a variance
+    # component: the kept edges' chi-square per degree of freedom made 1) and solve again, until it
+    # changes by under 5 %. Where ICP's edges are nearly exact the weight grows, where they are a
+    # few pixels off it shrinks (BENCHMARKS.md, session 16). 0: the weight stays as set.
+    refine_weight_rounds: int = 4
     # At most this many observations, spread over the keyframes where there are more (the longest
     # tracks first): about 3 KB each, so 0.75 GB. A synthetic 200-keyframe walk has 160 thousand,
     # fr3_cabinet58 21 thousand; a cap of 400 a keyframe cost 0.05-0.4 cm (BENCHMARKS.md, session 14).

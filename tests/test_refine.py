@@ -126,9 +126,8 @@ def test_the_accepted_edges_pull_as_much_as_their_weight_says(rng):
     graph = GraphResult(truth.copy(), list(range(n)))
     errors = []
     for weight in (0.0, 10.0, 1000.0):
-        out, stats = refine(
-            graph, build_tracks(matches), pixels, depths, K, edges, set(matches), GraphConfig(refine_edge_weight=weight)
-        )
+        fixed = GraphConfig(refine_edge_weight=weight, refine_weight_rounds=0)  # the weight as set
+        out, stats = refine(graph, build_tracks(matches), pixels, depths, K, edges, set(matches), fixed)
         assert stats.between == (n - 1 if weight else 0) and not stats.failed
         errors.append(_error_cm(out.poses, truth))
     # measured: 0.79, 0.58, 0.02 cm
@@ -136,6 +135,38 @@ def test_the_accepted_edges_pull_as_much_as_their_weight_says(rng):
     weighed_out = GraphResult(truth.copy(), list(range(n)), weights={(3, 4): 0.0})
     _, stats = refine(weighed_out, build_tracks(matches), pixels, depths, K, edges, set(matches), GraphConfig())
     assert stats.between == n - 2
+
+
+def test_the_kept_edges_weight_follows_how_well_they_fit_the_solution(rng):
+    """refine_weight_rounds: edges with the true relative poses beside keypoints with 1 px of noise
+    get a weight far above the starting 30, and the poses come nearer the truth; edges 2 cm and
+    0.6 degrees off beside keypoints with 0.5 px get a smaller one, and the poses follow the
+    keypoints."""
+    from omslam.geometry import relative
+    from omslam.graph.posegraph import Edge
+
+    truth, pixels, depths = _scene(rng)
+    n = len(truth)
+    matches = _chain_matches(n)
+    graph = GraphResult(truth.copy(), list(range(n)))
+
+    def solved(edges, noise, rounds):
+        noisy = {k: uv + rng.normal(0, noise, uv.shape) for k, uv in pixels.items()}
+        conf = GraphConfig(refine_weight_rounds=rounds)
+        out, stats = refine(graph, build_tracks(matches), noisy, depths, K, edges, set(matches), conf)
+        return _error_cm(out.poses, truth), stats.edge_weight
+
+    exact = [Edge(i, i + 1, relative(truth[i], truth[i + 1]), np.eye(6) * 1e3, False, "odometry") for i in range(n - 1)]
+    # measured: 0.20 cm at weight 30, 0.04 cm at the cap (3000)
+    (fixed, w0), (estimated, w) = solved(exact, 1.0, 0), solved(exact, 1.0, 4)
+    assert w0 == 30 and w > 1000 and estimated < fixed / 2, (fixed, estimated, w)
+    off = []
+    for e in exact:
+        wrong = make_pose(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.02, 3))
+        off.append(Edge(e.i, e.j, wrong @ e.T_ij, np.eye(6) * 1e4, False, "odometry"))
+    # measured: 0.43 cm at weight 30, 0.12 cm at weight 1
+    (fixed, _), (estimated, w) = solved(off, 0.5, 0), solved(off, 0.5, 4)
+    assert w < 5 and estimated < fixed / 2, (fixed, estimated, w)
 
 
 def test_the_demo_is_refined_and_no_refine_reruns_it_from_its_cache(demo_run, tmp_path):

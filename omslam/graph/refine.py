@@ -34,6 +34,10 @@ from .posegraph import PRIOR_SIGMA, Edge, GraphResult
 VIRTUAL_BASELINE = 0.1
 HUBER_K = 1.345  # Huber's usual width (95 % efficiency), in units of the noise
 NOISE_FLOOR = 0.05  # px: an estimated noise never goes below this (exact synthetic data has none)
+# The kept edges' weight rounds stop once it changes by less than this factor; it stays within
+# WEIGHT_RANGE (an edge weighted like a keypoint term on exact synthetic data would be a constraint).
+WEIGHT_TOLERANCE = 1.05
+WEIGHT_RANGE = (1.0, 3000.0)
 
 Observation = tuple[int, int]  # (keyframe, keypoint index in it)
 
@@ -128,6 +132,7 @@ class Refinement:
     iterations: int = 0
     pixel_sigma: float = 0.0  # px, the noise of the last round
     depth_sigma: float = 0.0  # m at 1 m depth, the noise of the last round
+    edge_weight: float = 0.0  # the kept edges' weight the last round solved with (0: none kept)
     failed: str = ""
 
 
@@ -169,10 +174,10 @@ def _counts(observed: list[list[Observation]], frames: list[int]) -> dict[int, i
     return per_frame
 
 
-def _problem(frames, pose_of, observed, pixels, depths, K, between):
+def _problem(frames, pose_of, observed, pixels, depths, K, held):
     """Initial values (poses, each landmark at the mean of its observations in the world), the
     stereo measurements [(keyframe, landmark key, StereoPoint2)] and the fixed factors (the gauge
-    and the between factors)."""
+    and the ``held`` edges' between factors, at their own information)."""
     fb = K[0, 0] * VIRTUAL_BASELINE
     values = gtsam.Values()
     for k in frames:
@@ -197,16 +202,55 @@ def _problem(frames, pose_of, observed, pixels, depths, K, between):
     fixed = gtsam.NonlinearFactorGraph()
     gauge = gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA)
     fixed.add(gtsam.PriorFactorPose3(frames[0], gtsam.Pose3(pose_of[frames[0]]), gauge))
-    for e in between:
-        model = gtsam.noiseModel.Gaussian.Information(e.information)
-        fixed.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(e.T_ij), model))
+    for f in _between_factors(held, 1.0):
+        fixed.add(f)
     return values, measurements, fixed
 
 
-def _solve(values, measurements, fixed, K: np.ndarray, conf: GraphConfig, stats: Refinement, on_round=None):
-    """Levenberg-Marquardt, then ``refine_noise_rounds`` times the noise re-estimated from the
-    residuals and solved again from where the last round ended; ``on_round()`` after each. Returns
-    the values (None: GTSAM refused the system, ``stats.failed`` says why)."""
+def _between_factors(edges: list[Edge], weight: float) -> list[gtsam.BetweenFactorPose3]:
+    return [
+        gtsam.BetweenFactorPose3(
+            e.i, e.j, gtsam.Pose3(e.T_ij), gtsam.noiseModel.Gaussian.Information(e.information * weight)
+        )
+        for e in edges
+    ]
+
+
+def variance_factor(factors: list[gtsam.BetweenFactorPose3], values: gtsam.Values) -> float:
+    """The kept edges' chi-square per degree of freedom at ``values`` (6 a factor; GTSAM's error
+    is half the chi-square): 1 where their weighted information is as large as their fit to the
+    solution says, under 1 where they are weighted too little."""
+    return 2.0 * sum(f.error(values) for f in factors) / (6 * len(factors)) if factors else 1.0
+
+
+def _solve(
+    values, measurements, fixed, kept: list[Edge], K: np.ndarray, conf: GraphConfig, stats: Refinement, on_round=None
+):
+    """``_solve_at`` the ``kept`` edges' weight ``refine_edge_weight``, then up to
+    ``refine_weight_rounds`` times at the weight re-estimated from the last solution
+    (``variance_factor``), each from the start: Tukey keeps the outliers of the solution it starts
+    from, so a solve continued from a weaker weight's would stay in its basin (the 0.5 Hz walk:
+    1.46 cm where a solve from the start ends at 1.28; BENCHMARKS.md, session 16). Returns the
+    values (None: GTSAM refused the system, ``stats.failed`` says why)."""
+    weight, result = conf.refine_edge_weight, values
+    for round_ in range(1 + conf.refine_weight_rounds):
+        if round_ > 0:
+            factor = variance_factor(_between_factors(kept, weight), result)
+            if abs(np.log(factor)) < np.log(WEIGHT_TOLERANCE):
+                break
+            weight = float(np.clip(weight / factor, *WEIGHT_RANGE))
+        result = _solve_at(values, measurements, fixed, _between_factors(kept, weight), K, conf, stats, on_round)
+        if result is None or not kept:
+            break
+    stats.edge_weight = weight if kept else 0.0
+    return result
+
+
+def _solve_at(values, measurements, fixed, between, K: np.ndarray, conf: GraphConfig, stats: Refinement, on_round):
+    """Levenberg-Marquardt over ``fixed``, ``between`` and the stereo measurements, then
+    ``refine_noise_rounds`` times the noise re-estimated from the residuals and solved again from
+    where the last round ended; ``on_round()`` after each. Returns the values (None: GTSAM
+    refused the system, ``stats.failed`` says why)."""
     fb = K[0, 0] * VIRTUAL_BASELINE
     cal = gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], VIRTUAL_BASELINE)
     pixel_sigma, disparity_sigma = conf.refine_pixel_sigma, conf.refine_depth_sigma * fb
@@ -221,6 +265,8 @@ def _solve(values, measurements, fixed, K: np.ndarray, conf: GraphConfig, stats:
         kernel, width = ("huber", HUBER_K) if round_ == 0 else (conf.refine_kernel, conf.refine_kernel_k)
         noise = stereo_noise(pixel_sigma, disparity_sigma, kernel, width)
         factors = gtsam.NonlinearFactorGraph(fixed)
+        for f in between:
+            factors.add(f)
         stereo = [gtsam.GenericStereoFactor3D(m, noise, k, key, cal) for k, key, m in measurements]
         for f in stereo:
             factors.add(f)
@@ -239,16 +285,12 @@ def _solve(values, measurements, fixed, K: np.ndarray, conf: GraphConfig, stats:
 
 
 def kept_edges(edges: list[Edge], held: set[tuple[int, int]], weights: dict, conf: GraphConfig) -> list[Edge]:
-    """The accepted edges not in ``held`` as between factors beside their own keypoints, their
-    information times ``refine_edge_weight`` (none at 0); an edge the back end's GNC weighed under
+    """The accepted edges not in ``held``, to stay in as between factors beside their own
+    keypoints (none at ``refine_edge_weight`` 0); an edge the back end's GNC weighed under
     ``gnc_min_weight`` stays out. Why keep them: BENCHMARKS.md, session 14."""
     if conf.refine_edge_weight <= 0:
         return []
-    return [
-        Edge(e.i, e.j, e.T_ij, e.information * conf.refine_edge_weight, e.certain, e.kind)
-        for e in edges
-        if (e.i, e.j) not in held and weights.get((e.i, e.j), 1.0) >= conf.gnc_min_weight
-    ]
+    return [e for e in edges if (e.i, e.j) not in held and weights.get((e.i, e.j), 1.0) >= conf.gnc_min_weight]
 
 
 def refine(
@@ -279,14 +321,14 @@ def refine(
     weak = {k for k, c in _counts(observed, frames).items() if c < conf.refine_min_observations}
     if weak:  # held by their pose-graph edges alone: a handful of observations is no evidence
         observed = _observed(Tracks(observed), set(frames) - weak, depths)
-    between = [e for e in edges if (e.i, e.j) not in matched or e.i in weak or e.j in weak]
-    between += kept_edges(edges, {(e.i, e.j) for e in between}, graph.weights, conf)
+    held = [e for e in edges if (e.i, e.j) not in matched or e.i in weak or e.j in weak]
+    kept = kept_edges(edges, {(e.i, e.j) for e in held}, graph.weights, conf)
     used = sum(_counts(observed, frames).values())
-    stats = Refinement(len(observed), used, tracks.refused, len(between), over_budget=available - used)
+    stats = Refinement(len(observed), used, tracks.refused, len(held) + len(kept), over_budget=available - used)
     if not observed:  # nothing but the pose graph's own edges (objects alone): its poses stand
         return graph, stats
-    values, measurements, fixed = _problem(frames, pose_of, observed, pixels, depths, K, between)
-    result = _solve(values, measurements, fixed, K, conf, stats, on_round)
+    values, measurements, fixed = _problem(frames, pose_of, observed, pixels, depths, K, held)
+    result = _solve(values, measurements, fixed, kept, K, conf, stats, on_round)
     if result is None:
         return graph, stats
     poses = np.stack([result.atPose3(k).matrix() for k in frames])

@@ -248,7 +248,10 @@ def summary_rows(s: RunSummary) -> list[tuple[str, str]]:
     if s.refinement is not None:
         r = s.refinement
         left = f" ({r['over_budget']} more left out)" if r.get("over_budget") else ""
-        text = f"{r['tracks']} keypoint tracks, {r['observations']} observations{left}, {r['between']} edges kept"
+        weight = f" (weight {r['edge_weight']:.0f})" if r.get("edge_weight") else ""
+        text = (
+            f"{r['tracks']} keypoint tracks, {r['observations']} observations{left}, {r['between']} edges kept{weight}"
+        )
         rows.insert(
             -1, ("global refinement", f"failed, the pose graph's poses kept: {r['failed']}" if r["failed"] else text)
         )

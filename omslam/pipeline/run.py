@@ -382,9 +382,17 @@ def refine_globally(
         depths[k] = depth_at(within_range(frames.depth_of(k), conf.registration.max_depth), pixels[k])
     K = frames.seq[graph.frames[0]].K
     matched = {p for p in accepted if len(matches[p])}
-    task = progress.add_task("global refinement", total=1 + conf.graph.refine_noise_rounds)
-    tracks = build_tracks(matches)
-    return refine(graph, tracks, pixels, depths, K, edges, matched, conf.graph, lambda: progress.advance(task))
+    solves = (1 + conf.graph.refine_noise_rounds) * (1 + conf.graph.refine_weight_rounds)
+    task = progress.add_task("global refinement", total=solves)
+    done = []
+
+    def solved() -> None:
+        done.append(1)
+        progress.advance(task)
+
+    refined = refine(graph, build_tracks(matches), pixels, depths, K, edges, matched, conf.graph, solved)
+    progress.advance(task, solves - len(done))  # the weight rounds stop once the weight settles
+    return refined
 
 
 def optimize_segments(
