@@ -228,18 +228,21 @@ def _solve(
 ):
     """``_solve_at`` the ``kept`` edges' weight ``refine_edge_weight``, then up to
     ``refine_weight_rounds`` times at the weight re-estimated from the last solution
-    (``variance_factor``), each from the start: Tukey keeps the outliers of the solution it starts
-    from, so a solve continued from a weaker weight's would stay in its basin (the 0.5 Hz walk:
-    1.46 cm where a solve from the start ends at 1.28; BENCHMARKS.md, session 16). Returns the
-    values (None: GTSAM refused the system, ``stats.failed`` says why)."""
-    weight, result = conf.refine_edge_weight, values
+    (``variance_factor``), each a Huber round and the Tukey rounds again: Tukey keeps the outliers
+    of the solution it starts from, so a Tukey solve continued at the new weight would stay in the
+    last one's basin (the 0.5 Hz walk: 1.46 cm where a solve from the Huber round ends at 1.28;
+    BENCHMARKS.md, session 16). The Huber round (convex) starts from the last Huber solution, not
+    from the pose graph: the same result in a quarter fewer iterations. Returns the values (None:
+    GTSAM refused the system, ``stats.failed`` says why)."""
+    weight, result, start = conf.refine_edge_weight, values, values
     for round_ in range(1 + conf.refine_weight_rounds):
         if round_ > 0:
             factor = variance_factor(_between_factors(kept, weight), result)
             if abs(np.log(factor)) < np.log(WEIGHT_TOLERANCE):
                 break
             weight = float(np.clip(weight / factor, *WEIGHT_RANGE))
-        result = _solve_at(values, measurements, fixed, _between_factors(kept, weight), K, conf, stats, on_round)
+        between = _between_factors(kept, weight)
+        result, start = _solve_at(start, measurements, fixed, between, K, conf, stats, on_round)
         if result is None or not kept:
             break
     stats.edge_weight = weight if kept else 0.0
@@ -249,14 +252,14 @@ def _solve(
 def _solve_at(values, measurements, fixed, between, K: np.ndarray, conf: GraphConfig, stats: Refinement, on_round):
     """Levenberg-Marquardt over ``fixed``, ``between`` and the stereo measurements, then
     ``refine_noise_rounds`` times the noise re-estimated from the residuals and solved again from
-    where the last round ended; ``on_round()`` after each. Returns the values (None: GTSAM
-    refused the system, ``stats.failed`` says why)."""
+    where the last round ended; ``on_round()`` after each. Returns the values and those of the
+    first (Huber) round (None, None: GTSAM refused the system, ``stats.failed`` says why)."""
     fb = K[0, 0] * VIRTUAL_BASELINE
     cal = gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], VIRTUAL_BASELINE)
     pixel_sigma, disparity_sigma = conf.refine_pixel_sigma, conf.refine_depth_sigma * fb
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(conf.refine_iterations)
-    result, errors = values, np.zeros((0, 3))
+    result, first, errors = values, values, np.zeros((0, 3))
     for round_ in range(1 + conf.refine_noise_rounds):
         if round_ > 0:
             pixel_sigma, disparity_sigma = (max(x, NOISE_FLOOR) for x in robust_sigmas(errors))
@@ -275,13 +278,15 @@ def _solve_at(values, measurements, fixed, between, K: np.ndarray, conf: GraphCo
             result = lm.optimize()
         except RuntimeError as exc:  # an indeterminant system: keep the pose graph rather than lose the run
             stats.failed = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            return None
+            return None, None
+        if round_ == 0:
+            first = result
         stats.iterations += lm.iterations()
         errors = np.array([f.unwhitenedError(result) for f in stereo]).reshape(-1, 3)
         if on_round is not None:
             on_round()
     stats.pixel_sigma, stats.depth_sigma = float(pixel_sigma), float(disparity_sigma / fb)
-    return result
+    return result, first
 
 
 def kept_edges(edges: list[Edge], held: set[tuple[int, int]], weights: dict, conf: GraphConfig) -> list[Edge]:
