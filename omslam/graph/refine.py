@@ -12,9 +12,12 @@ residuals show), so a match the pairwise registration kept but the whole sequenc
 loses its weight instead of bending the poses. Edges without keypoint matches (objects alone) stay
 in as their pose-graph between factors, as do the edges of a keyframe that too few observations
 hold. The other accepted edges stay in too, as between factors beside their keypoints, their
-information times ``refine_edge_weight``: they carry what the keypoints do not (ICP's dense fit,
-the objects), and without them the refinement lost on sequences where the pose graph was already
-right (BENCHMARKS.md, session 14). There is no dense term of its own.
+information times a weight: they carry what the keypoints do not (ICP's dense fit, the objects),
+and without them the refinement lost on sequences where the pose graph was already right
+(BENCHMARKS.md, session 14). The weight starts at ``refine_edge_weight`` and is then estimated from
+the solution, as a variance component (``refine_weight_rounds``): where ICP's edges fit the
+keypoints' solution better than their weighted information says, as on exact synthetic depth,
+they are weighted more (BENCHMARKS.md, session 16). There is no dense term of its own.
 """
 
 from __future__ import annotations
