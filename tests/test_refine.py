@@ -150,22 +150,25 @@ def test_the_kept_edges_weight_follows_how_well_they_fit_the_solution(rng):
     matches = _chain_matches(n)
     graph = GraphResult(truth.copy(), list(range(n)))
 
-    def solved(edges, noise, rounds):
+    def solved(edges, noise):  # (error, weight) with the weight fixed, then estimated; one noise for both
         noisy = {k: uv + rng.normal(0, noise, uv.shape) for k, uv in pixels.items()}
-        conf = GraphConfig(refine_weight_rounds=rounds)
-        out, stats = refine(graph, build_tracks(matches), noisy, depths, K, edges, set(matches), conf)
-        return _error_cm(out.poses, truth), stats.edge_weight
+        out = []
+        for rounds in (0, 4):
+            conf = GraphConfig(refine_weight_rounds=rounds)
+            poses, stats = refine(graph, build_tracks(matches), noisy, depths, K, edges, set(matches), conf)
+            out.append((_error_cm(poses.poses, truth), stats.edge_weight))
+        return out
 
     exact = [Edge(i, i + 1, relative(truth[i], truth[i + 1]), np.eye(6) * 1e3, False, "odometry") for i in range(n - 1)]
-    # measured: 0.20 cm at weight 30, 0.04 cm at the cap (3000)
-    (fixed, w0), (estimated, w) = solved(exact, 1.0, 0), solved(exact, 1.0, 4)
+    # measured: 0.20 cm at weight 30, 0.06 cm at the cap (3000)
+    (fixed, w0), (estimated, w) = solved(exact, 1.0)
     assert w0 == 30 and w > 1000 and estimated < fixed / 2, (fixed, estimated, w)
     off = []
     for e in exact:
         wrong = make_pose(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.02, 3))
         off.append(Edge(e.i, e.j, wrong @ e.T_ij, np.eye(6) * 1e4, False, "odometry"))
-    # measured: 0.43 cm at weight 30, 0.12 cm at weight 1
-    (fixed, _), (estimated, w) = solved(off, 0.5, 0), solved(off, 0.5, 4)
+    # measured: 0.57 cm at weight 30, 0.14 cm at weight 1
+    (fixed, _), (estimated, w) = solved(off, 0.5)
     assert w < 5 and estimated < fixed / 2, (fixed, estimated, w)
 
 
