@@ -238,9 +238,10 @@ def _solve(
     from the pose graph: the same result in a quarter fewer iterations. Returns the values (None:
     GTSAM refused the system, ``stats.failed`` says why)."""
     weight, result, start = conf.refine_edge_weight, values, values
+    between: list[gtsam.BetweenFactorPose3] = []
     for round_ in range(1 + conf.refine_weight_rounds):
-        if round_ > 0:
-            factor = variance_factor(_between_factors(kept, weight), result)
+        if round_ > 0:  # the factors the last round solved with
+            factor = variance_factor(between, result)
             if abs(np.log(factor)) < np.log(WEIGHT_TOLERANCE):
                 break
             weight = float(np.clip(weight / factor, *WEIGHT_RANGE))
