@@ -2,11 +2,14 @@
 registered pairs and edge decisions (issue #17's table).
 
     python3 benchmarks/refinement.py --work /tmp/omslam-refine [--reuse DIR] [--only cab58-s1,...]
+        [--modes graph,refine] [--code DIR] [--label NAME]
 
 Per sequence the pose-graph run (``--no-refine``) goes first into a fresh folder (or a copy of ``--reuse``/<name>, a
 finished run of the same sequence with the defaults, whose pairs are then cached); the refined and
 the Open3D runs go into copies of it, so all three see the same pairs. Results:
-benchmarks/results/refinement.json (ATE, the back end's own time, keypoint tracks).
+benchmarks/results/refinement.json (ATE, the back end's own time, keypoint tracks). ``--code DIR`` runs
+the omslam found in DIR (a worktree of an older commit), so before and after are timed by the same
+script on the same machine.
 """
 
 from __future__ import annotations
@@ -67,9 +70,11 @@ def data_for(name: str, work: Path) -> Path:
     return out
 
 
-def run(data: Path, stride: int, out: Path, options: list[str]) -> dict:
+def run(data: Path, stride: int, out: Path, options: list[str], code: Path | None = None) -> dict:
     cmd = [sys.executable, "-m", "omslam", "run", str(data), "--stride", str(stride), "--no-mesh", "--out", str(out)]
-    subprocess.run([*cmd, *options], check=True, capture_output=True, text=True)
+    env = dict(os.environ, **({"PYTHONPATH": str(code)} if code is not None else {}))
+    # Run from out's parent: the working directory comes first on the path, ahead of PYTHONPATH.
+    subprocess.run([*cmd, *options], check=True, capture_output=True, text=True, env=env, cwd=out.parent)
     s = json.loads((out / "report.json").read_text())["summary"]
     return {
         "ate_cm": None if s["ate_rmse_m"] is None else round(100 * s["ate_rmse_m"], 3),
@@ -94,6 +99,8 @@ def main():
     ap.add_argument("--reuse", type=Path, default=None)
     ap.add_argument("--only", default="cab58-s1,cab58-s2,cab58-s3,desk9-s1,walk-1hz,sweep-1hz,orbit-gt")
     ap.add_argument("--label", default="", help="results/refinement-LABEL.json (none: refinement.json)")
+    ap.add_argument("--modes", default=",".join(MODES), help="which of " + ", ".join(MODES))
+    ap.add_argument("--code", type=Path, default=None, help="run the omslam in DIR (a worktree of an older commit)")
     args = ap.parse_args()
     rows = []
     args.work.mkdir(parents=True, exist_ok=True)
@@ -105,13 +112,13 @@ def main():
         shutil.rmtree(first, ignore_errors=True)
         if args.reuse is not None and (args.reuse / name / "cache").is_dir():
             shutil.copytree(args.reuse / name, first)
-        for mode, options in MODES.items():
-            out = args.work / name / mode
+        for mode in args.modes.split(","):
+            options, out = MODES[mode], args.work / name / mode
             if mode != "graph":
                 shutil.rmtree(out, ignore_errors=True)
                 shutil.copytree(first, out)
             options = [str(args.work / o) if o == FIXED_WEIGHT else o for o in options]
-            rows.append({"sequence": name, "mode": mode, **run(data, stride, out, [*extra, *options])})
+            rows.append({"sequence": name, "mode": mode, **run(data, stride, out, [*extra, *options], args.code)})
             print(json.dumps(rows[-1]), flush=True)
     dst = Path(__file__).parent / "results" / f"refinement{'-' + args.label if args.label else ''}.json"
     dst.write_text(json.dumps({"date": str(date.today()), "cpus": os.cpu_count(), "rows": rows}, indent=2))

@@ -228,9 +228,10 @@ class GraphConfig:
     # Global refinement after the pose graph (graph.refine): every pose and a landmark per keypoint
     # track over the matches behind the accepted edges, each observation robust: pixel noise on u, v;
     # depth noise refine_depth_sigma at 1 m, growing with depth^2. The first solve is Huber (from
-    # these sigmas), the refine_noise_rounds after it refine_kernel (width refine_kernel_k, in units
-    # of the noise the residuals show). Tukey (redescending: an observation far off weighs nothing)
-    # there beat Huber on fr3_cabinet58 (BENCHMARKS.md, 2026-12-17).
+    # these sigmas), then the weight rounds (Huber), then the refine_noise_rounds with refine_kernel
+    # (width refine_kernel_k), each at the noise the residuals show (graph.refine._solve). Tukey
+    # (redescending: an observation far off weighs nothing) there beat Huber on fr3_cabinet58
+    # (BENCHMARKS.md, 2026-12-17).
     refine: bool = True
     refine_pixel_sigma: float = 1.0  # px
     refine_depth_sigma: float = 0.02  # m at 1 m depth
@@ -238,18 +239,18 @@ class GraphConfig:
     refine_kernel_k: float = 4.685  # Tukey's usual width (95 % efficiency); Huber's is 1.345
     refine_iterations: int = 50
     refine_min_observations: int = 20  # a keyframe with fewer keeps its pose-graph edges
-    # Rounds that re-estimate the pixel and depth noise from the residuals (robustly) and solve
-    # again, so the sigmas above are only where the first round starts. One: later rounds drift on
+    # Solves with refine_kernel at the pixel and depth noise re-estimated from the last solve's
+    # residuals (robustly), so the sigmas above are only where the first solve starts. One: more drift on
     # fr3_cabinet58 (the group weighted more fits closer, so its noise looks smaller each round;
     # BENCHMARKS.md, 2026-12-17).
     refine_noise_rounds: int = 1
     # The accepted edges' own between factors kept beside their keypoints, information times this
     # (0: only where no keypoints hold a frame; BENCHMARKS.md, session 14: 0, 10, 30 and 100 measured).
     refine_edge_weight: float = 30.0
-    # Rounds after the noise rounds that re-estimate that weight from the solution (a variance
-    # component: the kept edges' chi-square per degree of freedom made 1) and solve again, until it
-    # changes by under 5 %. Where ICP's edges are nearly exact the weight grows, where they are a
-    # few pixels off it shrinks (BENCHMARKS.md, session 16). 0: the weight stays as set.
+    # Huber solves after the first that re-estimate that weight from the last solution (a variance
+    # component: the kept edges' chi-square per degree of freedom made 1), until it changes by under
+    # 5 %. Where ICP's edges are nearly exact the weight grows, where they are a few pixels off it
+    # shrinks (BENCHMARKS.md, session 16). 0: the weight stays as set.
     refine_weight_rounds: int = 4
     # At most this many observations, spread over the keyframes where there are more (the longest
     # tracks first): about 3 KB each, so 0.75 GB. A synthetic 200-keyframe walk has 160 thousand,

@@ -112,7 +112,7 @@ def plot_ate(path: str | Path, ate: AteResult, title: str = "", segments: Sequen
     # Each pose's error as one segment from its ground truth: one collection (a line per pose drew
     # 0.4 s more at 600 keyframes).
     ties = np.stack([gt[:, ax_ids], est[:, ax_ids]], axis=1)
-    a1.add_collection(LineCollection(ties, colors="tab:red", linewidths=0.5, alpha=0.6))
+    a1.add_collection(LineCollection(list(ties), colors="tab:red", linewidths=0.5, alpha=0.6))
     colours = ("tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
     for number, seg in enumerate(segments, 1):
         p, g = seg.est_positions_aligned, seg.gt_positions

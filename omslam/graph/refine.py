@@ -112,10 +112,11 @@ def stereo_noise(pixel_sigma: float, disparity_sigma: float, kernel: str, k: flo
 def robust_sigmas(errors: np.ndarray) -> tuple[float, float]:
     """Pixel and disparity noise (px) from stereo residuals ``errors`` [N x 3] (u_left, u_right, v):
     1.4826 x the median absolute residual, the normal distribution's sigma that outliers do not
-    inflate."""
+    inflate; never under NOISE_FLOOR."""
     pixel = np.concatenate([errors[:, 0], errors[:, 2]])
     disparity = errors[:, 0] - errors[:, 1]
-    return float(1.4826 * np.median(np.abs(pixel))), float(1.4826 * np.median(np.abs(disparity)))
+    scale = 1.4826 * np.median(np.abs(pixel)), 1.4826 * np.median(np.abs(disparity))
+    return max(float(scale[0]), NOISE_FLOOR), max(float(scale[1]), NOISE_FLOOR)
 
 
 def _landmark_key(t: int) -> int:
@@ -229,68 +230,79 @@ def variance_factor(factors: list[gtsam.BetweenFactorPose3], values: gtsam.Value
 def _solve(
     values, measurements, fixed, kept: list[Edge], K: np.ndarray, conf: GraphConfig, stats: Refinement, on_round=None
 ):
-    """``_solve_at`` the ``kept`` edges' weight ``refine_edge_weight``, then up to
-    ``refine_weight_rounds`` times at the weight re-estimated from the last solution
-    (``variance_factor``), each a Huber round and the Tukey rounds again: Tukey keeps the outliers
-    of the solution it starts from, so a Tukey solve continued at the new weight would stay in the
-    last one's basin (the 0.5 Hz walk: 1.46 cm where a solve from the Huber round ends at 1.28;
-    BENCHMARKS.md, session 16). The Huber round (convex) starts from the last Huber solution, not
-    from the pose graph: the same result in a quarter fewer iterations. Returns the values (None:
-    GTSAM refused the system, ``stats.failed`` says why)."""
-    weight, result, start = conf.refine_edge_weight, values, values
-    between: list[gtsam.BetweenFactorPose3] = []
-    for round_ in range(1 + conf.refine_weight_rounds):
-        if round_ > 0:  # the factors the last round solved with
-            factor = variance_factor(between, result)
-            if abs(np.log(factor)) < np.log(WEIGHT_TOLERANCE):
-                break
-            weight = float(np.clip(weight / factor, *WEIGHT_RANGE))
-        between = _between_factors(kept, weight)
-        result, start = _solve_at(start, measurements, fixed, between, K, conf, stats, on_round)
-        if result is None or not kept:
+    """The refinement's solves, each Levenberg-Marquardt from where the last ended, ``on_round()``
+    after each:
+
+    1. Huber (convex: it converges from a pose graph some pixels off) at the configured noise and
+       the ``kept`` edges at ``refine_edge_weight``; the keypoints' noise is then estimated from its
+       residuals (``robust_sigmas``).
+    2. Up to ``refine_weight_rounds`` Huber solves at that noise, each at the edges' weight
+       re-estimated from the last solution (``variance_factor``), until it settles. A Huber solve
+       from the last one's solution takes a few iterations.
+    3. ``refine_noise_rounds`` solves with ``refine_kernel`` at that noise and weight (a later one
+       at the noise the last one's residuals show).
+
+    The weight is estimated on Huber solutions, not Tukey ones: a Tukey solve takes 25-40
+    iterations, and one per weight round (session 16) made the refinement 1.8 times as slow, no
+    more accurate on the real sequences and mixed on the synthetic ones (BENCHMARKS.md, session
+    17). Returns the values (None: GTSAM refused the system, ``stats.failed`` says why)."""
+    fb = K[0, 0] * VIRTUAL_BASELINE
+    cal = gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], VIRTUAL_BASELINE)
+    sigmas = (conf.refine_pixel_sigma, conf.refine_depth_sigma * fb)
+    weight = conf.refine_edge_weight
+    between = _between_factors(kept, weight)
+
+    def solve(start, kernel: str, width: float):
+        noise = stereo_noise(*sigmas, kernel, width)
+        result, errors = _solve_at(start, measurements, fixed, between, cal, noise, conf.refine_iterations, stats)
+        if result is not None and on_round is not None:
+            on_round()
+        return result, errors
+
+    result, errors = solve(values, "huber", HUBER_K)
+    if result is None:
+        return None
+    sigmas = robust_sigmas(errors)
+    for _ in range(conf.refine_weight_rounds if kept else 0):
+        factor = variance_factor(between, result)
+        if abs(np.log(factor)) < np.log(WEIGHT_TOLERANCE):
             break
+        weight = float(np.clip(weight / factor, *WEIGHT_RANGE))
+        between = _between_factors(kept, weight)
+        result, errors = solve(result, "huber", HUBER_K)
+        if result is None:
+            return None
+    for round_ in range(conf.refine_noise_rounds):
+        if round_ > 0:
+            sigmas = robust_sigmas(errors)
+        result, errors = solve(result, conf.refine_kernel, conf.refine_kernel_k)
+        if result is None:
+            return None
+    stats.pixel_sigma, stats.depth_sigma = float(sigmas[0]), float(sigmas[1] / fb)
     stats.edge_weight = weight if kept else 0.0
     return result
 
 
-def _solve_at(values, measurements, fixed, between, K: np.ndarray, conf: GraphConfig, stats: Refinement, on_round):
-    """Levenberg-Marquardt over ``fixed``, ``between`` and the stereo measurements, then
-    ``refine_noise_rounds`` times the noise re-estimated from the residuals and solved again from
-    where the last round ended; ``on_round()`` after each. Returns the values and those of the
-    first (Huber) round (None, None: GTSAM refused the system, ``stats.failed`` says why)."""
-    fb = K[0, 0] * VIRTUAL_BASELINE
-    cal = gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], VIRTUAL_BASELINE)
-    pixel_sigma, disparity_sigma = conf.refine_pixel_sigma, conf.refine_depth_sigma * fb
+def _solve_at(values, measurements, fixed, between, cal, noise, iterations: int, stats: Refinement):
+    """Levenberg-Marquardt (at most ``iterations``) over ``fixed``, ``between`` and the stereo
+    measurements at ``noise``, from ``values``. Returns the values and the measurements' residuals
+    [M x 3] (None, None: GTSAM refused the system, ``stats.failed`` says why)."""
+    factors = gtsam.NonlinearFactorGraph(fixed)
+    for f in between:
+        factors.add(f)
+    stereo = [gtsam.GenericStereoFactor3D(m, noise, k, key, cal) for k, key, m in measurements]
+    for f in stereo:
+        factors.add(f)
     params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(conf.refine_iterations)
-    result, first, errors = values, values, np.zeros((0, 3))
-    for round_ in range(1 + conf.refine_noise_rounds):
-        if round_ > 0:
-            pixel_sigma, disparity_sigma = (max(x, NOISE_FLOOR) for x in robust_sigmas(errors))
-        # The first round Huber (convex: it converges from a pose graph some pixels off), the later
-        # ones refine_kernel at the noise the residuals show.
-        kernel, width = ("huber", HUBER_K) if round_ == 0 else (conf.refine_kernel, conf.refine_kernel_k)
-        noise = stereo_noise(pixel_sigma, disparity_sigma, kernel, width)
-        factors = gtsam.NonlinearFactorGraph(fixed)
-        for f in between:
-            factors.add(f)
-        stereo = [gtsam.GenericStereoFactor3D(m, noise, k, key, cal) for k, key, m in measurements]
-        for f in stereo:
-            factors.add(f)
-        try:
-            lm = gtsam.LevenbergMarquardtOptimizer(factors, result, params)
-            result = lm.optimize()
-        except RuntimeError as exc:  # an indeterminant system: keep the pose graph rather than lose the run
-            stats.failed = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            return None, None
-        if round_ == 0:
-            first = result
-        stats.iterations += lm.iterations()
-        errors = np.array([f.unwhitenedError(result) for f in stereo]).reshape(-1, 3)
-        if on_round is not None:
-            on_round()
-    stats.pixel_sigma, stats.depth_sigma = float(pixel_sigma), float(disparity_sigma / fb)
-    return result, first
+    params.setMaxIterations(iterations)
+    try:
+        lm = gtsam.LevenbergMarquardtOptimizer(factors, values, params)
+        result = lm.optimize()
+    except RuntimeError as exc:  # an indeterminant system: keep the pose graph rather than lose the run
+        stats.failed = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        return None, None
+    stats.iterations += lm.iterations()
+    return result, np.array([f.unwhitenedError(result) for f in stereo]).reshape(-1, 3)
 
 
 def kept_edges(edges: list[Edge], held: set[tuple[int, int]], weights: dict, conf: GraphConfig) -> list[Edge]:
