@@ -2,6 +2,7 @@
 landmarks, on exact synthetic observations where the truth is known."""
 
 import dataclasses
+import functools
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -155,8 +156,14 @@ def test_the_kept_edges_weight_follows_how_well_they_fit_the_solution(rng):
         out = []
         for rounds in (0, 4):
             conf = GraphConfig(refine_weight_rounds=rounds)
-            poses, stats = refine(graph, build_tracks(matches), noisy, depths, K, edges, set(matches), conf)
+            solves: list[int] = []
+            tracks, count = build_tracks(matches), functools.partial(solves.append, 1)
+            poses, stats = refine(graph, tracks, noisy, depths, K, edges, set(matches), conf, count)
             out.append((_error_cm(poses.poses, truth), stats.edge_weight))
+            # Huber, a Huber solve for each weight the estimate moved to, and one Tukey solve: never
+            # more than the progress bar's total, 1 + weight rounds + noise rounds
+            weight_solves = len(solves) - 1 - conf.refine_noise_rounds
+            assert (weight_solves == 0) if rounds == 0 else (1 <= weight_solves <= rounds), (len(solves), stats)
         return out
 
     exact = [Edge(i, i + 1, relative(truth[i], truth[i + 1]), np.eye(6) * 1e3, False, "odometry") for i in range(n - 1)]

@@ -252,30 +252,31 @@ def _solve(
     weight = conf.refine_edge_weight
     between = _between_factors(kept, weight)
 
-    def solve(start, kernel: str, width: float):
+    def solve(start, between, sigmas: tuple[float, float], kernel: str, width: float):
         noise = stereo_noise(*sigmas, kernel, width)
         result, errors = _solve_at(start, measurements, fixed, between, cal, noise, conf.refine_iterations, stats)
         if result is not None and on_round is not None:
             on_round()
         return result, errors
 
-    result, errors = solve(values, "huber", HUBER_K)
+    result, errors = solve(values, between, sigmas, "huber", HUBER_K)
     if result is None:
         return None
     sigmas = robust_sigmas(errors)
     for _ in range(conf.refine_weight_rounds if kept else 0):
         factor = variance_factor(between, result)
-        if abs(np.log(factor)) < np.log(WEIGHT_TOLERANCE):
+        settled = float(np.clip(weight / factor, *WEIGHT_RANGE))
+        if abs(np.log(settled / weight)) < np.log(WEIGHT_TOLERANCE):  # it settled, or at a bound
             break
-        weight = float(np.clip(weight / factor, *WEIGHT_RANGE))
+        weight = settled
         between = _between_factors(kept, weight)
-        result, errors = solve(result, "huber", HUBER_K)
+        result, errors = solve(result, between, sigmas, "huber", HUBER_K)
         if result is None:
             return None
     for round_ in range(conf.refine_noise_rounds):
         if round_ > 0:
             sigmas = robust_sigmas(errors)
-        result, errors = solve(result, conf.refine_kernel, conf.refine_kernel_k)
+        result, errors = solve(result, between, sigmas, conf.refine_kernel, conf.refine_kernel_k)
         if result is None:
             return None
     stats.pixel_sigma, stats.depth_sigma = float(sigmas[0]), float(sigmas[1] / fb)
