@@ -51,15 +51,15 @@ def problem(n: int, per_frame: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     truth = np.stack([_pose(8 * np.sin(k / 7), [STEP_M * k, 0.05 * np.sin(k / 11), 0.0]) for k in range(n)])
     length = STEP_M * n + 4.0
-    world = np.column_stack(
-        [rng.uniform(-2, length, 40 * n + 4000), rng.uniform(-1, 1, 40 * n + 4000), rng.uniform(1.5, 3.5, 40 * n + 4000)]
-    )
+    points = 40 * n + 4000
+    world = np.column_stack([rng.uniform(-2, length, points), rng.uniform(-1, 1, points), rng.uniform(1.5, 3.5, points)])
     seen: list[dict[int, int]] = []  # keyframe -> {point: keypoint index}
     pixels, depths = {}, {}
     for k, P in enumerate(truth):
         cam = (world - P[:3, 3]) @ P[:3, :3]
         uv = cam[:, :2] / cam[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
-        inside = np.flatnonzero((cam[:, 2] > 0.5) & (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480))
+        in_image = (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
+        inside = np.flatnonzero((cam[:, 2] > 0.5) & in_image)
         chosen = np.sort(rng.choice(inside, min(per_frame, len(inside)), replace=False))
         seen.append({int(p): i for i, p in enumerate(chosen)})
         pixels[k] = uv[chosen] + rng.normal(0, 1.0, (len(chosen), 2))
