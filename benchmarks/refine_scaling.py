@@ -52,7 +52,8 @@ def problem(n: int, per_frame: int, seed: int = 0):
     truth = np.stack([_pose(8 * np.sin(k / 7), [STEP_M * k, 0.05 * np.sin(k / 11), 0.0]) for k in range(n)])
     length = STEP_M * n + 4.0
     points = 40 * n + 4000
-    world = np.column_stack([rng.uniform(-2, length, points), rng.uniform(-1, 1, points), rng.uniform(1.5, 3.5, points)])
+    x, y, z = rng.uniform(-2, length, points), rng.uniform(-1, 1, points), rng.uniform(1.5, 3.5, points)
+    world = np.column_stack([x, y, z])
     seen: list[dict[int, int]] = []  # keyframe -> {point: keypoint index}
     pixels, depths = {}, {}
     for k, P in enumerate(truth):
