@@ -249,8 +249,9 @@ class GraphConfig:
     refine_edge_weight: float = 30.0
     # Huber solves after the first that re-estimate that weight from the last solution (a variance
     # component: the kept edges' chi-square per degree of freedom made 1), until it changes by under
-    # 5 %. Where ICP's edges are nearly exact the weight grows, where they are a few pixels off it
-    # shrinks (BENCHMARKS.md, session 16). 0: the weight stays as set.
+    # 5 %; the Tukey solution's weight is checked once more (graph.refine._solve). Where ICP's edges
+    # are nearly exact the weight grows, where they are a few pixels off it shrinks (BENCHMARKS.md,
+    # sessions 16 and 17). 0: the weight stays as set.
     refine_weight_rounds: int = 4
     # At most this many observations, spread over the keyframes where there are more (the longest
     # tracks first): about 3 KB each, so 0.75 GB. A synthetic 200-keyframe walk has 160 thousand,

@@ -160,10 +160,10 @@ def test_the_kept_edges_weight_follows_how_well_they_fit_the_solution(rng):
             tracks, count = build_tracks(matches), functools.partial(solves.append, 1)
             poses, stats = refine(graph, tracks, noisy, depths, K, edges, set(matches), conf, count)
             out.append((_error_cm(poses.poses, truth), stats.edge_weight))
-            # Huber, a Huber solve for each weight the estimate moved to, and one Tukey solve: never
-            # more than the progress bar's total, 1 + weight rounds + noise rounds
+            # Huber, a Huber solve for each weight the estimate moved to, one Tukey solve and one more
+            # where the Tukey solution shows another weight: never past the progress bar's total
             weight_solves = len(solves) - 1 - conf.refine_noise_rounds
-            assert (weight_solves == 0) if rounds == 0 else (1 <= weight_solves <= rounds), (len(solves), stats)
+            assert (weight_solves == 0) if rounds == 0 else (1 <= weight_solves <= rounds + 1), (len(solves), stats)
         return out
 
     exact = [Edge(i, i + 1, relative(truth[i], truth[i + 1]), np.eye(6) * 1e3, False, "odometry") for i in range(n - 1)]

@@ -241,11 +241,15 @@ def _solve(
        from the last one's solution takes a few iterations.
     3. ``refine_noise_rounds`` solves with ``refine_kernel`` at that noise and weight (a later one
        at the noise the last one's residuals show).
+    4. Where the weight the last solution shows is more than 5 % off, one more solve with
+       ``refine_kernel`` at it, from that solution: a Huber solution leans on the outliers Tukey
+       drops, so its weight comes out low where there are many (a furnished orbit: 66 where the
+       Tukey solution says 198; 1.07 cm against 0.93).
 
-    The weight is estimated on Huber solutions, not Tukey ones: a Tukey solve takes 25-40
-    iterations, and one per weight round (session 16) made the refinement 1.8 times as slow, no
-    more accurate on the real sequences and mixed on the synthetic ones (BENCHMARKS.md, session
-    17). Returns the values (None: GTSAM refused the system, ``stats.failed`` says why)."""
+    The weight is estimated on Huber solutions, not with a Tukey solve a round: a Tukey solve takes
+    25-40 iterations, and one per weight round (session 16) made the refinement 1.5 times as slow
+    for the same accuracy on the real sequences (BENCHMARKS.md, session 17). Returns the values
+    (None: GTSAM refused the system, ``stats.failed`` says why)."""
     fb = K[0, 0] * VIRTUAL_BASELINE
     cal = gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], VIRTUAL_BASELINE)
     sigmas = (conf.refine_pixel_sigma, conf.refine_depth_sigma * fb)
@@ -279,6 +283,14 @@ def _solve(
         result, errors = solve(result, between, sigmas, conf.refine_kernel, conf.refine_kernel_k)
         if result is None:
             return None
+    if kept and conf.refine_weight_rounds and conf.refine_noise_rounds:  # the weight the last solve shows
+        settled = float(np.clip(weight / variance_factor(between, result), *WEIGHT_RANGE))
+        if abs(np.log(settled / weight)) >= np.log(WEIGHT_TOLERANCE):
+            weight = settled
+            between = _between_factors(kept, weight)
+            result, errors = solve(result, between, sigmas, conf.refine_kernel, conf.refine_kernel_k)
+            if result is None:
+                return None
     stats.pixel_sigma, stats.depth_sigma = float(sigmas[0]), float(sigmas[1] / fb)
     stats.edge_weight = weight if kept else 0.0
     return result

@@ -382,7 +382,7 @@ def refine_globally(
         depths[k] = depth_at(within_range(frames.depth_of(k), conf.registration.max_depth), pixels[k])
     K = frames.seq[graph.frames[0]].K
     matched = {p for p in accepted if len(matches[p])}
-    solves = 1 + conf.graph.refine_weight_rounds + conf.graph.refine_noise_rounds
+    solves = 1 + conf.graph.refine_weight_rounds + conf.graph.refine_noise_rounds + 1  # graph.refine._solve
     task = progress.add_task("global refinement", total=solves)
     done = []
 
