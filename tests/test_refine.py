@@ -201,7 +201,7 @@ def test_the_demo_is_refined_and_no_refine_reruns_it_from_its_cache(demo_run, tm
     refined = json.loads((src / "report.json").read_text())["summary"]
     assert refined["refinement"]["tracks"] > 100 and not refined["refinement"]["failed"], refined["refinement"]
     assert refined["refinement"]["between"] > 0 and "refine" in refined["timings"]
-    weight = refined["refinement"]["edge_weight"]  # estimated, not the starting 30 (measured: 403)
+    weight = refined["refinement"]["edge_weight"]  # estimated, not the starting 30 (measured: 224)
     assert weight > 35 and f"(weight {weight:.0f})" in (src / "report.md").read_text()
     assert "refine: true" in (src / "config.yaml").read_text()
     out = tmp_path / "graph-only"
