@@ -279,3 +279,45 @@ def test_a_budget_of_observations_spreads_over_the_keyframes_and_still_refines(r
     assert sorted(len(t) for t in kept)[-1] == 5 and len(kept[0]) == 5  # the longest tracks first
     everything = build_tracks(matches).members
     assert within_budget(everything, list(range(n)), 1900) is everything
+
+
+def test_the_weight_is_checked_once_more_on_the_tukey_solution(rng):
+    """graph.refine._solve, step 5: with 30 % of the keypoints 20 px off, the Huber solves lean on
+    them and the edges' weight they give is another than the Tukey solution's; the weight is then
+    re-estimated there and Tukey solved once more (one solve more than the Huber rounds and one
+    Tukey solve)."""
+    from omslam.geometry import relative
+    from omslam.graph.posegraph import Edge
+
+    truth, pixels, depths = _scene(rng)
+    n = len(truth)
+    matches = _chain_matches(n)
+    noisy = {}
+    for k, uv in pixels.items():
+        noisy[k] = uv + rng.normal(0, 1.0, uv.shape)
+        bad = rng.choice(len(uv), len(uv) * 3 // 10, replace=False)
+        noisy[k][bad] += rng.normal(0, 20, (len(bad), 2))
+    edges = []
+    for i in range(n - 1):
+        wrong = make_pose(Rotation.from_rotvec(rng.normal(0, 0.001, 3)).as_matrix(), rng.normal(0, 0.002, 3))
+        edges.append(Edge(i, i + 1, wrong @ relative(truth[i], truth[i + 1]), np.eye(6) * 1e4, False, "odometry"))
+    graph = GraphResult(truth.copy(), list(range(n)))
+    out = {}
+    for name, conf in (("huber", GraphConfig(refine_noise_rounds=0)), ("default", GraphConfig())):
+        solves: list[int] = []
+        _, stats = refine(
+            graph,
+            build_tracks(matches),
+            noisy,
+            depths,
+            K,
+            edges,
+            set(matches),
+            conf,
+            functools.partial(solves.append, 1),
+        )
+        out[name] = (stats.edge_weight, len(solves))
+    (huber_weight, huber_solves), (weight, default_solves) = out["huber"], out["default"]
+    # measured: 49 against 30 (the Huber solution found 30 right to 5 %: no weight round ran)
+    assert abs(np.log(weight / huber_weight)) > np.log(1.05), out
+    assert default_solves == huber_solves + 2, out
