@@ -151,7 +151,7 @@ def test_the_kept_edges_weight_follows_how_well_they_fit_the_solution(rng):
     matches = _chain_matches(n)
     graph = GraphResult(truth.copy(), list(range(n)))
 
-    def solved(edges, noise):  # (error, weight) with the weight fixed, then estimated; one noise for both
+    def solved(edges, noise):  # (error, weight, solves) with the weight fixed, then estimated; one noise
         noisy = {k: uv + rng.normal(0, noise, uv.shape) for k, uv in pixels.items()}
         out = []
         for rounds in (0, 4):
@@ -159,7 +159,7 @@ def test_the_kept_edges_weight_follows_how_well_they_fit_the_solution(rng):
             solves: list[int] = []
             tracks, count = build_tracks(matches), functools.partial(solves.append, 1)
             poses, stats = refine(graph, tracks, noisy, depths, K, edges, set(matches), conf, count)
-            out.append((_error_cm(poses.poses, truth), stats.edge_weight))
+            out.append((_error_cm(poses.poses, truth), stats.edge_weight, len(solves)))
             # Huber, a Huber solve for each weight the estimate moved to, one Tukey solve and one more
             # where the Tukey solution shows another weight: never past the progress bar's total
             weight_solves = len(solves) - 1 - conf.refine_noise_rounds
@@ -167,15 +167,17 @@ def test_the_kept_edges_weight_follows_how_well_they_fit_the_solution(rng):
         return out
 
     exact = [Edge(i, i + 1, relative(truth[i], truth[i + 1]), np.eye(6) * 1e3, False, "odometry") for i in range(n - 1)]
-    # measured: 0.20 cm at weight 30, 0.06 cm at the cap (3000)
-    (fixed, w0), (estimated, w) = solved(exact, 1.0)
-    assert w0 == 30 and w > 1000 and estimated < fixed / 2, (fixed, estimated, w)
+    # measured: 0.20 cm at weight 30, 0.06 cm at the cap (3000), reached in 2 of the 4 weight rounds:
+    # the rounds stop there (4 solves), not solve again at the same weight (6)
+    (fixed, w0, _), (estimated, w, solves) = solved(exact, 1.0)
+    assert w0 == 30 and w == 3000 and estimated < fixed / 2, (fixed, estimated, w)
+    assert solves < 1 + 4 + 1, solves
     off = []
     for e in exact:
         wrong = make_pose(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.02, 3))
         off.append(Edge(e.i, e.j, wrong @ e.T_ij, np.eye(6) * 1e4, False, "odometry"))
     # measured: 0.57 cm at weight 30, 0.14 cm at weight 1
-    (fixed, _), (estimated, w) = solved(off, 0.5)
+    (fixed, _, _), (estimated, w, _) = solved(off, 0.5)
     assert w < 5 and estimated < fixed / 2, (fixed, estimated, w)
 
 

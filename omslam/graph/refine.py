@@ -227,29 +227,27 @@ def variance_factor(factors: list[gtsam.BetweenFactorPose3], values: gtsam.Value
     return 2.0 * sum(f.error(values) for f in factors) / (6 * len(factors)) if factors else 1.0
 
 
+def reweighted(weight: float, factors: list[gtsam.BetweenFactorPose3], values: gtsam.Values) -> float | None:
+    """The kept edges' weight that ``values`` ask for (``weight`` over their ``variance_factor``,
+    within WEIGHT_RANGE), or None where it is within WEIGHT_TOLERANCE of ``weight``: settled, or
+    held at a bound."""
+    moved = float(np.clip(weight / variance_factor(factors, values), *WEIGHT_RANGE))
+    return None if abs(np.log(moved / weight)) < np.log(WEIGHT_TOLERANCE) else moved
+
+
 def _solve(
     values, measurements, fixed, kept: list[Edge], K: np.ndarray, conf: GraphConfig, stats: Refinement, on_round=None
 ):
     """The refinement's solves, each Levenberg-Marquardt from where the last ended, ``on_round()``
-    after each:
-
-    1. Huber (convex: it converges from a pose graph some pixels off) at the configured noise and
-       the ``kept`` edges at ``refine_edge_weight``; the keypoints' noise is then estimated from its
-       residuals (``robust_sigmas``).
-    2. Up to ``refine_weight_rounds`` Huber solves at that noise, each at the edges' weight
-       re-estimated from the last solution (``variance_factor``), until it settles. A Huber solve
-       from the last one's solution takes a few iterations.
-    3. ``refine_noise_rounds`` solves with ``refine_kernel`` at that noise and weight (a later one
-       at the noise the last one's residuals show).
-    4. Where the weight the last solution shows is more than 5 % off, one more solve with
-       ``refine_kernel`` at it, from that solution: a Huber solution leans on the outliers Tukey
-       drops, so its weight comes out low where there are many (a furnished orbit: 66 where the
-       Tukey solution says 198; 1.07 cm against 0.93).
-
-    The weight is estimated on Huber solutions, not with a Tukey solve a round: a Tukey solve takes
-    25-40 iterations, and one per weight round (session 16) made the refinement 1.5 times as slow
-    for the same accuracy on the real sequences (BENCHMARKS.md, session 17). Returns the values
-    (None: GTSAM refused the system, ``stats.failed`` says why)."""
+    after each: (1) Huber (convex: it converges from a pose graph some pixels off) at the configured
+    noise, the ``kept`` edges at ``refine_edge_weight``, then the keypoints' noise estimated from its
+    residuals (``robust_sigmas``); (2) up to ``refine_weight_rounds`` Huber solves at that noise,
+    each at the weight the last solution asks for (``reweighted``), a few iterations each; (3)
+    ``refine_noise_rounds`` solves with ``refine_kernel``; (4) one more where the Tukey solution
+    asks for another weight: a Huber solution leans on the outliers Tukey drops (a furnished orbit:
+    66 where Tukey's says 198; 1.07 cm against 0.93). Not a Tukey solve a weight round (session 16):
+    25-40 iterations each, 1.5 times as slow for the same accuracy on the real sequences
+    (BENCHMARKS.md, session 17). Returns the values (None: GTSAM refused, ``stats.failed`` says why)."""
     fb = K[0, 0] * VIRTUAL_BASELINE
     cal = gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], VIRTUAL_BASELINE)
     sigmas = (conf.refine_pixel_sigma, conf.refine_depth_sigma * fb)
@@ -268,12 +266,10 @@ def _solve(
         return None
     sigmas = robust_sigmas(errors)
     for _ in range(conf.refine_weight_rounds if kept else 0):
-        factor = variance_factor(between, result)
-        settled = float(np.clip(weight / factor, *WEIGHT_RANGE))
-        if abs(np.log(settled / weight)) < np.log(WEIGHT_TOLERANCE):  # it settled, or at a bound
+        moved = reweighted(weight, between, result)
+        if moved is None:
             break
-        weight = settled
-        between = _between_factors(kept, weight)
+        weight, between = moved, _between_factors(kept, moved)
         result, errors = solve(result, between, sigmas, "huber", HUBER_K)
         if result is None:
             return None
@@ -283,14 +279,13 @@ def _solve(
         result, errors = solve(result, between, sigmas, conf.refine_kernel, conf.refine_kernel_k)
         if result is None:
             return None
-    if kept and conf.refine_weight_rounds and conf.refine_noise_rounds:  # the weight the last solve shows
-        settled = float(np.clip(weight / variance_factor(between, result), *WEIGHT_RANGE))
-        if abs(np.log(settled / weight)) >= np.log(WEIGHT_TOLERANCE):
-            weight = settled
-            between = _between_factors(kept, weight)
-            result, errors = solve(result, between, sigmas, conf.refine_kernel, conf.refine_kernel_k)
-            if result is None:
-                return None
+    checked = bool(kept) and conf.refine_weight_rounds > 0 and conf.refine_noise_rounds > 0
+    moved = reweighted(weight, between, result) if checked else None  # what the Tukey solution asks for
+    if moved is not None:
+        weight, between = moved, _between_factors(kept, moved)
+        result, errors = solve(result, between, sigmas, conf.refine_kernel, conf.refine_kernel_k)
+        if result is None:
+            return None
     stats.pixel_sigma, stats.depth_sigma = float(sigmas[0]), float(sigmas[1] / fb)
     stats.edge_weight = weight if kept else 0.0
     return result
