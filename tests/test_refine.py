@@ -238,6 +238,9 @@ def test_noise_estimate_recovers_pixel_and_disparity_noise_despite_outliers(rng)
     pixel, disp = robust_sigmas(errors)
     assert abs(pixel / 0.8 - 1) < 0.15 and abs(disp / 0.3 - 1) < 0.15, (pixel, disp)
     assert np.std(errors[:, 0]) > 5 * pixel
+    from omslam.graph.refine import NOISE_FLOOR
+
+    assert robust_sigmas(np.zeros((10, 3))) == (NOISE_FLOOR, NOISE_FLOOR)  # exact data: the floor, not 0
 
 
 def test_nothing_observed_keeps_the_pose_graph_without_a_noise_estimate_of_nothing(rng, recwarn):
