@@ -44,6 +44,7 @@ SEQUENCES = {
     "cab58-s2": ("fr3_cabinet58", 2),
     "cab58-s3": ("fr3_cabinet58", 3),
     "cab58-s4": ("fr3_cabinet58", 4),
+    "cab58-s5": ("fr3_cabinet58", 5),
     "desk9-s1": ("fr1_desk9", 1),
     "desk9-s2": ("fr1_desk9", 2),
     "sweep-1hz": (["--path", "sweep", "--speed", "2.0", "--fps", "1", "--frames", "30", "--scene-seed", "3"], 1),

@@ -211,15 +211,17 @@ class GraphConfig:
     # unwidened it refused the right odometry 7-8 (5 inliers, 10 deg off) of a walk with forced
     # odometry failures. The default since a noise-level change of the features let two wrong
     # edges (179 deg off, the symmetric room) join on the 0.5 Hz walk (BENCHMARKS.md, 2026-12-18).
-    # A join that puts two consecutive keyframes (one in each chain) further apart than this many
-    # times the longest step of the verified odometry links (at least chain_base_m) is refused
-    # (Rule.JOIN_STEP), where there are at least join_step_min_links of them (0 disables): the
-    # camera moves continuously, and a symmetric object's flip (fr3_cabinet58's cabinet seen from
-    # its other side, 180 deg) puts the next keyframe metres away. Off: at 2, fr3_cabinet58 stride
-    # 5 went 140.8 -> 70.2 cm (11 -> 2 wrong edges), the 14 wide-gap sequences stayed the same,
-    # but the 100-keyframe walk lost 2 keyframes to a right join, its chain poses (before the back
-    # end) 1.38 m apart where the camera moved 0.4 m (BENCHMARKS.md, 2026-12-18, session 13).
-    join_step_factor: float = 0.0
+    # A join that puts two consecutive keyframes (one in each chain) further apart than a step can
+    # be is refused (Rule.JOIN_STEP): this many times the longest step of the verified odometry
+    # links (at least chain_base_m), plus chain_drift times the travel from the join's edge to the
+    # two keyframes (the chains' poses drift away from the edge that placed them), where there are
+    # at least join_step_min_links verified steps (0 disables). The camera moves continuously, and
+    # a symmetric object's flip (fr3_cabinet58's cabinet seen from its other side, 180 deg) puts
+    # the next keyframe metres away: at stride 5, 2.29 m where the verified steps reach 0.85 m and
+    # the travel allows 1.79 m. Without the travel's share (session 13, factor 2) it refused a
+    # right join of the 100-keyframe walk, 1.38 m apart after 6.9 m of travel (allowed now 1.64 m),
+    # and was off by default (BENCHMARKS.md, 2026-12-18, session 18).
+    join_step_factor: float = 1.5
     join_step_min_links: int = 3
     join_check_frames: int = 8
     join_min_overlap: float = 0.3

@@ -161,7 +161,9 @@ def test_a_join_that_free_space_contradicts_is_refused():
         off = np.linalg.norm(T_ij[:3, 3] - relative(P[i], P[j])[:3, 3])
         return Projection(0.8, 0.5 if off > 0.5 else 0.0)
 
-    conf = GraphConfig(min_fitness_ratio=0)
+    # The step check would refuse this bridge first (2 m where a step is 0.2 m): off, so that free
+    # space is what decides.
+    conf = GraphConfig(min_fitness_ratio=0, join_step_factor=0)
     _, res = _bridged(40, loops=False, check=check, conf=conf)
     assert res.decisions[(3, 5)].rule is Rule.JOIN_CONTRADICTED and not res.decisions[(3, 5)].accepted
     assert len(res.registered) == 4
@@ -176,7 +178,7 @@ def test_a_join_that_free_space_contradicts_is_refused():
     _, res = _bridged(40, check=check, conf=conf)
     assert res.registered == list(range(8)) and res.decisions[(3, 5)].rule is Rule.JOIN_DISAGREES
     # on by default
-    _, res = _bridged(40, loops=False, check=check, conf=GraphConfig(min_fitness_ratio=0))
+    _, res = _bridged(40, loops=False, check=check, conf=GraphConfig(min_fitness_ratio=0, join_step_factor=0))
     assert res.decisions[(3, 5)].rule is Rule.JOIN_CONTRADICTED
 
 
@@ -216,7 +218,9 @@ def test_weak_odometry_is_checked_against_the_other_edges():
     for (i, j), n in {**flipped, **other}.items():
         T = relative(P[i], placed(angles[(i, j)]) @ P[j])
         results[(i, j)] = PairResult(i, j, T, True, inliers={"keypoints": n})
-    conf = GraphConfig(min_fitness_ratio=0)
+    # These placements put keyframe 2 metres from keyframe 1, which the step check refuses too: off,
+    # so that the share is what decides.
+    conf = GraphConfig(min_fitness_ratio=0, join_step_factor=0)
     gated = {p: gate(p[0], p[1], r, conf) for p, r in results.items()}
     res = resolve(6, results, gated, conf)
     assert res.registered == [2, 3, 4, 5]
@@ -262,7 +266,9 @@ def test_one_edge_alone_among_others_does_not_join():
     counts = {(3, 5): 40, (1, 5): 12}  # 77 % of the inliers: the share rule alone would let it join
     _, res = _case(loops, inliers=counts)
     assert 5 not in res.registered and all(res.decisions[p].rule is Rule.JOIN_CONTESTED for p in loops)
-    _, res = _case(loops, inliers=counts, conf=GraphConfig(min_fitness_ratio=0, join_lone_uncontested=False))
+    # (and the step check off, which refuses the flip too)
+    conf = GraphConfig(min_fitness_ratio=0, join_lone_uncontested=False, join_step_factor=0)
+    _, res = _case(loops, inliers=counts, conf=conf)
     assert 5 in res.registered and res.decisions[(3, 5)].rule is Rule.JOIN
 
 
@@ -411,7 +417,7 @@ def test_a_doubtful_edge_still_counts_against_a_join_it_misses():
     P = _poses(6)
     turned = make_pose(Rotation.from_euler("z", 90, degrees=True).as_matrix(), [0, 1, 0])
     flipped = {(2, 5): relative(P[2], P[5]) @ FLIP, (3, 5): relative(P[3], P[5]) @ FLIP}
-    _, res = _case(flipped, inliers=30)
+    _, res = _case(flipped, inliers=30, conf=GraphConfig(min_fitness_ratio=0, join_step_factor=0))  # (no step check)
     assert 5 in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN
     doubtful = {(1, 5): relative(P[1], P[5]) @ turned, (0, 5): relative(P[0], P[5]), (0, 3): relative(P[0], P[3])}
     results = _odometry(P, range(4))
@@ -486,13 +492,38 @@ def test_a_weak_edge_far_off_the_optimized_poses_is_rejected_with_the_solution_c
 def test_a_join_that_puts_consecutive_keyframes_metres_apart_is_refused_with_the_step_check():
     """Three loop closures agree on placing keyframe 5 three metres past where the verified
     odometry (0.2 m a step) could have taken the camera from keyframe 4, as a symmetric object's
-    flip does. ``graph.join_step_factor`` refuses that join; off (the default) it joins."""
+    flip does. The step check (``graph.join_step_factor``, on by default) refuses that join; off,
+    it joins."""
     P = _poses(6)
     flipped = P[5] @ make_pose(np.eye(3), [3.0, 0, 0])
     loops = {(k, 5): relative(P[k], flipped) for k in (0, 1, 2)}
-    _, res = _case(loops)
+    _, res = _case(loops, conf=GraphConfig(min_fitness_ratio=0, join_step_factor=0))
     assert 5 in res.registered and all(res.decisions[p].rule is Rule.JOIN for p in loops)
-    _, res = _case(loops, conf=GraphConfig(min_fitness_ratio=0, join_step_factor=2.0))
+    _, res = _case(loops)
     assert 5 not in res.registered
     assert all(res.decisions[p].rule is Rule.JOIN_STEP and not res.decisions[p].accepted for p in loops)
-    assert "puts keyframes 4 and 5 2.97 m apart" in res.decisions[(0, 5)].message
+    message = res.decisions[(0, 5)].message
+    assert "puts keyframes 4 and 5 2.97 m apart (verified odometry: up to 0.20 m; allowed" in message
+
+
+def test_the_step_check_allows_for_the_drift_between_the_joins_edge_and_the_step():
+    """A join is exact at the edge that placed it; further along the chains their poses drift.
+    Keyframes 5-9 are a chain whose odometry is 30 % short (as a scale drift gives); two right
+    loop closures to keyframe 9 place it, so keyframe 5, four steps back, lands about 0.2 m off and
+    the missed step 4-5 reads longer than 1.5 times the longest verified step. The travel from the
+    edges (0.8 m in one chain, 0.56 m in the other) allows that: the join stands. The 100-keyframe
+    walk's right join (BENCHMARKS.md, 2026-12-18, session 18) was refused without this."""
+    P = _poses(10)
+    results = _odometry(P, range(4))
+    for k in range(5, 9):
+        T = relative(P[k], P[k + 1])
+        T[:3, 3] *= 0.7
+        results[(k, k + 1)] = PairResult(k, k + 1, T, True, inliers={"keypoints": 100})
+    results[(4, 5)] = PairResult(4, 5, np.eye(4), False, "no matches")
+    for i in (0, 1):
+        results[(i, 9)] = PairResult(i, 9, relative(P[i], P[9]), True, inliers={"keypoints": 80})
+    conf = GraphConfig(min_fitness_ratio=0)
+    res = resolve(10, results, {p: gate(p[0], p[1], r, conf) for p, r in results.items()}, conf)
+    assert res.registered == list(range(10)), [d.message for d in res.decisions.values() if not d.accepted]
+    step = float(np.linalg.norm(relative(res.initial[4], res.initial[5])[:3, 3]))
+    assert step > conf.join_step_factor * 0.2  # what the step alone would have refused

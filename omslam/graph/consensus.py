@@ -322,7 +322,7 @@ def resolve(
             break
         a, b, group, agree, X, (i, j, T_ij) = best
         spread = edge_spread(conf, *(results[p] for p in agree))
-        refusal = _refusal(chains, a, b, X, len(agree), spread, steps, check, conf)
+        refusal = _refusal(chains, a, b, X, (i, j), len(agree), spread, steps, travel, check, conf)
         if refusal is not None:
             refused = set(agree)
             decisions.update({p: _refused(decisions[p], *refusal) for p in refused})
@@ -359,15 +359,18 @@ def _refusal(
     a: int,
     b: int,
     X: np.ndarray,
+    anchor: Pair,
     n_edges: int,
     spread: float,
     steps: np.ndarray,
+    travel: Travel,
     check: FreeSpaceCheck | None,
     conf: GraphConfig,
 ) -> tuple[Rule, str] | None:
-    """What refuses chain b at X in chain a, and why: the odometry's steps (``_leap``), then free
-    space (without ``check``, or with ``join_contradicted_share`` 0, it refuses nothing)."""
-    if (leap := _leap(chains, a, b, X, steps, conf)) is not None:
+    """What refuses chain b at X in chain a (proposed by the edge ``anchor``, frame in a and frame
+    in b), and why: the odometry's steps (``_leap``), then free space (without ``check``, or with
+    ``join_contradicted_share`` 0, it refuses nothing)."""
+    if (leap := _leap(chains, a, b, X, anchor, steps, travel, conf)) is not None:
         return Rule.JOIN_STEP, leap
     if check is None or conf.join_contradicted_share <= 0:
         return None
@@ -378,24 +381,34 @@ def _refusal(
     return None
 
 
-def _leap(chains: Chains, a: int, b: int, X: np.ndarray, steps: np.ndarray, conf: GraphConfig) -> str | None:
+def _leap(
+    chains: Chains, a: int, b: int, X: np.ndarray, anchor: Pair, steps: np.ndarray, travel: Travel, conf: GraphConfig
+) -> str | None:
     """Why the verified odometry steps ``steps`` [M] (m) refuse chain b at X in chain a:
-    consecutive keyframes, one in each, put further apart than ``join_step_factor`` times the
-    longest step (or than the factor times ``chain_base_m``, the least it allows); None without
-    enough steps (or with the factor 0). Only the length: a fast turn is what odometry misses most
-    (a 1 Hz sweep: verified steps up to 31 deg, unverified ones of 73 deg)."""
+    consecutive keyframes, one in each, put further apart than a step could be. A step may be
+    ``join_step_factor`` times the longest verified one (at least ``chain_base_m``), plus what the
+    two chains may have drifted (``chain_drift``) over the travel from the join's edge ``anchor``
+    (frame in a, frame in b) to those two keyframes: the placement is exact only at that edge.
+    None without enough steps (or with the factor 0). Only the length: a fast turn is what
+    odometry misses most (a 1 Hz sweep: verified steps up to 31 deg, unverified ones of 73 deg)."""
     if conf.join_step_factor <= 0 or len(steps) < max(1, conf.join_step_min_links):
         return None
-    bound = conf.join_step_factor * max(float(steps.max()), conf.chain_base_m)
+    longest = float(steps.max())
+    step = conf.join_step_factor * max(longest, conf.chain_base_m)
     for k in range(len(chains.label) - 1):
         ends = int(chains.label[k]), int(chains.label[k + 1])
         if ends not in ((a, b), (b, a)):
             continue
         first, second = (X @ chains.poses[q] if chains.label[q] == b else chains.poses[q] for q in (k, k + 1))
         length = float(np.linalg.norm(relative(first, second)[:3, 3]))
+        in_a, in_b = (k, k + 1) if ends[0] == a else (k + 1, k)
+        path = float(travel.between(anchor[0], in_a)[0] + travel.between(anchor[1], in_b)[0])
+        bound = step + conf.chain_drift * path
         if length > bound:
-            longest = float(steps.max())
-            return f"puts keyframes {k} and {k + 1} {length:.2f} m apart (verified odometry: up to {longest:.2f} m)"
+            return (
+                f"puts keyframes {k} and {k + 1} {length:.2f} m apart (verified odometry: up to {longest:.2f} m; "
+                f"allowed {bound:.2f} m)"
+            )
     return None
 
 
