@@ -103,10 +103,18 @@ def read_tum(path: str | Path) -> Trajectory:
     return parse_tum(text, path)
 
 
+def _fixed(x: float) -> str:
+    """``x`` to 6 decimals, without the sign of a value that rounds to zero: the first pose's
+    rotation is the identity up to 1e-17 of either sign (Open3D's threaded sums), and a rerun of
+    the same pairs must write the same file."""
+    text = f"{x:.6f}"
+    return "0.000000" if text == "-0.000000" else text
+
+
 def format_tum(traj: Trajectory) -> str:
     lines = ["# timestamp tx ty tz qx qy qz qw"]
     for s, p, q in zip(traj.stamps, traj.positions, traj.quats):
-        lines.append(f"{s:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}")
+        lines.append(" ".join(_fixed(float(v)) for v in (s, *p, *q)))
     return "\n".join(lines) + "\n"
 
 

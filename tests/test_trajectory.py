@@ -32,6 +32,21 @@ def test_roundtrip(tmp_path, rng):
     np.testing.assert_allclose(back.poses(), P, atol=2e-6)
 
 
+def test_values_that_round_to_zero_are_written_without_a_sign():
+    """The first pose is the identity up to 1e-17 of either sign from one rerun to the next; the
+    file must not say -0.000000 once and 0.000000 the next time."""
+    signs = [
+        format_tum(
+            Trajectory(np.array([1.0]), np.array([[1e-17 * s, -4e-7 * s, 0.25]]), np.array([[0, 0, -1e-17 * s, 1.0]]))
+        )
+        for s in (1, -1)
+    ]
+    assert signs[0] == signs[1] and "-0.000000" not in signs[0]
+    assert signs[0].splitlines()[1] == "1.000000 0.000000 0.000000 0.250000 0.000000 0.000000 0.000000 1.000000"
+    negative = Trajectory(np.array([1.0]), np.array([[-6e-7, -0.5, 0.0]]), np.array([[0, 0, 0, 1.0]]))
+    assert format_tum(negative).splitlines()[1].startswith("1.000000 -0.000001 -0.500000 ")  # real signs stay
+
+
 def test_unsorted_is_sorted_with_note():
     t = parse_tum("2 0 0 0 0 0 0 1\n1 1 0 0 0 0 0 1\n")
     np.testing.assert_array_equal(t.stamps, [1, 2])
