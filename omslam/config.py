@@ -183,11 +183,13 @@ class GraphConfig:
     # The edges that join two chains must carry at least this share of the evidence (keypoint
     # inliers, an object as edge_object_inliers) of all the edges between them: where most of it
     # disagrees, on one placement or several, the registrations between the two are not to be
-    # trusted. fr3_cabinet58 at stride 4: 6 of 13 edges (62 % of the inliers) put keyframes 1-2
-    # behind the cabinet, and no edge put them right. It also refuses a right join at stride 3
-    # (4 of 8 edges, 62 %: keyframe 0 then stays unregistered); nothing in the edge counts told
-    # the two apart (BENCHMARKS.md, 2026-12-17). 0 disables.
-    join_min_share: float = 0.67
+    # trusted. At 0.67 (2026-12-17) it refused fr3_cabinet58 stride 4's keyframes 1-2 put behind the
+    # cabinet (6 of 13 edges, 62 % of the inliers, no edge right), and also stride 3's right join
+    # of keyframe 0 (4 of 8 edges, 62 %); nothing in the edge counts told the two apart. The step
+    # check (join_step_factor) refuses the first now, so a majority is enough: stride 3 registers
+    # keyframe 0 (5 -> 1 of 43 right edges rejected), and no row of the wide-gap benchmark accepts
+    # a wrong edge more (BENCHMARKS.md, 2026-12-18, session 18). 0 disables.
+    join_min_share: float = 0.5
     # Edges that miss the join's placement by under this many times the allowance are left out of
     # that share, for and against: near misses are imprecise, not evidence of another placement
     # (a held-out sweep: two right keyframes refused, each reached by four right SIFT edges of

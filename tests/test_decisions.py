@@ -204,7 +204,9 @@ def test_weak_odometry_is_checked_against_the_other_edges():
     """fr3_cabinet58 at stride 4: odometry 2-3 (10
     inliers, 74 cm off) linked keyframes 1-2 to the rest unchecked. Checked, it is one of 13 edges
     between {1, 2} and the rest; 6 of them agree on the cabinet seen from behind (62 % of the
-    inliers), the others on other wrong places, so the two stay apart."""
+    inliers), the others on other wrong places, so the two stay apart. The step check refuses
+    that join now (off here); what this test keeps is the share rule's part, with the agreeing
+    wrong set under half the evidence (the default share since session 18)."""
     P = _poses(6)
     results = _odometry(P, (0, 2, 3, 4))
     results[(1, 2)] = PairResult(1, 2, relative(P[1], P[2]) @ FLIP, True, inliers={"keypoints": 10})
@@ -213,7 +215,7 @@ def test_weak_odometry_is_checked_against_the_other_edges():
         return make_pose(Rotation.from_euler("z", angle, degrees=True).as_matrix(), [0.0, 2.0, 0])
 
     flipped = {(0, 3): 150, (1, 4): 100, (0, 5): 60}  # agree on one wrong placement
-    other = {(0, 4): 90, (1, 5): 80, (1, 3): 40}  # each on another
+    other = {(0, 4): 150, (1, 5): 120, (1, 3): 60}  # each on another: the agreeing set has 48 %
     angles = {**{p: 180.0 for p in flipped}, (0, 4): 90.0, (1, 5): -90.0, (1, 3): 45.0}
     for (i, j), n in {**flipped, **other}.items():
         T = relative(P[i], placed(angles[(i, j)]) @ P[j])
@@ -274,7 +276,8 @@ def test_one_edge_alone_among_others_does_not_join():
 
 def test_near_misses_count_neither_for_nor_against_a_join():
     """A held-out sweep: a keyframe reached by four right SIFT edges, two of them 12-22 cm off;
-    the two that agreed carried half the inliers, and the share rule refused a right join. An
+    the two that agreed carried half the inliers, and the share rule refused a right join (here
+    they carry 46 %, under the share of 0.5). An
     edge that misses the placement by under join_near_factor times the allowance is imprecise, not
     evidence of another placement; one far off (the room seen 180 degrees off) still counts."""
     P = _poses(6)
@@ -285,7 +288,7 @@ def test_near_misses_count_neither_for_nor_against_a_join():
         (1, 5): relative(P[1], P[5]) @ make_pose(np.eye(3), [0.255, 0, 0]),
         (0, 5): relative(P[0], P[5]) @ make_pose(np.eye(3), [0, 0.255, 0]),
     }
-    counts = {(2, 5): 30, (3, 5): 30, (1, 5): 20, (0, 5): 20}  # the two that agree: 60 %
+    counts = {(2, 5): 30, (3, 5): 30, (1, 5): 35, (0, 5): 35}  # the two that agree: 46 %
     _, res = _case(loops, inliers=counts)
     assert 5 in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN
     assert res.decisions[(1, 5)].rule is Rule.JOIN_DISAGREES  # still not an edge of the graph

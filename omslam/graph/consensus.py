@@ -548,8 +548,8 @@ def placement_contradictions(
     puts them. The edges that proposed X passed their own free-space check; a wrong placement shows
     in the frames around them. On the 0.5 Hz walk a bridge of 30 inliers, 180 degrees off, put 8
     keyframes where 34 of 51 overlapping frame pairs contradict it. A symmetric cabinet seen from
-    behind is not caught (fr3_cabinet58 at stride 4: 0 of 16); the share of the evidence is what
-    refuses that one (``join_min_share``)."""
+    behind is not caught (fr3_cabinet58 at stride 4: 0 of 16); the step check is what refuses
+    that one (``_leap``)."""
     small, large = np.flatnonzero(chains.label == b), np.flatnonzero(chains.label == a)
     if len(small) > len(large):
         small, large, X = large, small, invert(X)
