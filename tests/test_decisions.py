@@ -274,6 +274,20 @@ def test_one_edge_alone_among_others_does_not_join():
     assert 5 in res.registered and res.decisions[(3, 5)].rule is Rule.JOIN
 
 
+def test_a_join_needs_a_majority_of_the_evidence_between_its_chains():
+    """fr3_cabinet58 at stride 3: keyframe 0's four right edges carried 62 % of the inliers, the
+    rest saw the cabinet from its other side. Under the share of 0.67 it stayed unregistered; the
+    step check now refuses the flipped joins the 0.67 was for, and a majority joins."""
+    P = _poses(6)
+    loops = {(2, 5): relative(P[2], P[5]), (3, 5): relative(P[3], P[5]), (1, 5): relative(P[1], P[5]) @ FLIP}
+    counts = {(2, 5): 30, (3, 5): 30, (1, 5): 40}  # the two that agree: 60 %
+    _, res = _case(loops, inliers=counts)
+    assert 5 in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN
+    assert res.decisions[(1, 5)].rule is Rule.JOIN_DISAGREES
+    _, res = _case(loops, inliers=counts, conf=GraphConfig(min_fitness_ratio=0, join_min_share=0.67))
+    assert 5 not in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN_CONTESTED
+
+
 def test_near_misses_count_neither_for_nor_against_a_join():
     """A held-out sweep: a keyframe reached by four right SIFT edges, two of them 12-22 cm off;
     the two that agreed carried half the inliers, and the share rule refused a right join (here
