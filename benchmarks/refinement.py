@@ -52,10 +52,14 @@ ALL = {
 # compared without it (pose graph beside pose graph). "refine-fixed-weight": the kept edges' weight
 # as set (graph.refine_weight_rounds 0, the default before session 16); its YAML is written into --work.
 FIXED_WEIGHT = "fixed-weight.yaml"
+# "refine-no-dense": without the dense term (graph.refine_dense_points 0, the default before session 19).
+NO_DENSE = "no-dense.yaml"
+YAMLS = {FIXED_WEIGHT: "graph:\n  refine_weight_rounds: 0\n", NO_DENSE: "graph:\n  refine_dense_points: 0\n"}
 MODES = {
     "graph": ["--no-refine"],
     "refine": ["--refine"],
     "refine-fixed-weight": ["--refine", "--config", FIXED_WEIGHT],
+    "refine-no-dense": ["--refine", "--config", NO_DENSE],
     "open3d": ["--backend", "open3d", "--no-refine"],
 }
 
@@ -73,6 +77,7 @@ def data_for(name: str, work: Path) -> Path:
 def run(data: Path, stride: int, out: Path, options: list[str], code: Path | None = None) -> dict:
     cmd = [sys.executable, "-m", "omslam", "run", str(data), "--stride", str(stride), "--no-mesh", "--out", str(out)]
     env = dict(os.environ, **({"PYTHONPATH": str(code)} if code is not None else {}))
+    out.parent.mkdir(parents=True, exist_ok=True)
     # Run from out's parent: the working directory comes first on the path, ahead of PYTHONPATH.
     subprocess.run([*cmd, *options], check=True, capture_output=True, text=True, env=env, cwd=out.parent)
     s = json.loads((out / "report.json").read_text())["summary"]
@@ -86,6 +91,8 @@ def run(data: Path, stride: int, out: Path, options: list[str], code: Path | Non
         "tracks": (s.get("refinement") or {}).get("tracks"),
         "observations": (s.get("refinement") or {}).get("observations"),
         "edge_weight": (s.get("refinement") or {}).get("edge_weight"),
+        "dense_pairs": (s.get("refinement") or {}).get("dense_pairs"),
+        "dense_sigma_mm": None if not s.get("refinement") else round(1000 * s["refinement"].get("dense_sigma", 0.0), 2),
         "noise": None
         if not s.get("refinement")
         else [round(s["refinement"]["pixel_sigma"], 2), round(1000 * s["refinement"]["depth_sigma"], 1)],
@@ -104,7 +111,8 @@ def main():
     args = ap.parse_args()
     rows = []
     args.work.mkdir(parents=True, exist_ok=True)
-    (args.work / FIXED_WEIGHT).write_text("graph:\n  refine_weight_rounds: 0\n")
+    for name, text in YAMLS.items():
+        (args.work / name).write_text(text)
     for name in args.only.split(","):
         synth, stride, extra = ALL[name]
         data = data_for(name, args.work)
@@ -117,7 +125,7 @@ def main():
             if mode != "graph":
                 shutil.rmtree(out, ignore_errors=True)
                 shutil.copytree(first, out)
-            options = [str(args.work / o) if o == FIXED_WEIGHT else o for o in options]
+            options = [str(args.work / o) if o in YAMLS else o for o in options]
             rows.append({"sequence": name, "mode": mode, **run(data, stride, out, [*extra, *options], args.code)})
             print(json.dumps(rows[-1]), flush=True)
     dst = Path(__file__).parent / "results" / f"refinement{'-' + args.label if args.label else ''}.json"

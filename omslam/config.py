@@ -16,6 +16,7 @@ from .errors import ConfigError, InputError
 Extractor = Literal["aliked", "disk", "sift"]
 Robust = Literal["gnc", "cauchy", "huber", "dcs", "none"]
 Backend = Literal["gtsam", "open3d"]
+DenseNoise = Literal["constant", "depth"]
 RefineKernel = Literal["tukey", "huber"]
 EdgeWeighting = Literal["inliers", "fixed"]
 Rotation = Literal["euler", "lie"]
@@ -261,6 +262,20 @@ class GraphConfig:
     # tracks first): about 3 KB each, so 0.75 GB. A synthetic 200-keyframe walk has 160 thousand,
     # fr3_cabinet58 21 thousand; a cap of 400 a keyframe cost 0.05-0.4 cm (BENCHMARKS.md, session 14).
     refine_max_observations: int = 250_000
+    # The dense term (graph.dense): up to refine_dense_points of each keyframe's ICP cloud, paired
+    # point-to-plane with the other keyframe of each accepted edge (within refine_dense_max_distance
+    # and refine_dense_max_angle_deg), again at each solve; an edge's pairs are one between factor.
+    # Its noise starts at refine_dense_sigma and is then what the residuals show; with
+    # refine_dense_noise "depth" (constant | depth) it is the noise at 1 m, growing with the square
+    # of the depth as the keypoints' does. Its information times refine_dense_weight. It beat the
+    # pose graph and the keypoints alone on every sequence measured; a constant noise lost on
+    # fr1_desk9 (BENCHMARKS.md, session 19). 0 points: off.
+    refine_dense_points: int = 1000
+    refine_dense_weight: float = 1.0
+    refine_dense_sigma: float = 0.01  # m
+    refine_dense_max_distance: float = 0.05  # m
+    refine_dense_max_angle_deg: float = 30.0
+    refine_dense_noise: DenseNoise = "depth"
 
 
 @dataclass
@@ -392,6 +407,8 @@ MINIMUMS = {
     "graph.candidates_per_frame": 1,
     "graph.join_check_frames": 1,
     "graph.edge_inliers_ref": 1,
+    "graph.refine_dense_weight": 1e-6,  # 0: dense factors without information (off is refine_dense_points 0)
+    "graph.refine_dense_sigma": 1e-5,
     "mesh_depth_max": 0.1,
 }
 

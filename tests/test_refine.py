@@ -205,6 +205,8 @@ def test_the_demo_is_refined_and_no_refine_reruns_it_from_its_cache(demo_run, tm
     assert refined["refinement"]["between"] > 0 and "refine" in refined["timings"]
     weight = refined["refinement"]["edge_weight"]  # estimated, not the starting 30 (measured: 224)
     assert weight > 35 and f"(weight {weight:.0f})" in (src / "report.md").read_text()
+    dense = refined["refinement"]["dense_pairs"]  # the dense term, on by default
+    assert dense > 1000 and f"{dense} dense point pairs" in (src / "report.md").read_text()
     assert "refine: true" in (src / "config.yaml").read_text()
     out = tmp_path / "graph-only"
     shutil.copytree(src, out)

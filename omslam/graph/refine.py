@@ -17,7 +17,10 @@ and without them the refinement lost on sequences where the pose graph was alrea
 (BENCHMARKS.md, session 14). The weight starts at ``refine_edge_weight`` and is then estimated from
 the solution, as a variance component (``refine_weight_rounds``): where ICP's edges fit the
 keypoints' solution better than their weighted information says, as on exact synthetic depth,
-they are weighted more (BENCHMARKS.md, session 16). There is no dense term of its own.
+they are weighted more (BENCHMARKS.md, session 16). With ``refine_dense_points`` the depth itself
+is in the problem too (``graph.dense``): point-to-plane pairs between the keyframes of every
+accepted edge, paired again at each solve's start from its poses, at the noise their residuals
+show, times ``refine_dense_weight``.
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ import numpy as np
 
 from ..config import GraphConfig
 from ..geometry import backproject
+from . import dense as dense_term
+from .dense import DenseCloud
 from .posegraph import PRIOR_SIGMA, Edge, GraphResult
 
 # The virtual stereo baseline (m) that turns a depth into a disparity; only its product with the
@@ -41,6 +46,9 @@ NOISE_FLOOR = 0.05  # px: an estimated noise never goes below this (exact synthe
 # WEIGHT_RANGE (an edge weighted like a keypoint term on exact synthetic data would be a constraint).
 WEIGHT_TOLERANCE = 1.05
 WEIGHT_RANGE = (1.0, 3000.0)
+DENSE_FLOOR = 0.0005  # m: the dense term's estimated noise never goes below this
+DENSE_MIN_PAIRS = 12  # an edge with fewer dense pairs has no dense factor (6 unknowns)
+DENSE_RIDGE = 1e-9  # of its trace, added to a dense factor's information: a direction its pairs leave free stays free
 
 Observation = tuple[int, int]  # (keyframe, keypoint index in it)
 
@@ -137,7 +145,53 @@ class Refinement:
     pixel_sigma: float = 0.0  # px, the noise of the last round
     depth_sigma: float = 0.0  # m at 1 m depth, the noise of the last round
     edge_weight: float = 0.0  # the kept edges' weight the last round solved with (0: none kept)
+    dense_pairs: int = 0  # the dense term's point pairs in the last solve (0: off)
+    dense_sigma: float = 0.0  # m, the dense term's noise in the last solve
     failed: str = ""
+
+
+@dataclass
+class DenseTerm:
+    """The dense term's inputs: each keyframe's sampled cloud and the edges (i, j) it pairs."""
+
+    clouds: dict[int, DenseCloud]
+    edges: list[tuple[int, int]]
+    sigma: float  # m, the noise the next solve pairs and weighs at
+
+    def factors(self, values: gtsam.Values, conf: GraphConfig) -> tuple[list, list]:
+        """The pairings at ``values`` and their between factors (``dense.summary``)."""
+        pose = {k: values.atPose3(k).matrix() for k in self.clouds}
+        pairings, factors = [], []
+        for i, j in self.edges:
+            T_ji = np.linalg.solve(pose[j], pose[i])
+            p = dense_term.pair(
+                i,
+                j,
+                self.clouds[i],
+                self.clouds[j],
+                T_ji,
+                conf.refine_dense_max_distance,
+                conf.refine_dense_max_angle_deg,
+                self.sigma,
+                conf.refine_dense_noise,
+            )
+            if len(p.p) < DENSE_MIN_PAIRS:
+                continue
+            T, H = dense_term.summary(p, T_ji, self.sigma)
+            H = conf.refine_dense_weight * H
+            H += DENSE_RIDGE * np.trace(H) * np.eye(6)
+            pairings.append(p)
+            factors.append(gtsam.BetweenFactorPose3(j, i, gtsam.Pose3(T), gtsam.noiseModel.Gaussian.Information(H)))
+        return pairings, factors
+
+    def settle(self, pairings: list, values: gtsam.Values, stats: Refinement) -> None:
+        """The noise that the solution ``values`` shows on the pairs it was solved with."""
+        errors = [
+            dense_term.residuals(p, values.atPose3(p.i).matrix(), values.atPose3(p.j).matrix()) / p.scale
+            for p in pairings
+        ]
+        self.sigma = dense_term.robust_sigma(np.concatenate(errors) if errors else np.zeros(0), DENSE_FLOOR)
+        stats.dense_pairs, stats.dense_sigma = sum(len(p.p) for p in pairings), self.sigma
 
 
 def _observed(tracks: Tracks, frames: set[int], depths: dict[int, np.ndarray]) -> list[list[Observation]]:
@@ -236,7 +290,15 @@ def reweighted(weight: float, factors: list[gtsam.BetweenFactorPose3], values: g
 
 
 def _solve(
-    values, measurements, fixed, kept: list[Edge], K: np.ndarray, conf: GraphConfig, stats: Refinement, on_round=None
+    values,
+    measurements,
+    fixed,
+    kept: list[Edge],
+    K: np.ndarray,
+    conf: GraphConfig,
+    stats: Refinement,
+    on_round=None,
+    dense: DenseTerm | None = None,
 ):
     """The refinement's solves, each Levenberg-Marquardt from where the last ended, ``on_round()``
     after each: (1) Huber (convex: it converges from a pose graph some pixels off) at the configured
@@ -256,7 +318,12 @@ def _solve(
 
     def solve(start, between, sigmas: tuple[float, float], kernel: str, width: float):
         noise = stereo_noise(*sigmas, kernel, width)
-        result, errors = _solve_at(start, measurements, fixed, between, cal, noise, conf.refine_iterations, stats)
+        pairings, extra = ([], []) if dense is None else dense.factors(start, conf)
+        result, errors = _solve_at(
+            start, measurements, fixed, [*between, *extra], cal, noise, conf.refine_iterations, stats
+        )
+        if result is not None and dense is not None:
+            dense.settle(pairings, result, stats)
         if result is not None and on_round is not None:
             on_round()
         return result, errors
@@ -292,7 +359,8 @@ def _solve(
 
 
 def _solve_at(values, measurements, fixed, between, cal, noise, iterations: int, stats: Refinement):
-    """Levenberg-Marquardt (at most ``iterations``) over ``fixed``, ``between`` and the stereo
+    """Levenberg-Marquardt (at most ``iterations``) over ``fixed``, ``between`` (the kept edges' and
+    the dense term's factors) and the stereo
     measurements at ``noise``, from ``values``. Returns the values and the measurements' residuals
     [M x 3] (None, None: GTSAM refused the system, ``stats.failed`` says why)."""
     factors = gtsam.NonlinearFactorGraph(fixed)
@@ -332,13 +400,16 @@ def refine(
     matched: set[tuple[int, int]],
     conf: GraphConfig,
     on_round: Callable[[], None] | None = None,
+    clouds: dict[int, DenseCloud] | None = None,
 ) -> tuple[GraphResult, Refinement]:
     """The poses of ``graph`` refined over ``tracks``. ``pixels[k]`` [N_k x 2] are keyframe k's
     keypoints (x, y), ``depths[k]`` [N_k] their depths (0: none). ``edges`` are the accepted edges;
     those not in ``matched`` (no keypoint matches: objects alone) stay between factors, and so do
     the edges of a keyframe with fewer than ``refine_min_observations`` observations, whose
     observations are left out; the others are kept beside their keypoints (``kept_edges``).
-    ``on_round()`` is called after each solve (progress). Returns the refined GraphResult (the
+    ``on_round()`` is called after each solve (progress). ``clouds`` (each keyframe's sampled
+    depth, ``dense.sampled``) put the dense term in over every accepted edge (``refine_dense_points``
+    above 0). Returns the refined GraphResult (the
     first keyframe at the identity; the pose graph's weights and factor graph) and what was done;
     a system GTSAM refuses, or one with no observation at all, keeps the pose graph's poses
     (``failed`` says why GTSAM refused)."""
@@ -357,7 +428,11 @@ def refine(
     if not observed:  # nothing but the pose graph's own edges (objects alone): its poses stand
         return graph, stats
     values, measurements, fixed = _problem(frames, pose_of, observed, pixels, depths, K, held)
-    result = _solve(values, measurements, fixed, kept, K, conf, stats, on_round)
+    dense = None
+    if clouds is not None and conf.refine_dense_points > 0:
+        inside = [(e.i, e.j) for e in edges if e.i in clouds and e.j in clouds]
+        dense = DenseTerm({k: clouds[k] for k in frames if k in clouds}, inside, conf.refine_dense_sigma)
+    result = _solve(values, measurements, fixed, kept, K, conf, stats, on_round, dense)
     if result is None:
         return graph, stats
     poses = np.stack([result.atPose3(k).matrix() for k in frames])

@@ -25,6 +25,7 @@ from ..data.stamps import empty_if_rewritten
 from ..errors import CacheWarning
 from ..features import Features, extract, feature_key, matcher_settings
 from ..io import atomic_path, write_json
+from ..registration.icp import frame_cloud
 from ..registration.pairwise import FrameData, PairResult, prepare_frame, register_pair
 
 # Bumped whenever what a cached PairResult holds changes (2: the overlap the pose predicts; 3: the
@@ -161,6 +162,14 @@ class FrameProvider:
     def depth_of(self, k: int) -> np.ndarray:
         """Keyframe k's depth image, from the frame cache when it holds the frame (else decoded)."""
         return self._lru[k].frame.depth if k in self._lru else self.seq[k].depth
+
+    def cloud_of(self, k: int):
+        """Keyframe k's ICP cloud (open3d.geometry.PointCloud, with normals), from the frame cache
+        when it holds the frame (else built from its depth, as ``prepare_frame`` builds it)."""
+        if k in self._lru:
+            return self._lru[k].cloud
+        r = self.reg
+        return frame_cloud(self.depth_of(k), self.seq.K, r.icp_voxel, r.icp_normal_radius, r.icp_normal_nn, r.max_depth)
 
     def __getitem__(self, k: int) -> FrameData:
         if k in self._lru:

@@ -252,6 +252,8 @@ def summary_rows(s: RunSummary) -> list[tuple[str, str]]:
         text = (
             f"{r['tracks']} keypoint tracks, {r['observations']} observations{left}, {r['between']} edges kept{weight}"
         )
+        if r.get("dense_pairs"):
+            text += f", {r['dense_pairs']} dense point pairs ({1000 * r['dense_sigma']:.1f} mm noise)"
         rows.insert(
             -1, ("global refinement", f"failed, the pose graph's poses kept: {r['failed']}" if r["failed"] else text)
         )

@@ -37,6 +37,7 @@ from ..graph.consensus import (
     resolve,
     segments,
 )
+from ..graph.dense import sampled
 from ..graph.filters import EdgeDecision, Rule, gate, off_the_solution, rejected_by_gnc
 from ..graph.information import edge_information, inlier_weight
 from ..graph.pairs import (
@@ -361,6 +362,11 @@ def optimize_registered(
     return graph, kept.decisions
 
 
+def dense_cloud(cloud, count: int):
+    """The dense term's sample (``graph.dense.sampled``) of an ICP cloud (Open3D, with normals)."""
+    return sampled(np.asarray(cloud.points), np.asarray(cloud.normals), count)
+
+
 def refine_globally(
     graph: GraphResult,
     decisions: dict[Pair, EdgeDecision],
@@ -380,7 +386,10 @@ def refine_globally(
     for k in graph.frames:
         pixels[k] = frames.features_of(k).keypoints
         depths[k] = depth_at(within_range(frames.depth_of(k), conf.registration.max_depth), pixels[k])
-    K = frames.seq[graph.frames[0]].K
+    K = frames.seq.K
+    clouds = None
+    if conf.graph.refine_dense_points > 0:
+        clouds = {k: dense_cloud(frames.cloud_of(k), conf.graph.refine_dense_points) for k in graph.frames}
     matched = {p for p in accepted if len(matches[p])}
     solves = 1 + conf.graph.refine_weight_rounds + conf.graph.refine_noise_rounds + 1  # graph.refine._solve
     task = progress.add_task("global refinement", total=solves)
@@ -390,7 +399,7 @@ def refine_globally(
         done.append(1)
         progress.advance(task)
 
-    refined = refine(graph, build_tracks(matches), pixels, depths, K, edges, matched, conf.graph, solved)
+    refined = refine(graph, build_tracks(matches), pixels, depths, K, edges, matched, conf.graph, solved, clouds)
     progress.advance(task, solves - len(done))  # the weight rounds stop once the weight settles
     return refined
 
