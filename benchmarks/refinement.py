@@ -48,6 +48,9 @@ ALL = {
         ["--objects", "gt"],
     ),
 }
+# The orbit with keypoints alone, and the 1 Hz walk with ground-truth objects (session 19).
+ALL["orbit-kp"] = (ALL["orbit-gt"][0], 1, [])
+ALL["walk-1hz-gt"] = (wide_gaps.SEQUENCES["walk-1hz"][0], 1, ["--objects", "gt"])
 # The refinement is the default since session 14: "graph" turns it off, and the Open3D back end is
 # compared without it (pose graph beside pose graph). "refine-fixed-weight": the kept edges' weight
 # as set (graph.refine_weight_rounds 0, the default before session 16); its YAML is written into --work.

@@ -309,7 +309,9 @@ def _solve(
     asks for another weight: a Huber solution leans on the outliers Tukey drops (a furnished orbit:
     66 where Tukey's says 198; 1.07 cm against 0.93). Not a Tukey solve a weight round (session 16):
     25-40 iterations each, 1.5 times as slow for the same accuracy on the real sequences
-    (BENCHMARKS.md, session 17). Returns the values (None: GTSAM refused, ``stats.failed`` says why)."""
+    (BENCHMARKS.md, session 17). With ``dense``, each solve has the dense term's factors, paired at
+    the poses it starts from, and its noise is then re-estimated (``DenseTerm``). Returns the values
+    (None: GTSAM refused, ``stats.failed`` says why)."""
     fb = K[0, 0] * VIRTUAL_BASELINE
     cal = gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], VIRTUAL_BASELINE)
     sigmas = (conf.refine_pixel_sigma, conf.refine_depth_sigma * fb)

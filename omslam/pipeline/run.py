@@ -376,8 +376,9 @@ def refine_globally(
     progress: ProgressLike = NO_PROGRESS,
 ) -> tuple[GraphResult, Refinement]:
     """The pose graph's poses refined over the keypoint matches of every accepted edge between
-    registered keyframes (``graph.refine``, ``graph.refine.refine``); ``progress`` counts its
-    solves (on 200 keyframes, a minute and more)."""
+    registered keyframes and, with ``graph.refine_dense_points``, over their ICP clouds' depth
+    (``graph.refine``, ``graph.refine.refine``); ``progress`` counts its solves (on 200 keyframes,
+    a minute and more)."""
     inside = set(graph.frames)
     accepted = sorted(p for p, d in decisions.items() if d.accepted and p[0] in inside and p[1] in inside)
     matches = {p: np.asarray(results[p].keypoint_pairs, int).reshape(-1, 2) for p in accepted}
