@@ -157,9 +157,11 @@ class DenseTerm:
     clouds: dict[int, DenseCloud]
     edges: list[tuple[int, int]]
     sigma: float  # m, the noise the next solve pairs and weighs at
+    conf: GraphConfig
 
-    def factors(self, values: gtsam.Values, conf: GraphConfig) -> tuple[list, list]:
+    def factors(self, values: gtsam.Values) -> tuple[list, list]:
         """The pairings at ``values`` and their between factors (``dense.summary``)."""
+        conf = self.conf
         pose = {k: values.atPose3(k).matrix() for k in self.clouds}
         pairings, factors = [], []
         for i, j in self.edges:
@@ -289,17 +291,11 @@ def reweighted(weight: float, factors: list[gtsam.BetweenFactorPose3], values: g
     return None if abs(np.log(moved / weight)) < np.log(WEIGHT_TOLERANCE) else moved
 
 
-def _solve(
-    values,
-    measurements,
-    fixed,
-    kept: list[Edge],
-    K: np.ndarray,
-    conf: GraphConfig,
-    stats: Refinement,
-    on_round=None,
-    dense: DenseTerm | None = None,
-):
+class _Refused(Exception):
+    """GTSAM refused a solve's system (``Refinement.failed`` says why)."""
+
+
+def _solve(values, measurements, fixed, kept: list[Edge], K, conf: GraphConfig, stats: Refinement, on_round, dense):
     """The refinement's solves, each Levenberg-Marquardt from where the last ended, ``on_round()``
     after each: (1) Huber (convex: it converges from a pose graph some pixels off) at the configured
     noise, the ``kept`` edges at ``refine_edge_weight``, then the keypoints' noise estimated from its
@@ -309,9 +305,8 @@ def _solve(
     asks for another weight: a Huber solution leans on the outliers Tukey drops (a furnished orbit:
     66 where Tukey's says 198; 1.07 cm against 0.93). Not a Tukey solve a weight round (session 16):
     25-40 iterations each, 1.5 times as slow for the same accuracy on the real sequences
-    (BENCHMARKS.md, session 17). With ``dense``, each solve has the dense term's factors, paired at
-    the poses it starts from, and its noise is then re-estimated (``DenseTerm``). Returns the values
-    (None: GTSAM refused, ``stats.failed`` says why)."""
+    (BENCHMARKS.md, session 17). Each solve has the ``dense`` term too, where given (``_solve_at``).
+    Returns the values (None: GTSAM refused, ``stats.failed`` says why)."""
     fb = K[0, 0] * VIRTUAL_BASELINE
     cal = gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], VIRTUAL_BASELINE)
     sigmas = (conf.refine_pixel_sigma, conf.refine_depth_sigma * fb)
@@ -320,53 +315,49 @@ def _solve(
 
     def solve(start, between, sigmas: tuple[float, float], kernel: str, width: float):
         noise = stereo_noise(*sigmas, kernel, width)
-        pairings, extra = ([], []) if dense is None else dense.factors(start, conf)
         result, errors = _solve_at(
-            start, measurements, fixed, [*between, *extra], cal, noise, conf.refine_iterations, stats
+            start, measurements, fixed, between, cal, noise, conf.refine_iterations, stats, dense
         )
-        if result is not None and dense is not None:
-            dense.settle(pairings, result, stats)
-        if result is not None and on_round is not None:
+        if result is None:
+            raise _Refused
+        if on_round is not None:
             on_round()
         return result, errors
 
-    result, errors = solve(values, between, sigmas, "huber", HUBER_K)
-    if result is None:
+    try:
+        result, errors = solve(values, between, sigmas, "huber", HUBER_K)
+        sigmas = robust_sigmas(errors)
+        for _ in range(conf.refine_weight_rounds if kept else 0):
+            moved = reweighted(weight, between, result)
+            if moved is None:
+                break
+            weight, between = moved, _between_factors(kept, moved)
+            result, errors = solve(result, between, sigmas, "huber", HUBER_K)
+        for round_ in range(conf.refine_noise_rounds):
+            if round_ > 0:
+                sigmas = robust_sigmas(errors)
+            result, errors = solve(result, between, sigmas, conf.refine_kernel, conf.refine_kernel_k)
+        checked = bool(kept) and conf.refine_weight_rounds > 0 and conf.refine_noise_rounds > 0
+        moved = reweighted(weight, between, result) if checked else None  # what the Tukey solution asks for
+        if moved is not None:
+            weight, between = moved, _between_factors(kept, moved)
+            result, errors = solve(result, between, sigmas, conf.refine_kernel, conf.refine_kernel_k)
+    except _Refused:
         return None
-    sigmas = robust_sigmas(errors)
-    for _ in range(conf.refine_weight_rounds if kept else 0):
-        moved = reweighted(weight, between, result)
-        if moved is None:
-            break
-        weight, between = moved, _between_factors(kept, moved)
-        result, errors = solve(result, between, sigmas, "huber", HUBER_K)
-        if result is None:
-            return None
-    for round_ in range(conf.refine_noise_rounds):
-        if round_ > 0:
-            sigmas = robust_sigmas(errors)
-        result, errors = solve(result, between, sigmas, conf.refine_kernel, conf.refine_kernel_k)
-        if result is None:
-            return None
-    checked = bool(kept) and conf.refine_weight_rounds > 0 and conf.refine_noise_rounds > 0
-    moved = reweighted(weight, between, result) if checked else None  # what the Tukey solution asks for
-    if moved is not None:
-        weight, between = moved, _between_factors(kept, moved)
-        result, errors = solve(result, between, sigmas, conf.refine_kernel, conf.refine_kernel_k)
-        if result is None:
-            return None
     stats.pixel_sigma, stats.depth_sigma = float(sigmas[0]), float(sigmas[1] / fb)
     stats.edge_weight = weight if kept else 0.0
     return result
 
 
-def _solve_at(values, measurements, fixed, between, cal, noise, iterations: int, stats: Refinement):
-    """Levenberg-Marquardt (at most ``iterations``) over ``fixed``, ``between`` (the kept edges' and
-    the dense term's factors) and the stereo
-    measurements at ``noise``, from ``values``. Returns the values and the measurements' residuals
-    [M x 3] (None, None: GTSAM refused the system, ``stats.failed`` says why)."""
+def _solve_at(values, measurements, fixed, between, cal, noise, iterations: int, stats: Refinement, dense=None):
+    """Levenberg-Marquardt (at most ``iterations``) over ``fixed``, ``between``, the stereo
+    measurements at ``noise`` and the ``dense`` term's factors (a ``DenseTerm`` or None: paired at
+    ``values``, its noise then re-estimated), from ``values``. Returns the values and the
+    measurements' residuals [M x 3] (None, None: GTSAM refused the system, ``stats.failed`` says
+    why)."""
     factors = gtsam.NonlinearFactorGraph(fixed)
-    for f in between:
+    pairings, extra = ([], []) if dense is None else dense.factors(values)
+    for f in [*between, *extra]:
         factors.add(f)
     stereo = [gtsam.GenericStereoFactor3D(m, noise, k, key, cal) for k, key, m in measurements]
     for f in stereo:
@@ -380,6 +371,8 @@ def _solve_at(values, measurements, fixed, between, cal, noise, iterations: int,
         stats.failed = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         return None, None
     stats.iterations += lm.iterations()
+    if dense is not None:
+        dense.settle(pairings, result, stats)
     return result, np.array([f.unwhitenedError(result) for f in stereo]).reshape(-1, 3)
 
 
@@ -433,7 +426,7 @@ def refine(
     dense = None
     if clouds is not None and conf.refine_dense_points > 0:
         inside = [(e.i, e.j) for e in edges if e.i in clouds and e.j in clouds]
-        dense = DenseTerm({k: clouds[k] for k in frames if k in clouds}, inside, conf.refine_dense_sigma)
+        dense = DenseTerm({k: clouds[k] for k in frames if k in clouds}, inside, conf.refine_dense_sigma, conf)
     result = _solve(values, measurements, fixed, kept, K, conf, stats, on_round, dense)
     if result is None:
         return graph, stats
