@@ -268,8 +268,9 @@ class GraphConfig:
     # Its noise starts at refine_dense_sigma and is then what the residuals show; with
     # refine_dense_noise "depth" (constant | depth) it is the noise at 1 m, growing with the square
     # of the depth as the keypoints' does. Its information times refine_dense_weight. It beat the
-    # pose graph and the keypoints alone on every sequence measured; a constant noise lost on
-    # fr1_desk9 (BENCHMARKS.md, session 19). 0 points: off.
+    # pose graph and the keypoints alone on every sequence measured but fr3_cabinet58 at stride 5,
+    # whose trajectory holds a wrong edge; a constant noise lost on fr1_desk9 (BENCHMARKS.md,
+    # session 19). 0 points: off.
     refine_dense_points: int = 1000
     refine_dense_weight: float = 1.0
     refine_dense_sigma: float = 0.01  # m

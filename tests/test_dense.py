@@ -154,3 +154,23 @@ def test_the_dense_term_pulls_poses_that_noisy_keypoints_leave_off(rng):
     dense, stats = error_mm(dataclasses.replace(base, refine_dense_points=800), clouds)
     assert off == without and stats.dense_pairs > 0 and stats.dense_sigma < 1e-3
     assert without > 1.0 and dense < without / 3, (without, dense)
+
+
+def test_a_keyframes_cloud_rebuilt_for_the_refinement_is_the_one_registration_used():
+    """pipeline.cache.FrameProvider.cloud_of: once the frame cache has dropped a keyframe, the
+    refinement's cloud is built again, from the depth it was handed or decoded anew; it is the
+    cloud the frame's registration had (fr1_desk9's real depth)."""
+    from conftest import FR1
+
+    from omslam.config import preset
+    from omslam.data import open_sequence
+    from omslam.pipeline.cache import FeatureStore, FrameProvider
+
+    conf = preset("tum")
+    seq = open_sequence(FR1)
+    cached = FrameProvider(seq, FeatureStore(None, conf.features), conf.registration)
+    fresh = FrameProvider(seq, FeatureStore(None, conf.features), conf.registration)
+    registered = np.asarray(cached[3].cloud.points), np.asarray(cached[3].cloud.normals)
+    for cloud in (fresh.cloud_of(3), fresh.cloud_of(3, seq[3].depth), cached.cloud_of(3)):
+        assert np.array_equal(np.asarray(cloud.points), registered[0]) and len(registered[0]) > 1000
+        assert np.array_equal(np.asarray(cloud.normals), registered[1])

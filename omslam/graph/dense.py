@@ -18,7 +18,8 @@ import gtsam
 import numpy as np
 from scipy.spatial import cKDTree
 
-HUBER_K = 1.345  # in units of the term's noise
+from ..config import DenseNoise
+from .robust import HUBER_K
 
 
 @dataclass
@@ -68,7 +69,7 @@ def pair(
     max_distance: float,
     max_angle_deg: float,
     sigma: float,
-    noise: str = "constant",
+    noise: DenseNoise = "constant",
 ) -> Pairing:
     """The pairs of keyframe i's points with keyframe j's at ``T_ji`` (maps i's points into j), each
     weighted by Huber at its noise on its point-to-plane residual. The noise is ``sigma`` (m), or
@@ -89,9 +90,7 @@ def pair(
 
 def residuals(pairing: Pairing, P_i: np.ndarray, P_j: np.ndarray) -> np.ndarray:
     """[M] point-to-plane residuals (m) of ``pairing`` at the camera-to-world poses P_i, P_j."""
-    T = np.linalg.solve(P_j, P_i)
-    x = pairing.p @ T[:3, :3].T + T[:3, 3]
-    return np.einsum("ij,ij->i", x - pairing.q, pairing.n)
+    return rows(pairing, np.linalg.solve(P_j, P_i))[0]
 
 
 def rows(pairing: Pairing, T_ji: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -129,9 +128,3 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     """Exp of xi = (rotation, translation) as GTSAM's Pose3 retracts it (the rotation by Rodrigues,
     the translation rotated along)."""
     return np.asarray(gtsam.Pose3.Expmap(np.asarray(xi, float)).matrix())
-
-
-def robust_sigma(errors: np.ndarray, floor: float) -> float:
-    """The term's noise (m) from its residuals: 1.4826 x their median absolute value, never under
-    ``floor``."""
-    return max(1.4826 * float(np.median(np.abs(errors))), floor) if len(errors) else floor

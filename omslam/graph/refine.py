@@ -36,11 +36,11 @@ from ..geometry import backproject
 from . import dense as dense_term
 from .dense import DenseCloud
 from .posegraph import PRIOR_SIGMA, Edge, GraphResult
+from .robust import HUBER_K, mad_sigma
 
 # The virtual stereo baseline (m) that turns a depth into a disparity; only its product with the
 # disparity noise matters, that product is set from graph.refine_depth_sigma.
 VIRTUAL_BASELINE = 0.1
-HUBER_K = 1.345  # Huber's usual width (95 % efficiency), in units of the noise
 NOISE_FLOOR = 0.05  # px: an estimated noise never goes below this (exact synthetic data has none)
 # The kept edges' weight rounds stop once it changes by less than this factor; it stays within
 # WEIGHT_RANGE (an edge weighted like a keypoint term on exact synthetic data would be a constraint).
@@ -118,13 +118,10 @@ def stereo_noise(pixel_sigma: float, disparity_sigma: float, kernel: str, k: flo
 
 
 def robust_sigmas(errors: np.ndarray) -> tuple[float, float]:
-    """Pixel and disparity noise (px) from stereo residuals ``errors`` [N x 3] (u_left, u_right, v):
-    1.4826 x the median absolute residual, the normal distribution's sigma that outliers do not
-    inflate; never under NOISE_FLOOR."""
+    """Pixel and disparity noise (px) from stereo residuals ``errors`` [N x 3] (u_left, u_right, v),
+    each ``robust.mad_sigma``, never under NOISE_FLOOR."""
     pixel = np.concatenate([errors[:, 0], errors[:, 2]])
-    disparity = errors[:, 0] - errors[:, 1]
-    scale = 1.4826 * np.median(np.abs(pixel)), 1.4826 * np.median(np.abs(disparity))
-    return max(float(scale[0]), NOISE_FLOOR), max(float(scale[1]), NOISE_FLOOR)
+    return mad_sigma(pixel, NOISE_FLOOR), mad_sigma(errors[:, 0] - errors[:, 1], NOISE_FLOOR)
 
 
 def _landmark_key(t: int) -> int:
@@ -192,7 +189,7 @@ class DenseTerm:
             dense_term.residuals(p, values.atPose3(p.i).matrix(), values.atPose3(p.j).matrix()) / p.scale
             for p in pairings
         ]
-        self.sigma = dense_term.robust_sigma(np.concatenate(errors) if errors else np.zeros(0), DENSE_FLOOR)
+        self.sigma = mad_sigma(np.concatenate(errors) if errors else np.zeros(0), DENSE_FLOOR)
         stats.dense_pairs, stats.dense_sigma = sum(len(p.p) for p in pairings), self.sigma
 
 

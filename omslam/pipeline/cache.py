@@ -163,13 +163,15 @@ class FrameProvider:
         """Keyframe k's depth image, from the frame cache when it holds the frame (else decoded)."""
         return self._lru[k].frame.depth if k in self._lru else self.seq[k].depth
 
-    def cloud_of(self, k: int):
+    def cloud_of(self, k: int, depth: np.ndarray | None = None):
         """Keyframe k's ICP cloud (open3d.geometry.PointCloud, with normals), from the frame cache
-        when it holds the frame (else built from its depth, as ``prepare_frame`` builds it)."""
+        when it holds the frame, else built as ``prepare_frame`` builds it, from ``depth`` where the
+        caller has decoded it already (else decoded here)."""
         if k in self._lru:
             return self._lru[k].cloud
         r = self.reg
-        return frame_cloud(self.depth_of(k), self.seq.K, r.icp_voxel, r.icp_normal_radius, r.icp_normal_nn, r.max_depth)
+        depth = self.depth_of(k) if depth is None else depth
+        return frame_cloud(depth, self.seq.K, r.icp_voxel, r.icp_normal_radius, r.icp_normal_nn, r.max_depth)
 
     def __getitem__(self, k: int) -> FrameData:
         if k in self._lru:

@@ -37,7 +37,7 @@ from ..graph.consensus import (
     resolve,
     segments,
 )
-from ..graph.dense import sampled
+from ..graph.dense import DenseCloud, sampled
 from ..graph.filters import EdgeDecision, Rule, gate, off_the_solution, rejected_by_gnc
 from ..graph.information import edge_information, inlier_weight
 from ..graph.pairs import (
@@ -383,14 +383,16 @@ def refine_globally(
     accepted = sorted(p for p, d in decisions.items() if d.accepted and p[0] in inside and p[1] in inside)
     matches = {p: np.asarray(results[p].keypoint_pairs, int).reshape(-1, 2) for p in accepted}
     edges = [edge_of(decisions[p], results[p], conf.graph) for p in accepted]
+    dense = conf.graph.refine_dense_points
     pixels, depths = {}, {}
-    for k in graph.frames:
+    clouds: dict[int, DenseCloud] | None = {} if dense > 0 else None
+    for k in graph.frames:  # each keyframe's depth decoded once, for its keypoints and its cloud
+        depth = frames.depth_of(k)
         pixels[k] = frames.features_of(k).keypoints
-        depths[k] = depth_at(within_range(frames.depth_of(k), conf.registration.max_depth), pixels[k])
+        depths[k] = depth_at(within_range(depth, conf.registration.max_depth), pixels[k])
+        if clouds is not None:
+            clouds[k] = dense_cloud(frames.cloud_of(k, depth), dense)
     K = frames.seq.K
-    clouds = None
-    if conf.graph.refine_dense_points > 0:
-        clouds = {k: dense_cloud(frames.cloud_of(k), conf.graph.refine_dense_points) for k in graph.frames}
     matched = {p for p in accepted if len(matches[p])}
     solves = 1 + conf.graph.refine_weight_rounds + conf.graph.refine_noise_rounds + 1  # graph.refine._solve
     task = progress.add_task("global refinement", total=solves)
