@@ -12,6 +12,7 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 import yaml
 
 from .errors import ConfigError, InputError
+from .io import read_yaml
 
 Extractor = Literal["aliked", "disk", "sift"]
 Robust = Literal["gnc", "cauchy", "huber", "dcs", "none"]
@@ -500,7 +501,7 @@ def load_config_file(path: str | Path, base: RunConfig | None = None) -> RunConf
     if not path.is_file():
         raise InputError(path, "config file is missing")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = read_yaml(path.read_text()) or {}
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise InputError(path, f"not valid YAML ({exc.__class__.__name__})") from None
     if not isinstance(data, dict):

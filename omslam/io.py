@@ -13,7 +13,27 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from .errors import OmslamError
+
+
+class _Yaml12Floats(yaml.SafeLoader):
+    """PyYAML's safe loader, except that a number in exponent form without a point or without the
+    exponent's sign (1e-4, 2.5e3) is a number, as YAML 1.2 reads it; YAML 1.1 made it text, and a
+    config's 1e-4 was refused as "expected a number"."""
+
+
+_Yaml12Floats.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
+
+def read_yaml(text: str) -> Any:
+    """The YAML document ``text`` (safe: plain data only), its numbers read as YAML 1.2 reads them."""
+    return yaml.load(text, Loader=_Yaml12Floats)  # noqa: S506 (a SafeLoader)
 
 
 def _umask() -> int:

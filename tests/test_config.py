@@ -59,6 +59,18 @@ def test_config_file_errors_name_the_file_and_key(tmp_path):
     assert not (tmp_path / "r").exists()  # refused before anything was written
 
 
+def test_a_config_files_numbers_in_exponent_form_are_numbers(tmp_path):
+    """PyYAML (YAML 1.1) reads 1e-4 as text; a user's ``refine_dense_sigma: 1e-4`` was refused as
+    "expected a number"."""
+    f = tmp_path / "c.yaml"
+    f.write_text("graph:\n  refine_dense_sigma: 1e-4\n  refine_pixel_sigma: 2.5E-1\n  chain_base_m: 1E+0\n")
+    g = load_config_file(f).graph
+    assert (g.refine_dense_sigma, g.refine_pixel_sigma, g.chain_base_m) == (1e-4, 0.25, 1.0)
+    f.write_text("graph:\n  refine_dense_sigma: 1e-4x\n")  # still text, still refused
+    with pytest.raises(InputError, match="refine_dense_sigma: expected a number, got '1e-4x'"):
+        load_config_file(f)
+
+
 def test_flags_are_named_for_fields_the_cli_sets(tmp_path):
     res = runner.invoke(app, ["run", str(FR1), "--robust", "tukey", "--out", str(tmp_path / "r")])
     assert res.exit_code == 2 and "--robust: expected one of gnc" in res.output

@@ -25,7 +25,7 @@ from pathlib import Path
 import yaml
 
 from ..errors import ConfigError, InputError, OmslamError
-from ..io import write_json, write_text
+from ..io import read_yaml, write_json, write_text
 from .folder import is_complete
 
 SUMMARY_COLUMNS = [
@@ -143,7 +143,7 @@ def read_manifest(path: Path) -> list[Job]:
         raise OmslamError(path, "not a text file (expected UTF-8 CSV or YAML)") from None
     if path.suffix.lower() in (".yaml", ".yml"):
         try:
-            doc = yaml.safe_load(text) or {}
+            doc = read_yaml(text) or {}
         except yaml.YAMLError:
             raise OmslamError(path, "not valid YAML") from None
         if isinstance(doc, list):
