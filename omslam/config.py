@@ -244,6 +244,12 @@ class GraphConfig:
     refine_kernel: RefineKernel = "tukey"
     refine_kernel_k: float = 4.685  # Tukey's usual width (95 % efficiency); Huber's is 1.345
     refine_iterations: int = 50
+    # A solve stops where an iteration lowers the error by less than this share of it (GTSAM's
+    # relative error tolerance). Past the first few iterations each lowers it by a few 1e-5: at
+    # GTSAM's 1e-5 the refinement took 1.8-2.5 times the iterations of 1e-4 and up to 1.7 times as
+    # long, for ATE within 0.014 cm on ten sequences; at 1e-3 up to 0.07 cm worse (BENCHMARKS.md,
+    # session 20).
+    refine_tolerance: float = 1e-4
     refine_min_observations: int = 20  # a keyframe with fewer keeps its pose-graph edges
     # Solves with refine_kernel at the pixel and depth noise re-estimated from the last solve's
     # residuals (robustly), so the sigmas above are only where the first solve starts. One: more drift on

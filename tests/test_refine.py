@@ -328,3 +328,27 @@ def test_the_weight_is_checked_once_more_on_the_tukey_solution(rng):
     # measured: 49 against 30 (the Huber solution found 30 right to 5 %: no weight round ran)
     assert abs(np.log(weight / huber_weight)) > np.log(1.05), out
     assert default_solves == huber_solves + 2, out
+
+
+def test_a_solve_stops_where_an_iteration_gains_less_than_the_tolerance(rng):
+    """graph.refine_tolerance: a looser tolerance stops each solve sooner (fewer iterations in
+    all); the default's poses are those of a far stricter one to a small part of the error that
+    1 px of noise leaves (measured: 47, 11 and 5 iterations; 0.012 cm apart, 0.21 cm off the truth)."""
+    truth, pixels, depths = _scene(rng)
+    n = len(truth)
+    matches = _chain_matches(n)
+    noisy = {k: uv + rng.normal(0, 1.0, uv.shape) for k, uv in pixels.items()}
+    perturbed = truth.copy()
+    for k in range(1, n):
+        perturbed[k] = (
+            make_pose(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.03, 3)) @ truth[k]
+        )
+    graph = GraphResult(perturbed, list(range(n)))
+    runs = {
+        tol: refine(graph, build_tracks(matches), noisy, depths, K, [], set(), GraphConfig(refine_tolerance=tol))
+        for tol in (1e-7, 1e-4, 1e-1)
+    }
+    iterations = {tol: stats.iterations for tol, (_, stats) in runs.items()}
+    assert iterations[1e-7] > iterations[1e-4] > iterations[1e-1], iterations
+    strict, default = runs[1e-7][0].poses, runs[GraphConfig().refine_tolerance][0].poses
+    assert _error_cm(default, strict) < 0.25 * _error_cm(strict, truth)

@@ -309,12 +309,13 @@ def _solve(values, measurements, fixed, kept: list[Edge], K, conf: GraphConfig, 
     sigmas = (conf.refine_pixel_sigma, conf.refine_depth_sigma * fb)
     weight = conf.refine_edge_weight
     between = _between_factors(kept, weight)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(conf.refine_iterations)
+    params.setRelativeErrorTol(conf.refine_tolerance)
 
     def solve(start, between, sigmas: tuple[float, float], kernel: str, width: float):
         noise = stereo_noise(*sigmas, kernel, width)
-        result, errors = _solve_at(
-            start, measurements, fixed, between, cal, noise, conf.refine_iterations, stats, dense
-        )
+        result, errors = _solve_at(start, measurements, fixed, between, cal, noise, params, stats, dense)
         if result is None:
             raise _Refused
         if on_round is not None:
@@ -346,8 +347,8 @@ def _solve(values, measurements, fixed, kept: list[Edge], K, conf: GraphConfig, 
     return result
 
 
-def _solve_at(values, measurements, fixed, between, cal, noise, iterations: int, stats: Refinement, dense=None):
-    """Levenberg-Marquardt (at most ``iterations``) over ``fixed``, ``between``, the stereo
+def _solve_at(values, measurements, fixed, between, cal, noise, params, stats: Refinement, dense=None):
+    """Levenberg-Marquardt (``params``: its iterations and tolerance) over ``fixed``, ``between``, the stereo
     measurements at ``noise`` and the ``dense`` term's factors (a ``DenseTerm`` or None: paired at
     ``values``, its noise then re-estimated), from ``values``. Returns the values and the
     measurements' residuals [M x 3] (None, None: GTSAM refused the system, ``stats.failed`` says
@@ -359,8 +360,6 @@ def _solve_at(values, measurements, fixed, between, cal, noise, iterations: int,
     stereo = [gtsam.GenericStereoFactor3D(m, noise, k, key, cal) for k, key, m in measurements]
     for f in stereo:
         factors.add(f)
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(iterations)
     try:
         lm = gtsam.LevenbergMarquardtOptimizer(factors, values, params)
         result = lm.optimize()
