@@ -174,3 +174,31 @@ def test_a_keyframes_cloud_rebuilt_for_the_refinement_is_the_one_registration_us
     for cloud in (fresh.cloud_of(3), fresh.cloud_of(3, seq[3].depth), cached.cloud_of(3)):
         assert np.array_equal(np.asarray(cloud.points), registered[0]) and len(registered[0]) > 1000
         assert np.array_equal(np.asarray(cloud.normals), registered[1])
+
+
+def test_a_prepared_keyframes_dense_sample_outlives_the_frame_cache(monkeypatch):
+    """FrameProvider(dense_points=...): the sample a frame's preparation kept is the one the
+    refinement gets after the frame cache dropped the frame, with no cloud built again; a frame
+    never prepared gets the same sample from its cloud built anew."""
+    from conftest import FR1
+
+    from omslam.config import preset
+    from omslam.data import open_sequence
+    from omslam.pipeline.cache import FeatureStore, FrameProvider
+
+    conf = preset("tum")
+    seq = open_sequence(FR1)
+    kept = FrameProvider(seq, FeatureStore(None, conf.features), conf.registration, capacity=1, dense_points=300)
+    kept[3], kept[4]  # keyframe 3 prepared, then dropped from the cache of 1
+    fresh = FrameProvider(seq, FeatureStore(None, conf.features), conf.registration, dense_points=300)
+    rebuilt = fresh.dense_sample(3, 300)
+
+    def no_rebuild(*args):
+        raise AssertionError("the cloud was built again")
+
+    monkeypatch.setattr(kept, "cloud_of", no_rebuild)
+    sample = kept.dense_sample(3, 300)
+    assert len(sample.points) == 300 and np.array_equal(sample.points, rebuilt.points)
+    assert np.array_equal(sample.normals, rebuilt.normals)
+    monkeypatch.undo()
+    assert len(kept.dense_sample(3, 200).points) == 200  # another count than was kept: built again

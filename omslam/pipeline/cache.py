@@ -24,6 +24,7 @@ from ..data.frame import Sequence
 from ..data.stamps import empty_if_rewritten
 from ..errors import CacheWarning
 from ..features import Features, extract, feature_key, matcher_settings
+from ..graph.dense import DenseCloud, sampled
 from ..io import atomic_path, write_json
 from ..registration.icp import frame_cloud
 from ..registration.pairwise import FrameData, PairResult, prepare_frame, register_pair
@@ -137,16 +138,31 @@ class PairStore:
             write_json(p, r.to_dict())
 
 
+def _sample(cloud, count: int) -> DenseCloud:
+    return sampled(np.asarray(cloud.points), np.asarray(cloud.normals), count)
+
+
 class FrameProvider:
     """Frames of a sequence with their features and ICP clouds, decoded on demand and kept in a
-    bounded LRU so memory stays flat over long sequences."""
+    bounded LRU so memory stays flat over long sequences. With ``dense_points``, each frame's
+    sample of that many points of its ICP cloud (``graph.dense.sampled``, for the refinement's
+    dense term) outlives the frame: about 0.1 MB a keyframe, where building the cloud again (the
+    depth decoded, Open3D's normals) took 0.1 s (BENCHMARKS.md, session 20)."""
 
     def __init__(
-        self, seq: Sequence, features: FeatureStore, reg: RegistrationConfig, capacity: int = 48, objects=None
+        self,
+        seq: Sequence,
+        features: FeatureStore,
+        reg: RegistrationConfig,
+        capacity: int = 48,
+        objects=None,
+        dense_points: int = 0,
     ):
         self.seq, self.features, self.reg, self.capacity = seq, features, reg, capacity
         self.objects = objects  # an object source (omslam.objects.sources) or None
+        self.dense_points = dense_points
         self._lru: OrderedDict[int, FrameData] = OrderedDict()
+        self._samples: dict[int, DenseCloud] = {}
 
     def name(self, k: int) -> str:
         return self.seq.records[k].name
@@ -173,6 +189,13 @@ class FrameProvider:
         depth = self.depth_of(k) if depth is None else depth
         return frame_cloud(depth, self.seq.K, r.icp_voxel, r.icp_normal_radius, r.icp_normal_nn, r.max_depth)
 
+    def dense_sample(self, k: int, count: int, depth: np.ndarray | None = None) -> DenseCloud:
+        """Keyframe k's sample of ``count`` points of its ICP cloud: the one kept when the frame was
+        prepared (where ``count`` is ``dense_points``), else taken from ``cloud_of(k, depth)``."""
+        if count == self.dense_points and k in self._samples:
+            return self._samples[k]
+        return _sample(self.cloud_of(k, depth), count)
+
     def __getitem__(self, k: int) -> FrameData:
         if k in self._lru:
             self._lru.move_to_end(k)
@@ -182,6 +205,8 @@ class FrameProvider:
         obs = None if self.objects is None else self.objects(frame, name)
         fd = prepare_frame(frame, self.features.get(name, lambda: frame.color), self.reg, obs)
         self._lru[k] = fd
+        if self.dense_points > 0 and k not in self._samples:
+            self._samples[k] = _sample(fd.cloud, self.dense_points)
         if len(self._lru) > self.capacity:
             self._lru.popitem(last=False)
         return fd

@@ -37,7 +37,7 @@ from ..graph.consensus import (
     resolve,
     segments,
 )
-from ..graph.dense import DenseCloud, sampled
+from ..graph.dense import DenseCloud
 from ..graph.filters import EdgeDecision, Rule, gate, off_the_solution, rejected_by_gnc
 from ..graph.information import edge_information, inlier_weight
 from ..graph.pairs import (
@@ -362,9 +362,9 @@ def optimize_registered(
     return graph, kept.decisions
 
 
-def dense_cloud(cloud, count: int):
-    """The dense term's sample (``graph.dense.sampled``) of an ICP cloud (Open3D, with normals)."""
-    return sampled(np.asarray(cloud.points), np.asarray(cloud.normals), count)
+def refined_points(conf: RunConfig) -> int:
+    """How many points of each keyframe's ICP cloud the refinement's dense term takes (0: none)."""
+    return conf.graph.refine_dense_points if conf.graph.refine else 0
 
 
 def refine_globally(
@@ -391,7 +391,7 @@ def refine_globally(
         pixels[k] = frames.features_of(k).keypoints
         depths[k] = depth_at(within_range(depth, conf.registration.max_depth), pixels[k])
         if clouds is not None:
-            clouds[k] = dense_cloud(frames.cloud_of(k, depth), dense)
+            clouds[k] = frames.dense_sample(k, dense, depth)
     K = frames.seq.K
     matched = {p for p in accepted if len(matches[p])}
     solves = 1 + conf.graph.refine_weight_rounds + conf.graph.refine_noise_rounds + 1  # graph.refine._solve
@@ -521,7 +521,8 @@ def run(
     from ..objects.sources import source_for
 
     objects = source_for(conf.objects, seq, out / "objects")
-    frames = FrameProvider(seq, FeatureStore(cache, conf.features), conf.registration, objects=objects)
+    features = FeatureStore(cache, conf.features)
+    frames = FrameProvider(seq, features, conf.registration, objects=objects, dense_points=refined_points(conf))
     store = PairStore(
         cache,
         registration_key(conf.features, conf.registration, object_source_key(conf, objects), calibration_key(seq)),
