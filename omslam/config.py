@@ -245,11 +245,13 @@ class GraphConfig:
     refine_kernel_k: float = 4.685  # Tukey's usual width (95 % efficiency); Huber's is 1.345
     refine_iterations: int = 50
     # A solve stops where an iteration lowers the error by less than this share of it (GTSAM's
-    # relative error tolerance). Past the first few iterations each lowers it by a few 1e-5: at
-    # GTSAM's 1e-5 the refinement took 1.8-2.5 times the iterations of 1e-4 and up to 1.7 times as
-    # long, for ATE within 0.014 cm on ten sequences; at 1e-3 up to 0.07 cm worse (BENCHMARKS.md,
-    # session 20).
-    refine_tolerance: float = 1e-4
+    # relative error tolerance, its default). Past the first few iterations each lowers it by a few
+    # 1e-5, and those iterations still move the poses: at 1e-4 the refinement needed 1.8-2.5 times
+    # fewer iterations and was up to 1.7 times as fast on 14 sequences, but cost up to 0.026 cm; the
+    # 1 Hz walk with ground-truth objects then lost to the pose graph (0.403 cm against 0.383;
+    # 0.377 at 1e-5). A fresh run of fr3_cabinet58 at stride 3 spends 1.5 of its 103 s in the
+    # refinement (BENCHMARKS.md, session 20).
+    refine_tolerance: float = 1e-5
     refine_min_observations: int = 20  # a keyframe with fewer keeps its pose-graph edges
     # Solves with refine_kernel at the pixel and depth noise re-estimated from the last solve's
     # residuals (robustly), so the sigmas above are only where the first solve starts. One: more drift on

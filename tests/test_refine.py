@@ -333,7 +333,7 @@ def test_the_weight_is_checked_once_more_on_the_tukey_solution(rng):
 def test_a_solve_stops_where_an_iteration_gains_less_than_the_tolerance(rng):
     """graph.refine_tolerance: a looser tolerance stops each solve sooner (fewer iterations in
     all); the default's poses are those of a far stricter one to a small part of the error that
-    1 px of noise leaves (measured: 47, 11 and 5 iterations; 0.012 cm apart, 0.21 cm off the truth)."""
+    1 px of noise leaves (measured: 47, 16 and 5 iterations; 0.004 cm apart, 0.21 cm off the truth)."""
     truth, pixels, depths = _scene(rng)
     n = len(truth)
     matches = _chain_matches(n)
@@ -344,11 +344,12 @@ def test_a_solve_stops_where_an_iteration_gains_less_than_the_tolerance(rng):
             make_pose(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.03, 3)) @ truth[k]
         )
     graph = GraphResult(perturbed, list(range(n)))
+    default = GraphConfig().refine_tolerance
     runs = {
         tol: refine(graph, build_tracks(matches), noisy, depths, K, [], set(), GraphConfig(refine_tolerance=tol))
-        for tol in (1e-7, 1e-4, 1e-1)
+        for tol in (1e-7, default, 1e-1)
     }
     iterations = {tol: stats.iterations for tol, (_, stats) in runs.items()}
-    assert iterations[1e-7] > iterations[1e-4] > iterations[1e-1], iterations
-    strict, default = runs[1e-7][0].poses, runs[GraphConfig().refine_tolerance][0].poses
-    assert _error_cm(default, strict) < 0.25 * _error_cm(strict, truth)
+    assert iterations[1e-7] > iterations[default] > iterations[1e-1], iterations
+    strict = runs[1e-7][0].poses
+    assert _error_cm(runs[default][0].poses, strict) < 0.25 * _error_cm(strict, truth)
