@@ -93,6 +93,8 @@ def _centred(parts: list[Part]) -> tuple[list[Part], np.ndarray]:
     return parts, hi - lo
 
 
+# Over 60 lines because it is a table: one branch per object class, its parts' sizes in metres;
+# split, the classes' proportions would no longer be read side by side.
 def build_object(cls: str, rng: np.random.Generator) -> tuple[list[Part], str]:
     """Primitive parts (canonical frame, y up, front towards +z) and the symmetry they have.
 
