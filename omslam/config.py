@@ -245,8 +245,8 @@ class GraphConfig:
     refine_kernel_k: float = 4.685  # Tukey's usual width (95 % efficiency); Huber's is 1.345
     refine_iterations: int = 50
     # A solve stops where an iteration lowers the error by less than this share of it (GTSAM's
-    # relative error tolerance, its default). Past the first few iterations each lowers it by a few
-    # 1e-5, and those iterations still move the poses: at 1e-4 the refinement needed 1.7-2.5 times
+    # relative error tolerance, its default). Past the first few iterations each lowers it by 1e-4
+    # of it or less, and those iterations still move the poses: at 1e-4 the refinement needed 1.7-2.5 times
     # fewer iterations and was up to 1.7 times as fast on 14 sequences, but cost up to 0.026 cm; the
     # 1 Hz walk with ground-truth objects then lost to the pose graph (0.403 cm against 0.383;
     # 0.377 at 1e-5). A fresh run of fr3_cabinet58 at stride 3 spends 1.5 of its 103 s in the

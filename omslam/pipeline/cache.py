@@ -146,8 +146,9 @@ class FrameProvider:
     """Frames of a sequence with their features and ICP clouds, decoded on demand and kept in a
     bounded LRU so memory stays flat over long sequences. With ``dense_points``, each frame's
     sample of that many points of its ICP cloud (``graph.dense.sampled``, for the refinement's
-    dense term) outlives the frame: about 0.1 MB a keyframe, where building the cloud again (the
-    depth decoded, Open3D's normals) took 0.1 s (BENCHMARKS.md, session 20)."""
+    dense term) outlives the frame: 0.07 MB a keyframe (with its k-d tree), where building the
+    cloud again (the depth decoded, Open3D's normals) took 0.01-0.02 s a keyframe on TUM frames and
+    0.13 s on synthetic ones (BENCHMARKS.md, sessions 19 and 20)."""
 
     def __init__(
         self,
