@@ -202,3 +202,23 @@ def test_a_prepared_keyframes_dense_sample_outlives_the_frame_cache(monkeypatch)
     assert np.array_equal(sample.normals, rebuilt.normals)
     monkeypatch.undo()
     assert len(kept.dense_sample(3, 200).points) == 200  # another count than was kept: built again
+
+
+def test_a_run_refines_over_the_samples_its_registration_kept(tmp_path, monkeypatch):
+    """pipeline.run wires the kept samples in: a fresh run of fr1_desk9 (every keyframe prepared
+    for its pairs) has its dense term without building any keyframe's ICP cloud a second time."""
+    from conftest import FR1
+
+    from omslam.config import preset
+    from omslam.data import open_sequence
+    from omslam.pipeline.cache import FrameProvider
+    from omslam.pipeline.run import run
+
+    def no_rebuild(*args, **kwargs):
+        raise AssertionError("the cloud was built again")
+
+    monkeypatch.setattr(FrameProvider, "cloud_of", no_rebuild)
+    conf = preset("tum")
+    conf.stride, conf.mesh, conf.features.extractor = 4, False, "sift"
+    result = run(conf, open_sequence(FR1), tmp_path / "r")
+    assert result.summary.refinement["dense_pairs"] > 0

@@ -48,6 +48,16 @@ def _chain_matches(n, points=400):
     return {(i, i + 1): np.column_stack([np.arange(points), np.arange(points)]) for i in range(n - 1)}
 
 
+def _perturbed(truth, rng):
+    """The pose graph's answer: every pose but the first off by a few centimetres and a degree."""
+    perturbed = truth.copy()
+    for k in range(1, len(truth)):
+        perturbed[k] = (
+            make_pose(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.03, 3)) @ truth[k]
+        )
+    return perturbed
+
+
 def _error_cm(poses, truth):
     return float(np.abs(poses[:, :3, 3] - truth[:, :3, 3]).max() * 100)
 
@@ -56,11 +66,7 @@ def test_refinement_pulls_perturbed_poses_back_to_the_truth(rng):
     truth, pixels, depths = _scene(rng)
     n = len(truth)
     matches = _chain_matches(n)
-    perturbed = truth.copy()
-    for k in range(1, n):  # the pose graph's answer, off by a few centimetres and a degree
-        perturbed[k] = (
-            make_pose(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.03, 3)) @ truth[k]
-        )
+    perturbed = _perturbed(truth, rng)
     graph = GraphResult(perturbed, list(range(n)))
     out, stats = refine(graph, build_tracks(matches), pixels, depths, K, [], set(), GraphConfig())
     assert _error_cm(perturbed, truth) > 3
@@ -338,12 +344,7 @@ def test_a_solve_stops_where_an_iteration_gains_less_than_the_tolerance(rng):
     n = len(truth)
     matches = _chain_matches(n)
     noisy = {k: uv + rng.normal(0, 1.0, uv.shape) for k, uv in pixels.items()}
-    perturbed = truth.copy()
-    for k in range(1, n):
-        perturbed[k] = (
-            make_pose(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.03, 3)) @ truth[k]
-        )
-    graph = GraphResult(perturbed, list(range(n)))
+    graph = GraphResult(_perturbed(truth, rng), list(range(n)))
     default = GraphConfig().refine_tolerance
     runs = {
         tol: refine(graph, build_tracks(matches), noisy, depths, K, [], set(), GraphConfig(refine_tolerance=tol))

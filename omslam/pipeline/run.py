@@ -383,7 +383,7 @@ def refine_globally(
     accepted = sorted(p for p, d in decisions.items() if d.accepted and p[0] in inside and p[1] in inside)
     matches = {p: np.asarray(results[p].keypoint_pairs, int).reshape(-1, 2) for p in accepted}
     edges = [edge_of(decisions[p], results[p], conf.graph) for p in accepted]
-    dense = conf.graph.refine_dense_points
+    dense = refined_points(conf)
     pixels, depths = {}, {}
     clouds: dict[int, DenseCloud] | None = {} if dense > 0 else None
     for k in graph.frames:  # each keyframe's depth decoded once, for its keypoints and its cloud
@@ -499,8 +499,26 @@ def _timed(timings: dict, name: str):
     timings[name] = time.perf_counter() - t0
 
 
-# Over 60 lines because it is the wiring: each stage once, in order, each timed, with nothing but
-# the passing of results between them; split, the order of the stages would no longer be read in one place.
+def pair_registrar(conf: RunConfig, seq: Sequence, cache: Path, objects) -> PairRegistrar:
+    """The run's registrar: its frames (keeping the dense term's samples, ``refined_points``) and the
+    feature and pair caches in ``cache``, keyed by every setting that changes a pair's result."""
+    frames = FrameProvider(
+        seq, FeatureStore(cache, conf.features), conf.registration, objects=objects, dense_points=refined_points(conf)
+    )
+    key = registration_key(conf.features, conf.registration, object_source_key(conf, objects), calibration_key(seq))
+    return PairRegistrar(frames, PairStore(cache, key), conf.features, conf.registration)
+
+
+def segment_summaries(seq: Sequence, apart: list[Segment]) -> list[dict]:
+    """``summary.segments``: each segment's keyframe names, edge count and refinement."""
+    return [
+        {"keyframes": [seq.records[k].name for k in s.graph.frames], "edges": s.edges, "refinement": s.refinement}
+        for s in apart
+    ]
+
+
+# The wiring: each stage once, in order, each timed, with nothing but the passing of results
+# between them.
 def run(
     conf: RunConfig,
     sequence: Sequence,
@@ -521,13 +539,8 @@ def run(
     from ..objects.sources import source_for
 
     objects = source_for(conf.objects, seq, out / "objects")
-    features = FeatureStore(cache, conf.features)
-    frames = FrameProvider(seq, features, conf.registration, objects=objects, dense_points=refined_points(conf))
-    store = PairStore(
-        cache,
-        registration_key(conf.features, conf.registration, object_source_key(conf, objects), calibration_key(seq)),
-    )
-    reg = PairRegistrar(frames, store, conf.features, conf.registration)
+    reg = pair_registrar(conf, seq, cache, objects)
+    frames = reg.frames
 
     with _timed(timings, "features"):
         descriptors = extract_features(frames, progress)
@@ -561,10 +574,7 @@ def run(
     with _timed(timings, "segments"):
         apart, decisions = segments_apart(seq, resolution, decisions, reg.results, frames, conf)
     count(summary, seq, reg, decisions, graph.frames)
-    summary.segments = [
-        {"keyframes": [seq.records[k].name for k in s.graph.frames], "edges": s.edges, "refinement": s.refinement}
-        for s in apart
-    ]
+    summary.segments = segment_summaries(seq, apart)
     summary.odometry_failed, summary.loop_candidates = len(failed), len(candidates)
     trajectory = Trajectory.from_poses(seq.timestamps[graph.frames], graph.poses)
     return RunResult(conf, seq, sequence, trajectory, reg.results, decisions, graph, summary, t_start, apart)
