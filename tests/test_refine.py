@@ -5,6 +5,7 @@ import dataclasses
 import functools
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from omslam.config import GraphConfig
@@ -231,6 +232,59 @@ def test_the_demo_is_refined_and_no_refine_reruns_it_from_its_cache(demo_run, tm
         pair = json.loads(entry.read_text())
         if pair["success"]:
             assert len(pair["keypoint_pairs"]) == pair["inliers"]["keypoints"] > 0, entry.name
+
+
+def test_a_rerun_reads_its_refinement_from_the_cache_and_refines_again_when_anything_it_read_changed(
+    demo_run, tmp_path, monkeypatch
+):
+    """A rerun of the demo's folder reads every pair from the cache, and so its refinement too: it
+    must not solve (the solver here fails the test if called), and the trajectory is the demo's to
+    the byte. A damaged entry is named and solved again, to the same trajectory; a changed
+    refinement setting solves again, to another."""
+    import json
+    import shutil
+
+    from conftest import FR1
+    from typer.testing import CliRunner
+
+    import omslam.pipeline.run as run_mod
+    from omslam.cli import app
+    from omslam.errors import CacheWarning
+
+    src, _ = demo_run
+    out = tmp_path / "again"
+    shutil.copytree(src, out)
+    args = ["run", str(FR1), "--stride", "2", "--no-mesh", "--out", str(out)]
+    real = run_mod.refine
+
+    def not_solving(*a, **kw):
+        raise AssertionError("refined again")
+
+    monkeypatch.setattr(run_mod, "refine", not_solving)
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "(from cache)" in res.output
+    first = json.loads((src / "report.json").read_text())["summary"]["refinement"]
+    again = json.loads((out / "report.json").read_text())["summary"]["refinement"]
+    assert again == {**first, "from_cache": True} and first["from_cache"] is False
+    assert (out / "trajectory.txt").read_bytes() == (src / "trajectory.txt").read_bytes()
+
+    monkeypatch.setattr(run_mod, "refine", real)
+    (entry,) = (out / "cache" / "refined").glob("*.npz")
+    entry.write_bytes(entry.read_bytes()[:200])  # a kill in the middle of someone else's copy
+    with pytest.warns(CacheWarning, match="does not load; refined again") as caught:
+        assert CliRunner().invoke(app, args).exit_code == 0
+    assert str(entry) in str(caught[0].message)
+    assert json.loads((out / "report.json").read_text())["summary"]["refinement"]["from_cache"] is False
+    assert (out / "trajectory.txt").read_bytes() == (src / "trajectory.txt").read_bytes()
+
+    changed = tmp_path / "c.yaml"
+    changed.write_text("graph:\n  refine_pixel_sigma: 2.0\n")
+    assert CliRunner().invoke(app, [*args, "--config", str(changed)]).exit_code == 0
+    summary = json.loads((out / "report.json").read_text())["summary"]
+    assert summary["pairs_cached"] == summary["pairs_tried"] and summary["refinement"]["from_cache"] is False
+    assert (out / "trajectory.txt").read_bytes() != (src / "trajectory.txt").read_bytes()
+    assert len(list((out / "cache" / "refined").glob("*.npz"))) == 2
 
 
 def test_noise_estimate_recovers_pixel_and_disparity_noise_despite_outliers(rng):

@@ -2,6 +2,7 @@
 
 Features: ``<cache>/features/<feature key>/<frame name>.npz``.
 Pairs: ``<cache>/pairs/<registration key>/<frame i>-<frame j>-<context>.json``.
+Refinements: ``<cache>/refined/<digest of everything the refinement read>.npz``.
 Keys hash the configuration that determines the content, so a changed setting never reuses
 stale results. Files are written atomically: an interrupted write leaves no entry.
 """
@@ -14,7 +15,7 @@ import warnings
 import zipfile
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, fields, is_dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,8 @@ from ..registration.pairwise import FrameData, PairResult, prepare_frame, regist
 # keypoint matches behind the pose), so a cache written by an older omslam is never read as if it
 # held the new fields.
 PAIR_FORMAT = 3
+# The same for a cached refinement (poses, keyframes and the Refinement's fields).
+REFINED_FORMAT = 1
 
 
 def data_cache(cache: Path, seq: Sequence) -> Path:
@@ -136,6 +139,86 @@ class PairStore:
         p = self.path(a, b, context)
         if p is not None:
             write_json(p, r.to_dict())
+
+
+def inputs_digest(*parts) -> str:
+    """A digest of ``parts``: arrays (dtype, shape and bytes), numbers, strings, and the lists,
+    tuples, dicts and dataclasses (their init fields) of them. Equal for equal values only: a float
+    that differs in its last bit gives another digest."""
+    h = hashlib.sha1()
+
+    def feed(x) -> None:
+        if isinstance(x, np.ndarray):
+            h.update(f"array {x.dtype.str} {x.shape}:".encode())
+            h.update(np.ascontiguousarray(x).tobytes())
+        elif is_dataclass(x) and not isinstance(x, type):
+            h.update(f"{type(x).__name__}(".encode())
+            for f in fields(x):
+                if f.init:
+                    h.update(f"{f.name}=".encode())
+                    feed(getattr(x, f.name))
+            h.update(b")")
+        elif isinstance(x, dict):
+            h.update(f"dict {len(x)}:".encode())
+            for k in sorted(x, key=repr):
+                feed(k)
+                feed(x[k])
+        elif isinstance(x, (list, tuple)):
+            h.update(f"{type(x).__name__} {len(x)}:".encode())
+            for v in x:
+                feed(v)
+        elif x is None or isinstance(x, (bool, int, float, str, np.generic)):
+            h.update(f"{type(x).__name__} {x!r};".encode())
+        else:
+            raise TypeError(f"inputs_digest: cannot digest a {type(x).__name__}")
+
+    for part in parts:
+        feed(part)
+    return h.hexdigest()[:16]
+
+
+class RefinementStore:
+    """Refined poses by the digest of everything the refinement read (``inputs_digest``): a rerun
+    whose pose graph, keypoint tracks, depths, dense samples and graph settings are the same reads
+    the poses back instead of solving again (on 200 keyframes, a minute and more). ``hits`` counts
+    the entries read."""
+
+    def __init__(self, root: Path | None):
+        self.dir = None if root is None else Path(root) / "refined"
+        self.hits = 0
+
+    def path(self, key: str) -> Path | None:
+        return None if self.dir is None else self.dir / f"{key}.npz"
+
+    def get(self, key: str) -> tuple[np.ndarray, list[int], dict] | None:
+        """(poses [M x 4 x 4], keyframes [M], the Refinement's fields) stored under ``key``, or None."""
+        p = self.path(key)
+        if p is None or not p.is_file():
+            return None
+        try:
+            with np.load(p) as d:
+                if int(d["format"]) != REFINED_FORMAT:
+                    return None
+                found = d["poses"].astype(float), [int(k) for k in d["frames"]], json.loads(str(d["stats"]))
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            warnings.warn(f"{p}: cache entry does not load; refined again", CacheWarning, stacklevel=2)
+            return None
+        self.hits += 1
+        return found
+
+    def put(self, key: str, poses: np.ndarray, frames: list[int], stats: dict) -> None:
+        p = self.path(key)
+        if p is None:
+            return
+        with atomic_path(p) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(
+                    fh,
+                    format=REFINED_FORMAT,
+                    poses=np.asarray(poses, float),
+                    frames=np.asarray(frames, int),
+                    stats=json.dumps(stats),
+                )
 
 
 def _sample(cloud, count: int) -> DenseCloud:

@@ -254,8 +254,8 @@ def summary_rows(s: RunSummary) -> list[tuple[str, str]]:
         )
         if r.get("dense_pairs"):
             text += f", {r['dense_pairs']} dense point pairs ({1000 * r['dense_sigma']:.1f} mm noise)"
-        rows.insert(
-            -1, ("global refinement", f"failed, the pose graph's poses kept: {r['failed']}" if r["failed"] else text)
-        )
+        if r["failed"]:
+            text = f"failed, the pose graph's poses kept: {r['failed']}"
+        rows.insert(-1, ("global refinement", text + (" (from cache)" if r.get("from_cache") else "")))
     rows += [(f"time {k}", f"{v:.1f} s") for k, v in s.timings.items()]
     return rows

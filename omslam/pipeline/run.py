@@ -48,7 +48,7 @@ from ..graph.pairs import (
     screened_order,
 )
 from ..graph.posegraph import Edge, GraphResult, optimize
-from ..graph.refine import Refinement, build_tracks, refine
+from ..graph.refine import build_tracks, refine
 from ..registration.lifting import depth_at, within_range
 from ..registration.pairwise import PairResult
 from ..registration.verify import Projection, check_pose
@@ -58,7 +58,9 @@ from .cache import (
     FeatureStore,
     FrameProvider,
     PairStore,
+    RefinementStore,
     calibration_key,
+    inputs_digest,
     object_source_key,
     predict_objects,
     registered,
@@ -86,7 +88,8 @@ class RunSummary:
     loops_skipped: int = 0  # candidates not registered: their keyframe had graph.loop_enough already
     loops_kept: int = 0
     loops_rejected: dict = field(default_factory=dict)
-    refinement: dict | None = None  # graph.refine.Refinement of the global refinement (None: off)
+    # graph.refine.Refinement of the global refinement and from_cache (None: off)
+    refinement: dict | None = None
     ate_rmse_m: float | None = None
     ate_count: int = 0
     ate_missing: str = "no ground truth"  # why ate_rmse_m is None (e.g. too few registered poses)
@@ -125,7 +128,7 @@ class Segment:
     graph: GraphResult  # poses in the frame of its first keyframe
     trajectory: Trajectory
     edges: int  # the edges its poses were optimized over
-    refinement: dict | None = None  # graph.refine.Refinement of its global refinement (None: off)
+    refinement: dict | None = None  # as RunSummary.refinement, of its own refinement
 
 
 def select_keyframes(seq: Sequence, conf: RunConfig) -> Sequence:
@@ -373,12 +376,15 @@ def refine_globally(
     results: dict[Pair, PairResult],
     frames: FrameProvider,
     conf: RunConfig,
+    store: RefinementStore,
     progress: ProgressLike = NO_PROGRESS,
-) -> tuple[GraphResult, Refinement]:
+) -> tuple[GraphResult, dict]:
     """The pose graph's poses refined over the keypoint matches of every accepted edge between
     registered keyframes and, with ``graph.refine_dense_points``, over their ICP clouds' depth
     (``graph.refine``, ``graph.refine.refine``); ``progress`` counts its solves (on 200 keyframes,
-    a minute and more)."""
+    a minute and more). Read from ``store`` where everything the solves would read is as before.
+    Returns the refined graph and the report's refinement: the ``Refinement``'s fields and
+    ``from_cache``."""
     inside = set(graph.frames)
     accepted = sorted(p for p, d in decisions.items() if d.accepted and p[0] in inside and p[1] in inside)
     matches = {p: np.asarray(results[p].keypoint_pairs, int).reshape(-1, 2) for p in accepted}
@@ -396,15 +402,30 @@ def refine_globally(
     matched = {p for p in accepted if len(matches[p])}
     solves = 1 + conf.graph.refine_weight_rounds + conf.graph.refine_noise_rounds + 1  # graph.refine._solve
     task = progress.add_task("global refinement", total=solves)
+    graph_in = (graph.poses, graph.frames, graph.weights)
+    key = inputs_digest(graph_in, matches, pixels, depths, K, edges, sorted(matched), asdict(conf.graph), clouds)
+    cached = store.get(key)
+    if cached is not None:
+        poses, keyframes, stats = cached
+        progress.advance(task, solves)
+        return _with_poses(graph, poses, keyframes), {**stats, "from_cache": True}
     done = []
 
     def solved() -> None:
         done.append(1)
         progress.advance(task)
 
-    refined = refine(graph, build_tracks(matches), pixels, depths, K, edges, matched, conf.graph, solved, clouds)
+    tracks = build_tracks(matches)
+    refined, refinement = refine(graph, tracks, pixels, depths, K, edges, matched, conf.graph, solved, clouds)
     progress.advance(task, solves - len(done))  # the weight rounds stop once the weight settles
-    return refined
+    stats = asdict(refinement)
+    store.put(key, refined.poses, refined.frames, stats)
+    return refined, {**stats, "from_cache": False}
+
+
+def _with_poses(graph: GraphResult, poses: np.ndarray, frames: list[int]) -> GraphResult:
+    """``graph`` (its weights and factor graph: pose_graph.g2o is the pose graph) at other poses."""
+    return GraphResult(poses, frames, graph.weights, graph.iterations, graph.graph, graph.values)
 
 
 def optimize_segments(
@@ -448,6 +469,7 @@ def segments_apart(
     results: dict[Pair, PairResult],
     frames: FrameProvider,
     conf: RunConfig,
+    store: RefinementStore,
 ) -> tuple[list[Segment], dict[Pair, EdgeDecision]]:
     """``optimize_segments`` as ``Segment``s of the keyframes ``seq``, refined as the trajectory is
     (``graph.refine``), and the decisions (none, and the decisions as given, with
@@ -457,8 +479,7 @@ def segments_apart(
     stats: dict[int, dict] = {}
 
     def refined(graph: GraphResult, decided: dict[Pair, EdgeDecision]) -> GraphResult:
-        graph, refinement = refine_globally(graph, decided, results, frames, conf)
-        stats[graph.frames[0]] = asdict(refinement)
+        graph, stats[graph.frames[0]] = refine_globally(graph, decided, results, frames, conf, store)
         return graph
 
     graphs, decisions = optimize_segments(
@@ -540,7 +561,7 @@ def run(
 
     objects = source_for(conf.objects, seq, out / "objects")
     reg = pair_registrar(conf, seq, cache, objects)
-    frames = reg.frames
+    frames, refined = reg.frames, RefinementStore(cache)
 
     with _timed(timings, "features"):
         descriptors = extract_features(frames, progress)
@@ -569,10 +590,9 @@ def run(
         graph, decisions = optimize_registered(resolution, reg.results, conf.graph)
     if conf.graph.refine:
         with _timed(timings, "refine"):
-            graph, refinement = refine_globally(graph, decisions, reg.results, frames, conf, progress)
-        summary.refinement = asdict(refinement)
+            graph, summary.refinement = refine_globally(graph, decisions, reg.results, frames, conf, refined, progress)
     with _timed(timings, "segments"):
-        apart, decisions = segments_apart(seq, resolution, decisions, reg.results, frames, conf)
+        apart, decisions = segments_apart(seq, resolution, decisions, reg.results, frames, conf, refined)
     count(summary, seq, reg, decisions, graph.frames)
     summary.segments = segment_summaries(seq, apart)
     summary.odometry_failed, summary.loop_candidates = len(failed), len(candidates)
