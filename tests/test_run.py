@@ -51,6 +51,7 @@ def sift_conf(stride=2):
     conf = preset("tum")
     conf.stride = stride
     conf.features.extractor = "sift"
+    conf.mesh = False  # these tests read trajectories and caches (the mesh: test_end_to_end_fr1_desk9_aliked)
     return conf
 
 
