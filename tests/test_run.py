@@ -47,6 +47,11 @@ def assert_starts_afresh(conf, seq, out, elsewhere, warning):
     np.testing.assert_array_equal(again.trajectory.poses(), run(conf, seq, elsewhere).trajectory.poses())
 
 
+# A run of two keyframes (one pair), for the tests of what the command does with its folder and
+# its text rather than of what it computes.
+SMALL_RUN = ["--stride", "4", "--max-frames", "2", "--matcher", "sift", "--no-mesh"]
+
+
 def sift_conf(stride=2):
     conf = preset("tum")
     conf.stride = stride
@@ -290,7 +295,7 @@ def test_a_folder_omslam_did_not_make_is_refused(tmp_path):
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "trajectory.txt").write_text("my own trajectory\n")
-    args = ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--no-mesh", "--out", str(mine)]
+    args = ["run", str(FR1), *SMALL_RUN, "--out", str(mine)]
     res = runner.invoke(app, args)
     assert res.exit_code == 2 and "not an omslam run folder" in res.output and "--force" in res.output
     assert (mine / "trajectory.txt").read_text() == "my own trajectory\n" and sorted(os.listdir(mine)) == [
@@ -302,10 +307,10 @@ def test_a_folder_omslam_did_not_make_is_refused(tmp_path):
 
 def test_a_failed_rerun_leaves_no_stale_results(tmp_path):
     out = tmp_path / "r"
-    args = ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--no-mesh", "--out", str(out)]
+    args = ["run", str(FR1), "--stride", "4", "--matcher", "sift", "--no-mesh", "--out", str(out)]
     assert runner.invoke(app, args).exit_code == 0
     record = json.loads((out / "run.json").read_text())
-    assert record["status"] == "complete" and "report.json" in record["outputs"] and record["keyframes"] == 5
+    assert record["status"] == "complete" and "report.json" in record["outputs"] and record["keyframes"] == 3
     res = runner.invoke(app, [*args, "--objects", "gt"])  # fails after the run started: no object truth here
     assert res.exit_code == 2
     record = json.loads((out / "run.json").read_text())
@@ -317,7 +322,7 @@ def test_a_failed_rerun_leaves_no_stale_results(tmp_path):
 def test_user_text_is_printed_literally(tmp_path):
     """Brackets in a path are not terminal markup: they are printed, not swallowed or parsed."""
     out = tmp_path / "[bold]run[/]"
-    res = runner.invoke(app, ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--no-mesh", "--out", str(out)])
+    res = runner.invoke(app, ["run", str(FR1), *SMALL_RUN, "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert "[bold]run[/]" in "".join(res.output.split())  # the table title wraps the long path
     res = runner.invoke(app, ["run", str(tmp_path / "missing[/]x"), "--out", str(out)])
@@ -391,7 +396,7 @@ def test_the_joins_free_space_check_reads_the_keyframes_depth():
 
 def test_a_run_too_short_for_an_ate_says_why_not_that_there_is_no_ground_truth(tmp_path):
     out = tmp_path / "r"
-    args = ["run", str(FR1), "--stride", "4", "--max-frames", "2", "--matcher", "sift", "--no-mesh", "--out", str(out)]
+    args = ["run", str(FR1), *SMALL_RUN, "--out", str(out)]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     summary = json.loads((out / "report.json").read_text())["summary"]
