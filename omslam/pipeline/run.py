@@ -408,7 +408,8 @@ def refine_globally(
     if cached is not None:
         poses, keyframes, stats = cached
         progress.advance(task, solves)
-        return _with_poses(graph, poses, keyframes), {**stats, "from_cache": True}
+        # the pose graph's weights and factor graph stay, as refine leaves them (pose_graph.g2o)
+        return replace(graph, poses=poses, frames=keyframes), {**stats, "from_cache": True}
     done = []
 
     def solved() -> None:
@@ -421,11 +422,6 @@ def refine_globally(
     stats = asdict(refinement)
     store.put(key, refined.poses, refined.frames, stats)
     return refined, {**stats, "from_cache": False}
-
-
-def _with_poses(graph: GraphResult, poses: np.ndarray, frames: list[int]) -> GraphResult:
-    """``graph`` (its weights and factor graph: pose_graph.g2o is the pose graph) at other poses."""
-    return GraphResult(poses, frames, graph.weights, graph.iterations, graph.graph, graph.values)
 
 
 def optimize_segments(
@@ -479,7 +475,8 @@ def segments_apart(
     stats: dict[int, dict] = {}
 
     def refined(graph: GraphResult, decided: dict[Pair, EdgeDecision]) -> GraphResult:
-        graph, stats[graph.frames[0]] = refine_globally(graph, decided, results, frames, conf, store)
+        graph, refinement = refine_globally(graph, decided, results, frames, conf, store)
+        stats[graph.frames[0]] = refinement
         return graph
 
     graphs, decisions = optimize_segments(
