@@ -558,7 +558,7 @@ def run(
 
     objects = source_for(conf.objects, seq, out / "objects")
     reg = pair_registrar(conf, seq, cache, objects)
-    frames, refined = reg.frames, RefinementStore(cache)
+    frames, refinements = reg.frames, RefinementStore(cache)
 
     with _timed(timings, "features"):
         descriptors = extract_features(frames, progress)
@@ -587,9 +587,11 @@ def run(
         graph, decisions = optimize_registered(resolution, reg.results, conf.graph)
     if conf.graph.refine:
         with _timed(timings, "refine"):
-            graph, summary.refinement = refine_globally(graph, decisions, reg.results, frames, conf, refined, progress)
+            graph, summary.refinement = refine_globally(
+                graph, decisions, reg.results, frames, conf, refinements, progress
+            )
     with _timed(timings, "segments"):
-        apart, decisions = segments_apart(seq, resolution, decisions, reg.results, frames, conf, refined)
+        apart, decisions = segments_apart(seq, resolution, decisions, reg.results, frames, conf, refinements)
     count(summary, seq, reg, decisions, graph.frames)
     summary.segments = segment_summaries(seq, apart)
     summary.odometry_failed, summary.loop_candidates = len(failed), len(candidates)
