@@ -360,7 +360,7 @@ def run_cmd(
     segments/: verified keyframes that nothing links to the trajectory, each on its own).
 
     Example: omslam run rgbd_dataset_freiburg1_desk --stride 30
-    A rerun with the same --out reuses cached features and pair results (resume after a kill).
+    A rerun with the same --out reuses cached features, pair results and refined poses (resume after a kill).
     """
 
     conf = build_config(
