@@ -166,6 +166,16 @@ class GraphConfig:
     information_scale: float = 1.0
     bridge_gap: int = 2  # a failed odometry pair is bridged by trying frames up to this far ahead
     relocalization_pairs: int = 20  # a keyframe no verified edge reaches is tried against this many more
+    # A relocalization must carry at least this much evidence (keypoint inliers, an object as
+    # edge_object_inliers) to be an edge at all: it is the best of up to relocalization_pairs tries,
+    # and among that many a symmetric room or object gives a wrong pose on a handful of matches, a
+    # few more than the 5 a pose needs. fr3_cabinet58 at stride 1 with SIFT: all 11
+    # relocalizations (5-6 inliers) saw the cabinet from its other side, and two of them joined the
+    # sequence's halves so (125 cm over 39 keyframes; refused, 1.29 cm over 33 and a segment of
+    # 17). At 20 the synthetic 0.5 Hz walk also refused two right ones of 13 and 18 inliers, whose
+    # wrong ones (7-25 inliers) the joins' rules refuse (BENCHMARKS.md, session 22). 0: a
+    # relocalization is an edge as a loop closure is.
+    relocalization_min_inliers: int = 10
     # Chains that no verified edge links to the registered keyframes (the largest chain), of two
     # keyframes or more, are each optimized as a segment of their own (segments/segment-K.txt, in
     # its first keyframe's frame): a capture paused and resumed elsewhere, or a room walked at

@@ -1,6 +1,8 @@
 """Edge decisions on constructed registrations: the gate's fitness-vs-overlap rule and the joins
 between chains (agreement, a weak single edge, two placements)."""
 
+from dataclasses import replace
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -32,10 +34,11 @@ def _odometry(P, ks, inliers=100):
     }
 
 
-def _case(loops, n=6, inliers=50, conf=None, free_space=None):
+def _case(loops, n=6, inliers=50, conf=None, free_space=None, kinds=None):
     """A chain 0..n-2 of odometry edges, keyframe n-1 reached only by ``loops``: pair -> T_ij;
     ``inliers`` for all of them, or a dict pair -> inliers; ``free_space``: pair -> the share of
-    points its pose puts in the other frame's free space (0 where not given)."""
+    points its pose puts in the other frame's free space (0 where not given); ``kinds``: pair ->
+    the kind the run gave it (relocalization), where not a loop closure."""
     P = _poses(n)
     results = _odometry(P, range(n - 2))
     results[(n - 2, n - 1)] = PairResult(n - 2, n - 1, np.eye(4), False, "no matches")
@@ -44,7 +47,7 @@ def _case(loops, n=6, inliers=50, conf=None, free_space=None):
         fs = (free_space or {}).get((i, j), 0.0)
         results[(i, j)] = PairResult(i, j, T, True, inliers={"keypoints": count}, free_space=fs)
     conf = conf or GraphConfig(min_fitness_ratio=0)
-    gated = {p: gate(p[0], p[1], r, conf) for p, r in results.items()}
+    gated = {p: gate(p[0], p[1], r, conf, (kinds or {}).get(p)) for p, r in results.items()}
     return P, resolve(n, results, gated, conf)
 
 
@@ -99,6 +102,35 @@ def test_one_weak_edge_does_not_join_but_one_strong_edge_does():
     assert 5 not in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN_UNVERIFIED
     _, res = _case(weak, inliers=60)
     assert 5 in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN
+
+
+def test_a_weak_relocalization_is_no_edge_and_joins_nothing_with_the_edge_it_agrees_with():
+    """fr3_cabinet58 at stride 1 with SIFT: a loop closure of 6 inliers saw the cabinet from its
+    other side, too weak to join alone; relocalization, trying the frame against many others, found
+    another such pose of 6 inliers that agreed with it, and the two joined the sequence's halves
+    that way. A relocalization needs ``relocalization_min_inliers`` (an object counting as
+    ``edge_object_inliers``); 0 takes it as a loop closure, and the flip joins."""
+    P = _poses(6)
+    flipped = {(2, 5): relative(P[2], P[5]) @ FLIP, (1, 5): relative(P[1], P[5]) @ FLIP}
+    kinds = {(1, 5): "relocalization"}
+    no_step = {"min_fitness_ratio": 0, "join_step_factor": 0}  # the flip is left to this rule alone
+    _, res = _case(flipped, inliers=6, kinds=kinds, conf=GraphConfig(**no_step, relocalization_min_inliers=0))
+    assert 5 in res.registered and all(res.decisions[p].rule is Rule.JOIN for p in flipped)
+    _, res = _case(flipped, inliers=6, kinds=kinds, conf=GraphConfig(**no_step))
+    assert 5 not in res.registered
+    d = res.decisions[(1, 5)]
+    assert d.rule is Rule.RELOCALIZATION_WEAK and not d.accepted and d.kind == "relocalization"
+    assert "relocalization with 6 inliers, under the 10" in d.message
+    assert res.decisions[(2, 5)].rule is Rule.JOIN_UNVERIFIED
+    # a strong relocalization, or a weak one that matched an object, is an edge and joins alone
+    right = {(1, 5): relative(P[1], P[5])}
+    _, res = _case(right, inliers=25, kinds=kinds)
+    assert 5 in res.registered and res.decisions[(1, 5)].rule is Rule.JOIN
+    conf = GraphConfig(min_fitness_ratio=0)
+    with_object = PairResult(1, 5, right[(1, 5)], True, inliers={"keypoints": 6}, objects=[object()])
+    assert gate(1, 5, with_object, conf, "relocalization").accepted
+    assert not gate(1, 5, replace(with_object, objects=[]), conf, "relocalization").accepted
+    assert gate(1, 5, replace(with_object, objects=[]), conf).accepted  # as a loop closure
 
 
 def _bridged(bridge_inliers: int, wrong: bool = True, loops: bool = True, conf: GraphConfig | None = None, check=None):

@@ -33,6 +33,7 @@ class Rule(StrEnum):
     JOIN_CONTESTED = "the edges joining two chains mostly disagree"
     JOIN_CONTRADICTED = "free space contradicts a join"
     JOIN_STEP = "a join's step between consecutive keyframes"
+    RELOCALIZATION_WEAK = "a relocalization too weak for its many tries"
     OBJECT_FILTER = "object filter"
     TRANSLATION_FILTER = "translation filter"
     LOOP_CERTAIN = "loop closure certain"
@@ -94,12 +95,17 @@ def object_filter(r: PairResult, conf: GraphConfig) -> str | None:
 
 
 def gate(i: int, j: int, r: PairResult, conf: GraphConfig, kind: str | None = None) -> EdgeDecision:
-    """What one registration says on its own: failed, or an edge (certain or robust) unless ICP's
-    fitness falls short of the overlap the pose predicts or a paper filter rejects it."""
+    """What one registration says on its own: failed, or an edge (certain or robust) unless it is
+    a relocalization under ``relocalization_min_inliers``, ICP's fitness falls short of the overlap
+    the pose predicts, or a paper filter rejects it."""
     consecutive = j == i + 1
     kind = kind or ("odometry" if consecutive else "loop")
     if not r.success:
         return EdgeDecision(i, j, kind, False, False, Rule.REGISTRATION_FAILED, f"registration failed: {r.reason}")
+    if kind == "relocalization" and edge_evidence(r, conf) < conf.relocalization_min_inliers:
+        weak = conf.relocalization_min_inliers
+        message = f"relocalization with {edge_evidence(r, conf)} inliers, under the {weak} one of many tries needs"
+        return EdgeDecision(i, j, kind, False, False, Rule.RELOCALIZATION_WEAK, message)
     t = r.translation
     if consecutive:
         if t > conf.odometry_uncertain_above:
