@@ -100,6 +100,7 @@ def test_one_weak_edge_does_not_join_but_one_strong_edge_does():
     weak = {(2, 5): relative(P[2], P[5])}
     _, res = _case(weak, inliers=6)
     assert 5 not in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN_UNVERIFIED
+    assert res.decisions[(2, 5)].message.endswith("agrees with 2-5, of 6 inliers (alone: 20 needed)")
     _, res = _case(weak, inliers=60)
     assert 5 in res.registered and res.decisions[(2, 5)].rule is Rule.JOIN
 

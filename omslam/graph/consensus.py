@@ -516,8 +516,12 @@ def _best_join(
         total = evidence([p for p in group if p not in found.near], results, conf)
         lone = agree[0] if len(agree) == 1 else None
         if lone and decisions[lone].kind != "odometry" and support < conf.join_single_min_inliers:
-            weak = conf.join_single_min_inliers
-            why = f"no other edge between its two chains agrees, and it has under {weak} inliers"
+            # Every edge of the group gets this message, a strong one that disagrees with the lone
+            # edge too: it names the edge whose inliers fall short.
+            i, j, weak = *lone, conf.join_single_min_inliers
+            why = (
+                f"no other edge between its two chains agrees with {i}-{j}, of {support} inliers (alone: {weak} needed)"
+            )
             unjoined.update({p: (Rule.JOIN_UNVERIFIED, why) for p in group})
         elif ambiguous(agree, rival, results, conf):
             why = f"its two chains are joined two ways ({len(agree)} and {len(rival)} edges agree)"
