@@ -121,9 +121,9 @@ def test_a_weak_relocalization_is_no_edge_and_joins_nothing_with_the_edge_it_agr
     assert 5 not in res.registered
     d = res.decisions[(1, 5)]
     assert d.rule is Rule.RELOCALIZATION_WEAK and not d.accepted and d.kind == "relocalization"
-    assert "relocalization with 6 inliers, under the 10" in d.message
+    assert d.message == "a relocalization of 6 inliers: the best of many tries needs 10"
     assert res.decisions[(2, 5)].rule is Rule.JOIN_UNVERIFIED
-    # a strong relocalization, or a weak one that matched an object, is an edge and joins alone
+    # a strong relocalization is an edge and joins alone; a matched object counts as 20 inliers
     right = {(1, 5): relative(P[1], P[5])}
     _, res = _case(right, inliers=25, kinds=kinds)
     assert 5 in res.registered and res.decisions[(1, 5)].rule is Rule.JOIN

@@ -102,9 +102,9 @@ def gate(i: int, j: int, r: PairResult, conf: GraphConfig, kind: str | None = No
     kind = kind or ("odometry" if consecutive else "loop")
     if not r.success:
         return EdgeDecision(i, j, kind, False, False, Rule.REGISTRATION_FAILED, f"registration failed: {r.reason}")
-    if kind == "relocalization" and edge_evidence(r, conf) < conf.relocalization_min_inliers:
-        weak = conf.relocalization_min_inliers
-        message = f"relocalization with {edge_evidence(r, conf)} inliers, under the {weak} one of many tries needs"
+    if kind == "relocalization" and (found := edge_evidence(r, conf)) < conf.relocalization_min_inliers:
+        needed = conf.relocalization_min_inliers
+        message = f"a relocalization of {found} inliers: the best of many tries needs {needed}"
         return EdgeDecision(i, j, kind, False, False, Rule.RELOCALIZATION_WEAK, message)
     t = r.translation
     if consecutive:
