@@ -172,9 +172,9 @@ class GraphConfig:
     # few more than the 5 a pose needs. fr3_cabinet58 at stride 1 with SIFT: all 11
     # relocalizations (5-6 inliers) saw the cabinet from its other side, and two of them joined the
     # sequence's halves so (125 cm over 39 keyframes; refused, 1.29 cm over 33 and a segment of
-    # 17). At 20 the synthetic 0.5 Hz walk also lost right ones of 10, 13 and 18 inliers (2 -> 4
-    # of 62 right edges rejected), where the joins' rules refuse its wrong ones of 7-25 inliers
-    # (BENCHMARKS.md, session 22). 0: a relocalization is an edge as a loop closure is.
+    # 17). At 20 the synthetic 0.5 Hz walk also lost two right ones that had joined, of 13 and 18
+    # inliers (2 -> 4 of 62 right edges rejected), where the joins' rules refuse its wrong ones of
+    # 7-25 inliers (BENCHMARKS.md, session 22). 0: a relocalization is an edge as a loop closure is.
     relocalization_min_inliers: int = 10
     # Chains that no verified edge links to the registered keyframes (the largest chain), of two
     # keyframes or more, are each optimized as a segment of their own (segments/segment-K.txt, in

@@ -518,7 +518,7 @@ def _best_join(
         if lone and decisions[lone].kind != "odometry" and support < conf.join_single_min_inliers:
             # Every edge of the group gets this message, a strong one that disagrees with the lone
             # edge too: it names the edge whose inliers fall short.
-            i, j, weak = *lone, conf.join_single_min_inliers
+            (i, j), weak = lone, conf.join_single_min_inliers
             why = (
                 f"no other edge between its two chains agrees with {i}-{j}, of {support} inliers (alone: {weak} needed)"
             )

@@ -180,12 +180,10 @@ def inputs_digest(*parts) -> str:
 class RefinementStore:
     """Refined poses by the digest of everything the refinement read (``inputs_digest``): a rerun
     whose pose graph, keypoint tracks, depths, dense samples and graph settings are the same reads
-    the poses back instead of solving again (on 200 keyframes, a minute and more). ``hits`` counts
-    the entries read."""
+    the poses back instead of solving again (on 200 keyframes, a minute and more)."""
 
     def __init__(self, root: Path | None):
         self.dir = None if root is None else Path(root) / "refined"
-        self.hits = 0
 
     def path(self, key: str) -> Path | None:
         return None if self.dir is None else self.dir / f"{key}.npz"
@@ -203,7 +201,6 @@ class RefinementStore:
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             warnings.warn(f"{p}: cache entry does not load; refined again", CacheWarning, stacklevel=2)
             return None
-        self.hits += 1
         return found
 
     def put(self, key: str, poses: np.ndarray, frames: list[int], stats: dict) -> None:
