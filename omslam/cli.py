@@ -959,20 +959,27 @@ def batch_cmd(
         raise typer.Exit(1)
 
 
-def defer_open3d_ml() -> None:
-    """Run Open3D's ``open3d.ml`` (its point-cloud learning datasets) only when something uses it.
+# Open3D's Python subpackages that ``import open3d`` runs and omslam never uses, with what each
+# costs every process's start (``python3 -X importtime`` on this CPU): ``open3d.ml`` (its point-cloud
+# learning datasets) imports scikit-learn and scipy.stats, 1.4-1.6 s; ``open3d.visualization``
+# (omslam's viewer is Rerun) imports Plotly and Dash for its notebook viewer, 0.26 s warm and up to
+# 0.9 s cold.
+OPEN3D_DEFERRED = ("open3d.ml", "open3d.visualization")
 
-    ``import open3d`` imports it, and with it scikit-learn and scipy.stats: 1.4-1.6 s of every
-    omslam process's start (measured with ``-X importtime`` on this CPU), for a package omslam never
-    touches. The module object is the real one, with its ``__file__`` and ``__path__`` (code that
-    walks ``sys.modules``, as ``inspect.getmodule`` does, reads those and no more); its code runs
-    on the first access of any other name. Call before anything imports Open3D; a process that
-    already did keeps its module."""
+
+def defer_open3d_extras() -> None:
+    """Run the code of Open3D's ``OPEN3D_DEFERRED`` subpackages only when something uses them.
+
+    Each module object is the real one, with its ``__file__`` and ``__path__`` (code that walks
+    ``sys.modules``, as ``inspect.getmodule`` does, reads those and no more; a compiled submodule
+    such as ``open3d.visualization.rendering`` imports as before); its code runs on the first
+    access of any other name. Call before anything imports Open3D; a process that already did
+    keeps its modules."""
     import importlib.abc
     import importlib.util
     import sys
 
-    if "open3d" in sys.modules or "open3d.ml" in sys.modules:
+    if "open3d" in sys.modules or any(name in sys.modules for name in OPEN3D_DEFERRED):
         return
 
     class _OnFirstUse(importlib.abc.Loader):
@@ -991,12 +998,16 @@ def defer_open3d_ml() -> None:
 
             module.__getattr__ = first_use
 
+    pending = set(OPEN3D_DEFERRED)
+
     class _Finder:
         @staticmethod
         def find_spec(name, path=None, target=None):
-            if name != "open3d.ml":
+            if name not in pending:
                 return None
-            sys.meta_path.remove(_Finder)  # find the real spec, once
+            pending.discard(name)  # the real spec, found once, by the finders after this one
+            if not pending:
+                sys.meta_path.remove(_Finder)
             spec = importlib.util.find_spec(name)
             if spec is not None and spec.loader is not None:
                 spec.loader = _OnFirstUse(spec.loader)
@@ -1008,7 +1019,7 @@ def defer_open3d_ml() -> None:
 def main() -> None:
     import warnings
 
-    defer_open3d_ml()
+    defer_open3d_extras()
 
     # torch's forward-mode autodiff (the LM energy's Jacobian of a block without a closed form,
     # registration/energy.py) scripts its decompositions on first use and warns that

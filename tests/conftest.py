@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from omslam.cli import defer_open3d_ml
+from omslam.cli import defer_open3d_extras
 
-defer_open3d_ml()  # as the omslam command does; collection imports Open3D next
+defer_open3d_extras()  # as the omslam command does; collection imports Open3D next
 
 REPO = Path(__file__).resolve().parents[1]
 FR1 = REPO / "data" / "tum" / "fr1_desk9"

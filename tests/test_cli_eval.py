@@ -136,15 +136,25 @@ def test_the_plot_is_written_in_the_format_its_name_says(est_file, tmp_path):
     assert not (tmp_path / "ate.txt").exists() and not (tmp_path / "j.json").exists()  # nothing half-written
 
 
-def test_open3d_ml_is_not_loaded_until_used():
-    """The omslam command (and this suite, through conftest) defers ``open3d.ml``: 1.4-1.6 s of
-    scikit-learn and scipy.stats at every process's start, for datasets omslam never reads. The
-    module is still there, the real one, for anything that touches it."""
+def test_open3d_extras_are_not_loaded_until_used():
+    """The omslam command (and this suite, through conftest) defers ``open3d.ml`` and
+    ``open3d.visualization``: scikit-learn and scipy.stats, Plotly and Dash at every process's start
+    (1.7-2.5 s), for datasets and viewers omslam never uses. The modules are still there, the real
+    ones, for anything that touches them."""
     import importlib.util
+    import subprocess
     import sys
 
     import open3d  # noqa: F401  (imported by collection already: this is the state it left)
 
     assert "open3d.ml" in sys.modules and "open3d._ml3d" not in sys.modules
-    assert "sklearn" not in sys.modules
+    assert "sklearn" not in sys.modules and "dash" not in sys.modules and "plotly" not in sys.modules
     assert importlib.util.find_spec("open3d._ml3d") is not None
+    # A fresh process: deferred, and run whole on their first use.
+    probe = (
+        "import sys; from omslam.cli import defer_open3d_extras; defer_open3d_extras(); import open3d as o3d; "
+        "assert 'dash' not in sys.modules; import open3d.visualization.rendering as r; "
+        "assert 'dash' in sys.modules and callable(o3d.visualization.draw_plotly); print(r.__name__)"
+    )
+    cp = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert cp.returncode == 0 and cp.stdout.strip().endswith("visualization.rendering"), cp.stderr

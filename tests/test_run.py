@@ -21,7 +21,7 @@ from omslam.pipeline import run as run_mod
 from omslam.pipeline.folder import RUN_OUTPUTS
 from omslam.pipeline.outputs import write_run_folder
 from omslam.pipeline.run import run
-from omslam.trajectory import read_tum
+from omslam.trajectory import format_tum, read_tum
 
 runner = CliRunner()
 
@@ -40,11 +40,13 @@ def reverse_images(folder):
 
 def assert_starts_afresh(conf, seq, out, elsewhere, warning):
     """A run of ``seq`` into ``out`` warns, takes nothing from the folder's cache and gives the
-    trajectory of a run into an empty folder."""
+    trajectory of a run into an empty folder: the same trajectory file. (Not the same floats: with
+    two threads, as under ``pytest -n 0``, threaded sums differ from run to run in the last bits;
+    7e-16 measured.)"""
     with pytest.warns(CacheWarning, match=warning):
         again = run(conf, seq, out)
     assert again.summary.pairs_cached == 0
-    np.testing.assert_array_equal(again.trajectory.poses(), run(conf, seq, elsewhere).trajectory.poses())
+    assert format_tum(again.trajectory) == format_tum(run(conf, seq, elsewhere).trajectory)
 
 
 # A run of two keyframes (one pair), for the tests of what the command does with its folder and
