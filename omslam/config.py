@@ -122,8 +122,9 @@ class GraphConfig:
     # walk 3.56 -> 1.97 cm and no wrong edge kept, but fr3_cabinet58 stride 1 2.56 -> 2.62 cm and
     # the 200-keyframe walk 4.44 -> 5.01 (BENCHMARKS.md, 2026-12-18, session 13). Measured again on
     # the wide-gap rows (session 23): on, the 100-keyframe walk keeps no wrong edge (a 5-inlier
-    # bridge 34 cm / 19 deg off) but goes 0.55 -> 0.71 cm; fr3_cabinet58 strides 1-3 gain 0.01-0.03
-    # cm; 1-2 more right edges rejected on four rows, each 22-28 cm / 8-15 deg off.
+    # bridge 34 cm / 19 deg off) but goes 0.55 -> 0.71 cm, the 200-keyframe walk 2.21 -> 2.50 cm
+    # (3 -> 2 wrong edges); fr3_cabinet58 strides 1-3 gain 0.01-0.03 cm; the right edges it
+    # rejects are 22-28 cm / 8-15 deg off.
     solution_check: bool = False
     edge_sigma_t: float = 0.05  # m, translation tolerance of an edge (of one with edge_inliers_ref inliers)
     # inliers: an edge's information grows with its inlier count, edge_sigma_t at edge_inliers_ref
