@@ -155,6 +155,11 @@ def main():
             "motionless_ate_m": motionless_ate(data, stride),
             **table(out),
         }
+        # A reused folder whose data were restored or copied again since (new file times) has its
+        # caches emptied by the run, which then registers everything again: say so beside the row.
+        if source is not None and "changed on disk since it was cached" in cp.stderr:
+            row["reuse_emptied"] = True
+            print(f"{name}: the cache copied from {source} was emptied (its data changed on disk)", flush=True)
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "confusion"}), flush=True)
     dst = Path(__file__).parent / "results" / f"wide-gaps-{args.label}.json"
