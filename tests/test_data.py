@@ -148,7 +148,10 @@ def sens_bytes(tmp_path_factory):
     return p.read_bytes()
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# derandomize: the same examples on every run, so that a failure in CI is one a checkout reproduces
+@settings(
+    max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(data=st.data())
 def test_sens_fuzz(sens_bytes, tmp_path, data):
     """Random corruption either parses (and decodes or fails cleanly) or raises OmslamError."""

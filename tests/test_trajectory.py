@@ -85,7 +85,7 @@ def test_binary_file_is_refused(tmp_path):
         read_tum(p)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)  # the same examples every run, as test_data's
 @given(st.text(alphabet=st.sampled_from(list("0123456789.-+eE naif#,\t\n")), max_size=300))
 def test_parser_fuzz(text):
     try:
