@@ -962,8 +962,8 @@ def batch_cmd(
 # Open3D's Python subpackages that ``import open3d`` runs and omslam never uses, with what each
 # costs every process's start (``python3 -X importtime`` on this CPU): ``open3d.ml`` (its point-cloud
 # learning datasets) imports scikit-learn and scipy.stats, 1.4-1.6 s; ``open3d.visualization``
-# (omslam's viewer is Rerun) imports Plotly and Dash for its notebook viewer, 0.26 s warm and up to
-# 0.9 s cold.
+# (omslam's viewer is Rerun) imports Plotly and Dash for its notebook viewer, 0.26 s in a process
+# of its own and 0.9 s in the test suite's collection.
 OPEN3D_DEFERRED = ("open3d.ml", "open3d.visualization")
 
 
