@@ -10,7 +10,9 @@ synthetic sequences not used to tune the decisions; ``--only walk-1hz-100,walk-1
 installed one, so before and after come from the same script on the same machine. ``--reuse
 LABEL[,LABEL]`` starts each run from a copy of that label's run folder (the first that has it):
 its pairs come from the cache and only the decisions after them are made again, so two versions
-of the edge decisions are compared on exactly the same registrations. Runs one at a time;
+of the edge decisions are compared on exactly the same registrations (unless the data changed on
+disk since, new file times included: the run then empties the caches and registers everything
+again, and the row says ``reuse_emptied``). Runs one at a time;
 results go to benchmarks/results/wide-gaps-<label>.json.
 """
 
@@ -33,6 +35,7 @@ from edge_decisions import table  # noqa: E402
 
 from omslam.data import open_sequence  # noqa: E402
 from omslam.data.frame import groundtruth  # noqa: E402
+from omslam.data.stamps import REWRITTEN  # noqa: E402
 from omslam.evaluation.pipeline import evaluate  # noqa: E402
 from omslam.trajectory import Trajectory  # noqa: E402
 
@@ -157,7 +160,7 @@ def main():
         }
         # A reused folder whose data were restored or copied again since (new file times) has its
         # caches emptied by the run, which then registers everything again: say so beside the row.
-        if source is not None and "changed on disk since it was cached" in cp.stderr:
+        if source is not None and REWRITTEN in cp.stderr:
             row["reuse_emptied"] = True
             print(f"{name}: the cache copied from {source} was emptied (its data changed on disk)", flush=True)
         rows.append(row)

@@ -18,6 +18,8 @@ from ..io import write_json
 from .frame import Sequence
 
 STAMPS_FILE = "frames.json"
+# How the warning ends that a cache emptied so ends with (benchmarks/wide_gaps.py looks for it).
+REWRITTEN = "changed on disk since it was cached; emptied"
 
 
 def empty_if_rewritten(folder: Path, seq: Sequence) -> None:
@@ -35,7 +37,7 @@ def empty_if_rewritten(folder: Path, seq: Sequence) -> None:
     rewritten = [name for name, stamp in now.items() if earlier.get(name, stamp) != stamp]
     if rewritten:
         more = f" and {len(rewritten) - 1} more" if len(rewritten) > 1 else ""
-        message = f"{folder}: frame {rewritten[0]}{more} of {seq.root} changed on disk since it was cached; emptied"
+        message = f"{folder}: frame {rewritten[0]}{more} of {seq.root} {REWRITTEN}"
         warnings.warn(message, CacheWarning, stacklevel=3)
         shutil.rmtree(folder)
         earlier = {}
