@@ -59,12 +59,17 @@ def check_file_target(path: str | Path) -> Path:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
+def atomic_path(path: str | Path, durable: bool = True) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it onto ``path`` only on success.
 
     The file gets the mode a plain ``open()`` would give it (0666 less the umask: mkstemp's 0600
     would hide results from the other users of a shared machine), is flushed to disk before the
-    rename, and the folder after it, so a crash leaves the old file or the new one, never a part."""
+    rename, and the folder after it, so a crash leaves the old file or the new one, never a part.
+    ``durable`` False skips the two flushes, for a cache entry: its reader checks what it reads and
+    computes it again, and a crash of the machine (not of the process) may leave such a file empty.
+    The flushes are half of a small file's write on the development machine (0.8-0.9 ms against
+    0.4 ms), more on a network file system, and a run writes a cache entry for every keyframe and
+    every pair it registers."""
     path = check_file_target(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -76,9 +81,11 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         yield tmp_path
         os.chmod(tmp_path, 0o666 & ~_umask())
-        _fsync(tmp_path)
+        if durable:
+            _fsync(tmp_path)
         os.replace(tmp_path, path)
-        _fsync(path.parent, directory=True)
+        if durable:
+            _fsync(path.parent, directory=True)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
@@ -137,13 +144,13 @@ def remove_temporaries(folder: Path) -> list[Path]:
     return removed
 
 
-def write_text(path: str | Path, text: str) -> None:
-    with atomic_path(path) as tmp:
+def write_text(path: str | Path, text: str, durable: bool = True) -> None:
+    with atomic_path(path, durable) as tmp:
         tmp.write_text(text)
 
 
-def write_json(path: str | Path, obj: Any) -> None:
-    write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+def write_json(path: str | Path, obj: Any, durable: bool = True) -> None:
+    write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n", durable)
 
 
 def ensure_writable_dir(path: str | Path) -> Path:

@@ -39,8 +39,8 @@ def _dying_after_write(real, should_die):
     """atomic_path that is killed after the body wrote its temporary file, before the rename."""
 
     @contextlib.contextmanager
-    def atomic_path(path):
-        with real(path) as tmp:
+    def atomic_path(path, durable=True):
+        with real(path, durable) as tmp:
             yield tmp
             if should_die(path):
                 _die()

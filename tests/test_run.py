@@ -4,6 +4,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -91,6 +92,7 @@ def test_end_to_end_fr1_desk9_aliked(demo_run):
     assert values.size() == 5 and graph.size() >= 4
 
 
+@pytest.mark.heavy
 def test_rerun_resumes_and_is_deterministic(tmp_path, monkeypatch):
     conf = sift_conf()
     full = open_sequence(FR1)
@@ -119,6 +121,7 @@ def test_rerun_resumes_and_is_deterministic(tmp_path, monkeypatch):
     assert fresh.pairs_cached == 0
 
 
+@pytest.mark.heavy
 def test_unregistrable_frame_is_reported_not_guessed(tmp_path):
     import cv2
 
@@ -213,6 +216,7 @@ def test_run_bad_inputs(tmp_path):
     assert res.exit_code == 2 and "does not exist" in res.output
 
 
+@pytest.mark.heavy
 def test_pairs_command(tmp_path):
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("# i j overlap\n0 2 0.9\n0 8 0.6\n3 7\n")
@@ -332,23 +336,41 @@ def test_user_text_is_printed_literally(tmp_path):
     assert "missing[/]x:doesnotexist" in "".join(res.output.split())
 
 
-def test_a_broken_cache_entry_is_recomputed_with_a_warning(tmp_path):
+@pytest.mark.heavy
+def test_a_broken_cache_entry_is_recomputed_with_a_warning(tmp_path, monkeypatch):
+    import omslam.io
+
     full = open_sequence(FR1)
+    flushed = []
+    real_fsync = omslam.io._fsync
+    monkeypatch.setattr(
+        omslam.io, "_fsync", lambda path, *a, **kw: flushed.append(Path(path)) or real_fsync(path, *a, **kw)
+    )
     first = run_folder(sift_conf(), full, tmp_path / "r")
+    # Cache entries are not flushed to disk (their readers check them), the run's outputs are
+    # (each file as its temporary name, before the rename).
+    cache = tmp_path / "r" / "cache"
+    assert any(p.parent == tmp_path / "r" and p.name.startswith(".trajectory.txt.") for p in flushed)
+    assert not [p for p in flushed for store in ("features", "pairs", "refined") if cache / store in p.parents]
     trajectory = (tmp_path / "r" / "trajectory.txt").read_text()
-    feature = sorted((tmp_path / "r" / "cache" / "features").rglob("*.npz"))[0]
-    pair = sorted((tmp_path / "r" / "cache" / "pairs").rglob("*.json"))[0]
+    features = sorted((cache / "features").rglob("*.npz"))
+    pairs = sorted((cache / "pairs").rglob("*.json"))
+    feature, pair = features[0], pairs[0]
     feature.write_bytes(feature.read_bytes()[:100])  # a kill in the middle of someone else's copy
     pair.write_text(pair.read_text()[:50])
+    # what a machine's crash can leave of an entry that was not flushed: nothing, or zeros
+    features[1].write_bytes(b"")
+    pairs[1].write_bytes(bytes(len(pairs[1].read_bytes())))
     with pytest.warns(CacheWarning) as caught:
         again = run_folder(sift_conf(), full, tmp_path / "r")
     named = " ".join(str(w.message) for w in caught)
-    assert str(feature) in named and str(pair) in named
-    assert again.pairs_cached == first.pairs_tried - 1
+    assert all(str(p) in named for p in (feature, pair, features[1], pairs[1]))
+    assert again.pairs_cached == first.pairs_tried - 2
     assert (tmp_path / "r" / "trajectory.txt").read_text() == trajectory
     assert run_folder(sift_conf(), full, tmp_path / "r").pairs_cached == first.pairs_tried  # healed
 
 
+@pytest.mark.heavy
 def test_a_run_of_other_data_in_the_same_folder_does_not_use_its_cache(tmp_path):
     """Frames of other data can have the same names (here: fr1_desk9's colour images in another
     order); a run of them into the folder of an earlier run must not be given the earlier
@@ -363,6 +385,7 @@ def test_a_run_of_other_data_in_the_same_folder_does_not_use_its_cache(tmp_path)
     assert_starts_afresh(conf, open_sequence(other), tmp_path / "r", tmp_path / "fresh", warning)
 
 
+@pytest.mark.heavy
 def test_open3d_backend_from_the_command_line(tmp_path):
     args = ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--no-mesh"]
     res = runner.invoke(app, [*args, "--out", str(tmp_path / "o3d"), "--backend", "open3d"])
@@ -444,6 +467,7 @@ time.sleep(60)
 """
 
 
+@pytest.mark.heavy
 def test_data_rewritten_in_place_is_not_read_from_the_cache(tmp_path):
     """A capture exported again into its folder keeps its frame names: a rerun into the same run
     folder took the earlier images' features and pairs from the cache (every pair cached, the old

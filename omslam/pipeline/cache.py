@@ -112,7 +112,7 @@ class FeatureStore:
                 warnings.warn(f"{p}: cache entry does not load; recomputed", CacheWarning, stacklevel=2)
         f = extract(color(), self.conf)
         if p is not None:
-            with atomic_path(p) as tmp:
+            with atomic_path(p, durable=False) as tmp:
                 with open(tmp, "wb") as fh:
                     np.savez(fh, **f.to_npz())
         return f
@@ -138,7 +138,7 @@ class PairStore:
     def put(self, a: str, b: str, context: str, r: PairResult) -> None:
         p = self.path(a, b, context)
         if p is not None:
-            write_json(p, r.to_dict())
+            write_json(p, r.to_dict(), durable=False)
 
 
 def inputs_digest(*parts) -> str:
@@ -207,7 +207,7 @@ class RefinementStore:
         p = self.path(key)
         if p is None:
             return
-        with atomic_path(p) as tmp:
+        with atomic_path(p, durable=False) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(
                     fh,
