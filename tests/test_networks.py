@@ -188,6 +188,7 @@ def test_release_noc_checkpoint_loads_completely_and_every_tensor_lands_where_it
     )
 
 
+@pytest.mark.heavy
 def test_incomplete_checkpoints_fail_unless_partial(tmp_path):
     rows = [r for r in tsv("nocpred_model_sym.tsv") if not r[0].startswith(("depth_backbone", "normal_backbone"))]
     d2 = recognizable(rows)
@@ -308,6 +309,7 @@ def small_noc_conf(**kw):
     return dataclasses.replace(NOC_PRESETS["cpu_small"], **kw)
 
 
+@pytest.mark.heavy
 def test_own_checkpoint_round_trip(tmp_path):
     torch.manual_seed(0)
     net = NOCNet(small_noc_conf(score_threshold=0.0)).eval()
@@ -432,6 +434,10 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
     assert [h["loss"] for h in half["history"]] == losses[:2]
     cont = train(dataclasses.replace(conf, iterations=4), ds, tmp_path / "noc2", resume=True)
     assert cont["step"] == 4
+    # resuming a finished training trains nothing and leaves its checkpoint as it was
+    written = (tmp_path / "noc2" / "last.pth").stat().st_mtime_ns
+    assert train(dataclasses.replace(conf, iterations=4), ds, tmp_path / "noc2", resume=True)["step"] == 4
+    assert (tmp_path / "noc2" / "last.pth").stat().st_mtime_ns == written
     assert np.allclose([h["loss"] for h in cont["history"] if "loss" in h], losses[:4], rtol=1e-4)
 
 
@@ -476,6 +482,7 @@ def tiny_weights(tmp_path_factory):
     return d / "noc.pth", d / "id.pth"
 
 
+@pytest.mark.heavy
 def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_path, monkeypatch):
     from omslam.objects.network import NetworkObjects
 
@@ -544,6 +551,7 @@ def test_predictions_of_a_capture_rewritten_in_place_are_made_again(tiny_synth, 
     assert isinstance(res.exception, AssertionError)  # predicted again, not read from the cache
 
 
+@pytest.mark.heavy
 def test_objects_command_reads_a_colour_and_depth_folder_with_its_depth_unit(tiny_weights, tmp_path, monkeypatch):
     """A colour + depth folder names no depth unit: `omslam objects` takes --depth-scale and --fps as
     `omslam run` does (it had neither, so it could not read such a folder). The networks read depth
@@ -661,6 +669,7 @@ def test_noc_evaluation_scores_truth_perfectly_and_errors_as_errors(tiny_synth):
     assert evaluate_noc(TruthPredictor(ds, 4, class_shift=1), ds, 4)["ap50"] == 0.0
 
 
+@pytest.mark.heavy
 def test_pairs_with_network_objects(tiny_synth, tiny_weights, tmp_path):
     noc, idw = tiny_weights
     pairs = tmp_path / "pairs.txt"
@@ -691,6 +700,7 @@ def test_pairs_with_network_objects(tiny_synth, tiny_weights, tmp_path):
     assert any((tmp_path / "c").glob("room-*/objects/*/*.npz")) and len(records) == 2 and "used_objects" in records[0]
 
 
+@pytest.mark.heavy
 def test_run_with_network_objects_end_to_end(tiny_synth, tiny_weights, tmp_path):
     noc, idw = tiny_weights
     out = tmp_path / "run"
@@ -726,6 +736,7 @@ def test_network_objects_without_weights_say_how_to_get_them(tiny_synth, tmp_pat
     assert res.exit_code == 2 and "release" in res.output and "omslam train" in res.output
 
 
+@pytest.mark.heavy
 def test_cli_train_noc_runs(tiny_synth, tmp_path):
     res = runner.invoke(
         app,
@@ -801,6 +812,7 @@ def test_module_entry_point_runs_the_commands():
         assert "No such command" not in cp.stderr
 
 
+@pytest.mark.heavy
 def test_training_on_scannet_layout_with_scan2cad_annotations(tmp_path):
     """A synthetic room written in the ScanNet layout, its objects written as a Scan2CAD annotation:
     `omslam train noc --scan2cad` takes its supervision from the annotation reader."""

@@ -294,6 +294,7 @@ def train(
     opt = _optimizer(conf, model.parameters())
     step, history = 0, []
     last = out / "last.pth"
+    saved_at = None  # the step last.pth holds, where this training knows it
     if resume and last.is_file():
         try:
             ck = checkpoints.read(last)
@@ -311,6 +312,7 @@ def train(
         if "optimizer" in ck:
             opt.load_state_dict(ck["optimizer"])
         step, history = int(ck["step"]), list(ck.get("history", []))
+        saved_at = step
     write_text(
         out / "train_config.yaml",
         yaml.safe_dump({"train": conf.to_dict(), "network": model.conf.to_dict()}, sort_keys=False),
@@ -353,9 +355,10 @@ def train(
             history.append({"step": step, "validation": metrics})
         if step % conf.save_every == 0 or step == conf.iterations:
             _save(out, conf, model, opt, step, history)
+            saved_at = step
         if progress:
             progress.update(task, completed=step, description=f"train {conf.network} loss {float(total.detach()):.3f}")
-    if not last.is_file() or checkpoints.read(last)["step"] != step:
+    if saved_at != step:  # not read back to see: a release-sized last.pth is 600 MB
         _save(out, conf, model, opt, step, history)
     return {"step": step, "history": history, "out": str(out)}
 
