@@ -18,10 +18,12 @@ def manifest(tmp_path_factory):
     syn = root / "synth_walk"
     generate(SynthConfig(scene_seed=2, frames=4, fps=3.0, width=320, height=240, fx=262.5, fy=262.5), syn)
     m = root / "jobs.csv"
+    # The jobs that run skip the refinement: batch runs any options, and these tests are of batch
+    # (a run without it: 6.5 s instead of 8.2 s, most of it the process's start).
     m.write_text(
         "name,data,stride,options\n"
-        f"desk,{FR1},2,--matcher sift --no-mesh\n"
-        f"synth,{syn},1,--matcher sift --no-mesh\n"
+        f"desk,{FR1},2,--matcher sift --no-mesh --no-refine\n"
+        f"synth,{syn},1,--matcher sift --no-mesh --no-refine\n"
         f"broken,{root / 'no_such_sequence'},1,--no-mesh\n"
         # rows that cannot run: each is a failed job in the summary and the others still run
         f'quote,{FR1},2,"--matcher \'sift --no-mesh"\n'

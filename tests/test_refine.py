@@ -234,6 +234,7 @@ def test_the_demo_is_refined_and_no_refine_reruns_it_from_its_cache(demo_run, tm
             assert len(pair["keypoint_pairs"]) == pair["inliers"]["keypoints"] > 0, entry.name
 
 
+@pytest.mark.heavy
 def test_a_rerun_reads_its_refinement_from_the_cache_and_refines_again_when_anything_it_read_changed(
     demo_run, tmp_path, monkeypatch
 ):

@@ -76,6 +76,7 @@ def test_view_command_and_its_errors(demo_run, tmp_path):
     assert res.exit_code == 2 and "not a complete omslam run folder" in res.output
 
 
+@pytest.mark.heavy
 def test_view_and_fuse_reopen_a_generic_folder_as_the_run_read_it(tmp_path, monkeypatch):
     from omslam.synth.generate import SynthConfig, generate
 

@@ -237,6 +237,7 @@ def _two_rooms(root):
     return both
 
 
+@pytest.mark.heavy
 def test_a_chain_apart_from_the_trajectory_is_a_segment_of_its_own(tmp_path):
     """The second room's keyframes are registered to each other, not to the first room's: they
     are not in trajectory.txt (unregistered there, never guessed) but optimized on their own into
