@@ -387,7 +387,8 @@ def test_a_run_of_other_data_in_the_same_folder_does_not_use_its_cache(tmp_path)
 
 @pytest.mark.heavy
 def test_open3d_backend_from_the_command_line(tmp_path):
-    args = ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--no-mesh"]
+    # Without the refinement, which would start from the back end's poses and hide how good they were.
+    args = ["run", str(FR1), "--stride", "2", "--matcher", "sift", "--no-mesh", "--no-refine"]
     res = runner.invoke(app, [*args, "--out", str(tmp_path / "o3d"), "--backend", "open3d"])
     assert res.exit_code == 0, res.output
     assert "backend: open3d" in (tmp_path / "o3d" / "config.yaml").read_text()
