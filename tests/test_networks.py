@@ -508,8 +508,21 @@ def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_pat
     assert len(summary["frames"]) == 3 and summary["detections"] > 0
     assert len(list((tmp_path / "r" / "objects" / "vis").glob("*.png"))) == 3
     # a rerun reads the cache and never runs the networks
+    real_predict = NetworkObjects.predict
     monkeypatch.setattr(NetworkObjects, "predict", lambda self, frames: (_ for _ in ()).throw(AssertionError))
     assert runner.invoke(app, argv).exit_code == 0
+    # an entry a machine crash emptied (entries are not flushed to disk) is predicted again, with a warning
+    entries = sorted((tmp_path / "r" / "objects").rglob("*.npz"))
+    assert len(entries) == 3
+    entries[0].write_bytes(b"")
+    predicted = []
+    monkeypatch.setattr(
+        NetworkObjects, "predict", lambda self, frames: predicted.extend(frames) or real_predict(self, frames)
+    )
+    with pytest.warns(CacheWarning, match="cache entry does not load; predicted again"):
+        assert runner.invoke(app, argv).exit_code == 0
+    assert len(predicted) == 1 and entries[0].stat().st_size > 0
+    monkeypatch.setattr(NetworkObjects, "predict", lambda self, frames: (_ for _ in ()).throw(AssertionError))
     # other data into the same folder (a copy elsewhere: the same frame names) runs the networks
     # (the predict above raises); the cache was keyed by frame name alone and gave it the first's
     other = tmp_path / "elsewhere"

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import warnings
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +25,7 @@ import torch
 
 from ..data.frame import Frame, Sequence
 from ..data.stamps import empty_if_rewritten
-from ..errors import ConfigError, OmslamError
+from ..errors import CacheWarning, ConfigError, OmslamError
 from ..io import atomic_path
 from .checkpoints import GET_WEIGHTS, load_id, load_noc
 from .classes import CLASSES, SYMMETRIES
@@ -135,15 +137,21 @@ class NetworkObjects:
         return p is not None and p.is_file()
 
     def cached(self, name: str) -> dict | None:
+        """The frame's cached predictions, or None where there are none or the entry does not load
+        (then with a warning: it is predicted again)."""
         p = self._path(name)
         if p is None or not p.is_file():
             return None
-        with np.load(p) as z:
-            rec = {k: z[k] for k in z.files}
-        shape = tuple(rec.pop("mask_shape"))
-        rec["masks"] = (
-            np.unpackbits(rec["masks"], count=int(np.prod(shape)) if shape[0] else 0).reshape(shape).astype(bool)
-        )
+        try:
+            with np.load(p) as z:
+                rec = {k: z[k] for k in z.files}
+            shape = tuple(rec.pop("mask_shape"))
+            rec["masks"] = (
+                np.unpackbits(rec["masks"], count=int(np.prod(shape)) if shape[0] else 0).reshape(shape).astype(bool)
+            )
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            warnings.warn(f"{p}: cache entry does not load; predicted again", CacheWarning, stacklevel=2)
+            return None
         return rec
 
     def store(self, name: str, rec: dict) -> None:
@@ -152,7 +160,7 @@ class NetworkObjects:
             return
         p.parent.mkdir(parents=True, exist_ok=True)
         packed = dict(rec, masks=np.packbits(rec["masks"].ravel()), mask_shape=np.array(rec["masks"].shape))
-        with atomic_path(p) as tmp:
+        with atomic_path(p, durable=False) as tmp:  # checked when read (``cached``)
             with open(tmp, "wb") as fh:
                 np.savez_compressed(fh, **packed)
 

@@ -51,7 +51,9 @@ def main(
     for k in range(len(seq)):
         name = seq.records[k].name
         rec = net.cached(name)
-        assert rec is not None  # predict_objects filled the cache
+        if rec is None:  # its entry did not load (a warning said so): predicted again
+            rec = net.predict([seq[k]])[0]
+            net.store(name, rec)
         classes = [CLASSES[int(c)] for c in rec["classes"]]
         frames[name] = [
             {"class": c, "score": round(float(s), 4), "box": [round(float(x), 1) for x in b], "symmetry": int(y)}
