@@ -404,7 +404,7 @@ def tiny_synth(tmp_path_factory):
 
 
 @pytest.mark.heavy
-def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
+def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path, monkeypatch):
     from omslam.objects.dataset import open_dataset
     from omslam.objects.training import TrainConfig, train
 
@@ -422,7 +422,11 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path):
         seed=1,
         network_overrides={"roi_batch_per_image": 32, "modalities": ("color",)},
     )
+    read = []
+    real_read = ck.read
+    monkeypatch.setattr(ck, "read", lambda path, *a, **kw: read.append(path) or real_read(path, *a, **kw))
     res = train(conf, ds, tmp_path / "noc")
+    assert read == []  # what it saved is not read back (a release-sized last.pth is 600 MB)
     losses = [h["loss"] for h in res["history"] if "loss" in h]
     assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])  # measured: 0.52
     for f in ("model.pth", "last.pth", "train.json", "loss.png", "train_config.yaml"):
@@ -519,8 +523,9 @@ def test_objects_command_caches_and_visualizes(tiny_synth, tiny_weights, tmp_pat
     monkeypatch.setattr(
         NetworkObjects, "predict", lambda self, frames: predicted.extend(frames) or real_predict(self, frames)
     )
-    with pytest.warns(CacheWarning, match="cache entry does not load; predicted again"):
+    with pytest.warns(CacheWarning, match="cache entry does not load; predicted again") as caught:
         assert runner.invoke(app, argv).exit_code == 0
+    assert len([w for w in caught if issubclass(w.category, CacheWarning)]) == 1  # said once
     assert len(predicted) == 1 and entries[0].stat().st_size > 0
     monkeypatch.setattr(NetworkObjects, "predict", lambda self, frames: (_ for _ in ()).throw(AssertionError))
     # other data into the same folder (a copy elsewhere: the same frame names) runs the networks

@@ -138,7 +138,7 @@ class NetworkObjects:
 
     def cached(self, name: str) -> dict | None:
         """The frame's cached predictions, or None where there are none or the entry does not load
-        (then with a warning: it is predicted again)."""
+        (then with a warning, and the entry is removed: ``records`` predicts the frame again)."""
         p = self._path(name)
         if p is None or not p.is_file():
             return None
@@ -151,6 +151,7 @@ class NetworkObjects:
             )
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             warnings.warn(f"{p}: cache entry does not load; predicted again", CacheWarning, stacklevel=2)
+            p.unlink(missing_ok=True)
             return None
         return rec
 

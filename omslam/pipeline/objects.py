@@ -51,9 +51,8 @@ def main(
     for k in range(len(seq)):
         name = seq.records[k].name
         rec = net.cached(name)
-        if rec is None:  # its entry did not load (a warning said so): predicted again
-            rec = net.predict([seq[k]])[0]
-            net.store(name, rec)
+        if rec is None:  # its entry did not load (a warning said so)
+            rec = net.records([seq[k]], [name])[0]
         classes = [CLASSES[int(c)] for c in rec["classes"]]
         frames[name] = [
             {"class": c, "score": round(float(s), 4), "box": [round(float(x), 1) for x in b], "symmetry": int(y)}
