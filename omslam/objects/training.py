@@ -296,22 +296,7 @@ def train(
     last = out / "last.pth"
     saved_at = None  # the step last.pth holds, where this training knows it
     if resume and last.is_file():
-        try:
-            ck = checkpoints.read(last)
-        except UntrustedCheckpoint:
-            # omslam train writes only tensors and plain values, so this file came from elsewhere.
-            raise InputError(
-                last,
-                "was not written by omslam train (it needs code to unpickle); remove it or train into a new folder",
-            ) from None
-        if ck.get("kind") != conf.network:
-            raise OmslamError(last, f"holds a {ck.get('kind')} network, not {conf.network}")
-        cls, resumed = type(model), type(model.conf).from_dict(ck["config"])
-        model, _ = checkpoints.built_and_loaded(lambda: cls(resumed), ck["model"], source=last)
-        opt = _optimizer(conf, model.parameters())
-        if "optimizer" in ck:
-            opt.load_state_dict(ck["optimizer"])
-        step, history = int(ck["step"]), list(ck.get("history", []))
+        model, opt, step, history = _resumed(conf, model, last)
         saved_at = step
     write_text(
         out / "train_config.yaml",
@@ -361,6 +346,27 @@ def train(
     if saved_at != step:  # not read back to see: a release-sized last.pth is 600 MB
         _save(out, conf, model, opt, step, history)
     return {"step": step, "history": history, "out": str(out)}
+
+
+def _resumed(conf: TrainConfig, built, last: Path):
+    """(model, optimizer, step, history) as the training that wrote ``last`` left them; ``built``
+    is this training's own network, whose class and config class the file's are read as."""
+    try:
+        ck = checkpoints.read(last)
+    except UntrustedCheckpoint:
+        # omslam train writes only tensors and plain values, so this file came from elsewhere.
+        raise InputError(
+            last,
+            "was not written by omslam train (it needs code to unpickle); remove it or train into a new folder",
+        ) from None
+    if ck.get("kind") != conf.network:
+        raise OmslamError(last, f"holds a {ck.get('kind')} network, not {conf.network}")
+    cls, resumed = type(built), type(built.conf).from_dict(ck["config"])
+    model, _ = checkpoints.built_and_loaded(lambda: cls(resumed), ck["model"], source=last)
+    opt = _optimizer(conf, model.parameters())
+    if "optimizer" in ck:
+        opt.load_state_dict(ck["optimizer"])
+    return model, opt, int(ck["step"]), list(ck.get("history", []))
 
 
 # Written first (train_config.yaml) and at each checkpoint (train.json): a folder with either is
