@@ -12,7 +12,7 @@ from omslam.synth.generate import SynthConfig, generate
 runner = CliRunner()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def manifest(tmp_path_factory):
     root = tmp_path_factory.mktemp("batch")
     syn = root / "synth_walk"

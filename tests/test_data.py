@@ -140,7 +140,7 @@ def test_sens_truncated_and_corrupt(tmp_path):
         read_sens_index(tmp_path / "v.sens")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def sens_bytes(tmp_path_factory):
     colors, depths, poses = make_frames(n=2, h=8, w=8)
     p = tmp_path_factory.mktemp("s") / "f.sens"

@@ -93,7 +93,7 @@ def temporaries(folder):
     return [p for p in folder.rglob(".*") if p.is_file() and io_mod.is_temporary(p)]
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("faults") / "whole"
     assert runner.invoke(app, ["run", str(FR1), "--out", str(out), *ARGS]).exit_code == 0

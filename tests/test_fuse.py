@@ -19,7 +19,7 @@ from omslam.trajectory import Trajectory, write_tum
 runner = CliRunner()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def synthetic(tmp_path_factory):
     out = tmp_path_factory.mktemp("fuse") / "room"
     conf = SynthConfig(scene_seed=11, frames=12, fps=4.0, width=320, height=240, fx=262.5, fy=262.5, clean=True)

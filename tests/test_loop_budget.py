@@ -43,9 +43,9 @@ def test_a_keyframe_with_enough_loop_closures_tries_no_more(tmp_path):
     conf.features.extractor = "sift"
     conf.graph.max_all_pairs = 0  # 9 frames: candidates per frame, as on a long sequence
     conf.graph.candidates_per_frame = 4
-    # Two solves of the refinement, not five or six (no weight rounds): the refinement is not what
-    # this test is about, and it was half of the test's time.
-    conf.graph.refine_weight_rounds = 0
+    # One solve of the refinement (Huber), not five or six: the refinement is not what this test is
+    # about, and it was half of the test's time; it still runs, as the stage after the loop closures.
+    conf.graph.refine_weight_rounds = conf.graph.refine_noise_rounds = 0
     seq = open_sequence(FR1)
     full = run(conf, seq, tmp_path / "all")
     conf.graph.loop_enough = 1

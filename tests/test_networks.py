@@ -89,7 +89,7 @@ def test_inputs_are_padded_to_multiples_of_32_with_the_mean_colour():
 # ------------------------------------------------------------------------------ Detectron2 behaviours
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def release_net():
     return NOCNet()
 
@@ -394,7 +394,7 @@ def test_average_precision():
 # ------------------------------------------------------------------------------ training and inference
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def tiny_synth(tmp_path_factory):
     from omslam.synth.generate import SynthConfig, generate
 
@@ -413,10 +413,10 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path, 
     # with depth and normals runs in test_cli_train_noc_runs): the same training loop at a sixth of
     # the cost, checkpoints a third the size (this test checks the loop, the losses and resuming).
     conf = TrainConfig(
-        iterations=12,
+        iterations=8,
         batch=2,
         lr=1e-3,
-        warmup=4,
+        warmup=3,
         save_every=100,  # only the final checkpoint: each save writes 600 MB (2 s)
         val_every=1000,
         seed=1,
@@ -428,7 +428,7 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path, 
     res = train(conf, ds, tmp_path / "noc")
     assert read == []  # what it saved is not read back (a release-sized last.pth is 600 MB)
     losses = [h["loss"] for h in res["history"] if "loss" in h]
-    assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])  # measured: 0.52
+    assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])  # measured: 0.62 (0.53 after 12 steps)
     for f in ("model.pth", "last.pth", "train.json", "loss.png", "train_config.yaml"):
         assert (tmp_path / "noc" / f).is_file()
     # resume: a run stopped after 2 steps (inside the warm-up, with Adam's moments saved) and
@@ -452,28 +452,30 @@ def test_objectid_training_lowers_the_triplet_loss(tiny_synth, tmp_path):
 
     ds = open_dataset([tiny_synth])
     # Without the background branches (the release's all_5 has them; their loading is tested
-    # above): the colour and depth branches train as in the preset, at half the cost.
+    # above): the colour and depth branches train as in the preset, at half the cost. Two frames a
+    # step at half the preset's rate: the loss falls at every step but one (measured: 18.0 to 10.7
+    # in 8 steps); three frames at 1e-3 took 1.7 times as long and their loss went up and down.
     conf = TrainConfig(
         network="objectid",
-        iterations=10,
-        batch=3,
-        lr=1e-3,
+        iterations=8,
+        batch=2,
+        lr=5e-4,
         warmup=2,
         save_every=100,
-        val_every=10,
+        val_every=8,
         min_gap=2,
         seed=0,
         network_overrides={"background": False},
     )
     res = train(conf, ds, tmp_path / "id", val=ds)
     losses = [h["loss"] for h in res["history"] if "loss" in h]
-    assert np.mean(losses[-3:]) < np.mean(losses[:3])
+    assert np.mean(losses[-3:]) < 0.8 * np.mean(losses[:3])  # measured: 0.65
     assert any("validation" in h for h in res["history"])
     model, rep = ck.load_id(tmp_path / "id" / "model.pth")
     assert rep.complete
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def tiny_weights(tmp_path_factory):
     """An untrained small NOC net with a zero score threshold (so it detects something) and an
     untrained identification net: enough to exercise inference, caching and the run."""

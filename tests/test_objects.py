@@ -19,7 +19,7 @@ from omslam.synth.generate import SynthConfig, generate
 from omslam.synth.overlap import overlap
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def orbit(tmp_path_factory):
     out = tmp_path_factory.mktemp("objects") / "orbit"
     # A narrow (34 deg) view orbiting a sofa: frames 0 and 7 see it from opposite sides.

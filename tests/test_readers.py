@@ -24,7 +24,7 @@ SMALL = dict(scene_seed=1, frames=4, fps=2.0, width=160, height=120, fx=131.25, 
 NEEDS = {"7scenes": {"fps": 2.0}, "folder": {"depth_scale": 1000.0, "fps": 2.0}}
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def layouts(tmp_path_factory):
     root = tmp_path_factory.mktemp("layouts")
     for layout in ("tum", "scannet", "open3d", "7scenes", "folder"):

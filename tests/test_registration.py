@@ -214,7 +214,7 @@ def test_object_reject_floor_keeps_object_points_the_shared_schedule_would_cut()
     assert kept[0.10].all()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def fr1():
     return open_sequence(FR1)
 

@@ -20,7 +20,7 @@ BAG = Path(__file__).parent / "fixtures" / "realsense" / "room.bag"
 runner = CliRunner()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def truth():
     return dict(np.load(BAG.with_suffix(".npz")))
 

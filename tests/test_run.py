@@ -409,6 +409,7 @@ def test_the_joins_free_space_check_reads_the_keyframes_depth():
     from omslam.pipeline.run import PairRegistrar, free_space_check
 
     conf = preset("tum")
+    conf.features.extractor = "sift"  # the check reads depth alone; the frames' preparation extracts features too
     seq = open_sequence(FR1)
     frames = FrameProvider(seq, FeatureStore(None, conf.features), conf.registration)
     check = free_space_check(PairRegistrar(frames, None, conf.features, conf.registration))

@@ -18,7 +18,7 @@ from omslam.synth.scene import make_room
 W, H = 160, 120
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def clean_tum(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth") / "room"
     conf = SynthConfig(scene_seed=3, frames=6, fps=2.0, width=W, height=H, fx=130, fy=130, clean=True)

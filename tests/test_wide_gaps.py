@@ -24,7 +24,7 @@ from omslam.synth.generate import SynthConfig, generate
 from omslam.trajectory import read_tum
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "sweep"
     # The exposure of the sequence these tests were designed on (a random walk, exposure_memory 1):
@@ -44,7 +44,7 @@ def sift_conf():
     return conf
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def sweep_run(sweep, tmp_path_factory):
     """One run of the sweep and its folder. The tests that change only what comes after the
     registration of a pair rerun in a copy of the folder, from its cached features and pairs."""
