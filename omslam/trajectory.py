@@ -10,13 +10,14 @@ Rules for files found in the wild (documented in the README):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .errors import OmslamError
-from .geometry import make_pose, matrix_to_quat, quat_to_matrix
+from .geometry import matrix_to_quat, quat_to_matrix
 from .io import write_text
 
 QUAT_NORM_TOLERANCE = 0.01
@@ -41,8 +42,11 @@ class Trajectory:
 
     def poses(self) -> np.ndarray:
         """[N x 4 x 4] camera-to-world matrices."""
-        R = quat_to_matrix(self.quats).reshape(-1, 3, 3)
-        return np.stack([make_pose(r, t) for r, t in zip(R, self.positions)]) if len(self) else np.zeros((0, 4, 4))
+        T = np.tile(np.eye(4), (len(self), 1, 1))
+        if len(self):
+            T[:, :3, :3] = quat_to_matrix(self.quats).reshape(-1, 3, 3)
+            T[:, :3, 3] = self.positions
+        return T
 
     def subset(self, idx) -> Trajectory:
         return Trajectory(self.stamps[idx], self.positions[idx], self.quats[idx], list(self.notes))
@@ -66,7 +70,7 @@ def parse_tum(text: str, path: str | Path = "<trajectory>") -> Trajectory:
             values = [float(f) for f in fields]
         except ValueError:
             raise OmslamError(path, f"line {lineno}: not a number in {line[:60]!r}") from None
-        if not all(np.isfinite(values)):
+        if not all(map(math.isfinite, values)):  # per value: an array a line was a third of the parse
             raise OmslamError(path, f"line {lineno}: NaN or infinite value")
         rows.append(values)
         lines.append(lineno)
