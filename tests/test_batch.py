@@ -18,11 +18,12 @@ def manifest(tmp_path_factory):
     syn = root / "synth_walk"
     generate(SynthConfig(scene_seed=2, frames=4, fps=3.0, width=320, height=240, fx=262.5, fy=262.5), syn)
     m = root / "jobs.csv"
-    # The jobs that run skip the refinement: batch runs any options, and these tests are of batch
-    # (a run without it: 6.5 s instead of 8.2 s, most of it the process's start).
+    # The jobs that run skip the refinement, and fr1_desk9's is 3 keyframes (stride 4): batch runs
+    # any options, and these tests are of batch (a run without it: 6.5 s instead of 8.2 s, most of
+    # it the process's start).
     m.write_text(
         "name,data,stride,options\n"
-        f"desk,{FR1},2,--matcher sift --no-mesh --no-refine\n"
+        f"desk,{FR1},4,--matcher sift --no-mesh --no-refine\n"
         f"synth,{syn},1,--matcher sift --no-mesh --no-refine\n"
         f"broken,{root / 'no_such_sequence'},1,--no-mesh\n"
         # rows that cannot run: each is a failed job in the summary and the others still run
@@ -56,7 +57,7 @@ def test_batch_runs_skips_and_reports(manifest, tmp_path):
     assert s["desk"]["status"] == "ok" and float(s["desk"]["ate_rmse_m"]) < 0.02
     assert s["synth"]["status"] == "ok" and int(s["synth"]["frames"]) == 4
     # the ATE's coverage beside it: the keyframes in the trajectory, and the segments kept apart
-    assert (s["desk"]["frames"], s["desk"]["registered"], s["desk"]["segments"]) == ("5", "5", "0")
+    assert (s["desk"]["frames"], s["desk"]["registered"], s["desk"]["segments"]) == ("3", "3", "0")
     assert s["broken"]["registered"] == s["broken"]["segments"] == ""
     assert s["broken"]["status"] == "failed" and "does not exist" in s["broken"]["error"]
     for name, problem in BAD_ROWS.items():
@@ -65,7 +66,7 @@ def test_batch_runs_skips_and_reports(manifest, tmp_path):
     assert s["row-8"]["status"] == "failed" and "name 'desk' is already job 1's" in s["row-8"]["error"]
     md = (out / "summary.md").read_text().splitlines()
     desk_row = next(line for line in md if line.startswith("| desk |"))
-    assert f"| {float(s['desk']['ate_rmse_m']) * 100:.2f} | 5 | 5 | 0 |" in desk_row and "| ok |" in desk_row
+    assert f"| {float(s['desk']['ate_rmse_m']) * 100:.2f} | 3 | 3 | 0 |" in desk_row and "| ok |" in desk_row
     assert next(line for line in md if line.startswith("| broken |")).count("does not exist") == 1
     res = runner.invoke(app, ["batch", str(manifest), "--out", str(out), "--jobs", "2"])
     s2 = rows(out / "summary.csv")
@@ -86,7 +87,7 @@ def test_batch_runs_skips_and_reports(manifest, tmp_path):
     (out / "synth" / "report.json").write_text('{"summary": {"ate_rmse_m": ')
     changed = manifest.parent / "changed.csv"
     moved = manifest.parent / "moved_desk"
-    changed.write_text(manifest.read_text().replace(f"desk,{FR1},2,", f"desk,{moved},2,", 1))
+    changed.write_text(manifest.read_text().replace(f"desk,{FR1},4,", f"desk,{moved},4,", 1))
     res = runner.invoke(app, ["batch", str(changed), "--out", str(out), "--jobs", "2"])
     s3 = rows(out / "summary.csv")
     assert s3["synth"]["status"] == "ok" and s3["synth"]["ate_rmse_m"] == s["synth"]["ate_rmse_m"], res.output

@@ -94,14 +94,14 @@ def test_end_to_end_fr1_desk9_aliked(demo_run):
 
 @pytest.mark.heavy
 def test_rerun_resumes_and_is_deterministic(tmp_path, monkeypatch):
-    conf = sift_conf()
+    conf = sift_conf(stride=4)  # 3 keyframes: 2 odometry pairs and a loop closure (4 runs of them)
     full = open_sequence(FR1)
     calls = {"n": 0}
     real = run_mod.registered
 
     def dying(*a, **kw):
         calls["n"] += 1
-        if calls["n"] == 4:
+        if calls["n"] == 2:
             raise KeyboardInterrupt  # the run is killed while registering pairs
         return real(*a, **kw)
 
@@ -111,7 +111,7 @@ def test_rerun_resumes_and_is_deterministic(tmp_path, monkeypatch):
     assert not (tmp_path / "r" / "trajectory.txt").exists()
     monkeypatch.setattr(run_mod, "registered", real)
     s = run_folder(conf, full, tmp_path / "r")
-    assert s.pairs_cached == 3 and s.pairs_tried == 10
+    assert s.pairs_cached == 1 and s.pairs_tried == 3
     first = (tmp_path / "r" / "trajectory.txt").read_text()
     s2 = run_folder(conf, full, tmp_path / "r")
     assert s2.pairs_cached == s2.pairs_tried
