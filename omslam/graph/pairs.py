@@ -30,12 +30,20 @@ def bag_of_words(
     hist = np.zeros((len(descriptors), words))
     for k, d in enumerate(descriptors):
         if len(d):
-            idx = np.argmin(((d[:, None, :] - centroids[None]) ** 2).sum(-1), axis=1)
-            hist[k] = np.bincount(idx, minlength=words)
+            hist[k] = np.bincount(nearest_word(d, centroids), minlength=words)
     df = (hist > 0).sum(0)
     idf = np.log((len(descriptors) + 1) / (df + 1))
     tfidf = hist / np.maximum(hist.sum(1, keepdims=True), 1) * idf
     return tfidf / np.maximum(np.linalg.norm(tfidf, axis=1, keepdims=True), 1e-12)
+
+
+def nearest_word(d: np.ndarray, centroids: np.ndarray, rows: int = 32) -> np.ndarray:
+    """[N] index of the centroid nearest each descriptor d [N x D] (squared distances, as
+    written). A few rows at a time: the differences of all N at once ([N x W x D] float64, 67 MB
+    for 1024 ALIKED descriptors and 64 words) took twice as long, for the same words."""
+    return np.concatenate(
+        [np.argmin(((d[s : s + rows, None, :] - centroids[None]) ** 2).sum(-1), axis=1) for s in range(0, len(d), rows)]
+    )
 
 
 class Appearance:
