@@ -91,7 +91,10 @@ def test_inputs_are_padded_to_multiples_of_32_with_the_mean_colour():
 
 @pytest.fixture(scope="session")
 def release_net():
-    return NOCNet()
+    """The release's network as built, on PyTorch's meta device: its layers without their values
+    (the random initialization of its three ResNet-50s was 1.5 s)."""
+    with torch.device("meta"):
+        return NOCNet()
 
 
 def test_backbones_follow_detectron2(release_net):
@@ -133,7 +136,7 @@ def test_pixel_grid_are_cell_centres():
 
 
 @pytest.mark.heavy
-def test_release_noc_checkpoint_loads_completely_and_every_tensor_lands_where_it_should(tmp_path, release_net):
+def test_release_noc_checkpoint_loads_completely_and_every_tensor_lands_where_it_should(tmp_path):
     rows = tsv("nocpred_model_sym.tsv")
     assert len(rows) == 904
     d2 = recognizable(rows)
