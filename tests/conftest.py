@@ -7,21 +7,27 @@ from pathlib import Path
 if "PYTEST_XDIST_WORKER" in os.environ:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np
 import pytest
-from typer.testing import CliRunner
-
-from omslam.cli import defer_open3d_extras
-
-defer_open3d_extras()  # as the omslam command does; collection imports Open3D next
 
 REPO = Path(__file__).resolve().parents[1]
 FR1 = REPO / "data" / "tum" / "fr1_desk9"
 FR3 = REPO / "data" / "tum" / "fr3_cabinet6"
 
 
+def pytest_configure(config):
+    """Open3D's extras deferred, as the omslam command does, where the tests are collected next (a
+    worker, or a run without workers). pytest-xdist's controller collects nothing: it imports
+    neither omslam nor numpy, and the workers start 0.5 s sooner."""
+    if "PYTEST_XDIST_WORKER" in os.environ or not getattr(config.option, "numprocesses", None):
+        from omslam.cli import defer_open3d_extras
+
+        defer_open3d_extras()
+
+
 @pytest.fixture
 def rng():
+    import numpy as np
+
     return np.random.default_rng(0)
 
 
@@ -29,6 +35,8 @@ def rng():
 def demo_run(tmp_path_factory):
     """One ``omslam demo`` (ALIKED + LightGlue on the shipped fr1/desk frames, stride 2, with the
     mesh), shared by the tests that read a complete run folder. Returns (folder, CLI output)."""
+    from typer.testing import CliRunner
+
     from omslam.cli import app
 
     out = tmp_path_factory.mktemp("demo") / "demo"

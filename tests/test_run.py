@@ -477,9 +477,14 @@ def test_data_rewritten_in_place_is_not_read_from_the_cache(tmp_path):
 
     data = tmp_path / "fr1_desk9"
     shutil.copytree(FR1, data)
+    # Without the refinement, a third of the test's time: the features' and pairs' caches are the
+    # subject (the refinement's cache: test_refine.py).
     conf = sift_conf(stride=4)
+    conf.graph.refine = False
     run(conf, open_sequence(data), tmp_path / "r")
-    again = run(sift_conf(stride=2), open_sequence(data), tmp_path / "r")  # other keyframes, same files
+    other = sift_conf(stride=2)  # other keyframes, same files
+    other.graph.refine = False
+    again = run(other, open_sequence(data), tmp_path / "r")
     assert again.summary.pairs_cached > 0
     reverse_images(data)
     warning = "changed on disk since it was cached; emptied"
