@@ -156,7 +156,8 @@ def test_a_run_on_an_open3d_recorder_folder_equals_the_same_room_in_tum_layout(t
     generate(SynthConfig(**room), tmp_path / "tum")
     # The recorder's config.json states the depth unit: written as TUM's 1/5000 m, the depth is the same.
     generate(SynthConfig(**room, layout="open3d", depth_units=5000.0), tmp_path / "open3d")
-    args = ["--matcher", "sift", "--stride", "1", "--no-mesh", "--preset", "tum"]
+    # Without the refinement: what the reader gives the run is the subject.
+    args = ["--matcher", "sift", "--stride", "1", "--no-mesh", "--no-refine", "--preset", "tum"]
     for layout in ("tum", "open3d"):
         res = runner.invoke(app, ["run", str(tmp_path / layout), "--out", str(tmp_path / f"run-{layout}"), *args])
         assert res.exit_code == 0, res.output

@@ -380,6 +380,7 @@ def test_a_run_of_other_data_in_the_same_folder_does_not_use_its_cache(tmp_path)
     shutil.copytree(FR1, other)
     reverse_images(other)
     conf = sift_conf(stride=4)
+    conf.graph.refine = False  # the features' and pairs' caches are the subject
     run(conf, open_sequence(FR1), tmp_path / "r")
     warning = "its cache was made from data .*fr1_desk9; this run starts without it"
     assert_starts_afresh(conf, open_sequence(other), tmp_path / "r", tmp_path / "fresh", warning)
