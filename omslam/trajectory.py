@@ -70,7 +70,7 @@ def parse_tum(text: str, path: str | Path = "<trajectory>") -> Trajectory:
             values = [float(f) for f in fields]
         except ValueError:
             raise OmslamError(path, f"line {lineno}: not a number in {line[:60]!r}") from None
-        if not all(map(math.isfinite, values)):  # per value: an array a line was a third of the parse
+        if not all(map(math.isfinite, values)):  # per value: an array a line was two thirds of the parse
             raise OmslamError(path, f"line {lineno}: NaN or infinite value")
         rows.append(values)
         lines.append(lineno)

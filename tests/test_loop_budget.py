@@ -24,6 +24,16 @@ def test_mutual_neighbours_count_shared_descriptors(rng):
     assert mutual_neighbours(a, np.zeros((0, 64))) == 0
 
 
+def test_nearest_words_in_chunks_are_those_of_all_descriptors_at_once(rng):
+    from omslam.graph.pairs import nearest_word
+
+    centroids = rng.normal(size=(64, 128))
+    for n in (0, 1, 31, 32, 33, 1024):  # chunks of 32: none, a part of one, exactly some, a remainder
+        d = rng.normal(size=(n, 128)).astype(np.float32)
+        whole = np.argmin(((d[:, None, :] - centroids[None]) ** 2).sum(-1), axis=1)
+        assert np.array_equal(nearest_word(d, centroids), whole) and len(whole) == n
+
+
 def test_screened_order_puts_the_most_similar_partner_first(rng):
     base = rng.normal(size=(100, 32))
     descriptors = [
