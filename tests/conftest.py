@@ -49,7 +49,10 @@ def pytest_collection_modifyitems(config, items):
     """Spread the suite over pytest-xdist's workers well: the tests that read the shared ``omslam
     demo`` run all go to one worker (``--dist loadgroup``), so it runs once, not once per worker;
     and the heaviest tests (``@pytest.mark.heavy``) start first, so that no worker is left running
-    a long one alone at the end."""
+    a long one alone at the end. That splits a module's tests, and pytest builds a module-scoped
+    fixture again each time the module's tests resume: the fixtures a module's tests share are
+    session-scoped (the synthetic rooms were rendered 3 times a worker instead of 2, the test
+    networks' 370 MB written twice)."""
     for item in items:
         if "demo_run" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("demo"))

@@ -167,7 +167,7 @@ def test_a_keyframes_cloud_rebuilt_for_the_refinement_is_the_one_registration_us
     from omslam.pipeline.cache import FeatureStore, FrameProvider
 
     conf = preset("tum")
-    conf.features.extractor = "sift"  # the keyframes' clouds are the subject: 15 times faster than ALIKED
+    conf.features.extractor = "sift"  # the keyframes' clouds are the subject (ALIKED: 1.4 s of the test's 1.6)
     seq = open_sequence(FR1)
     cached = FrameProvider(seq, FeatureStore(None, conf.features), conf.registration)
     fresh = FrameProvider(seq, FeatureStore(None, conf.features), conf.registration)
@@ -188,7 +188,7 @@ def test_a_prepared_keyframes_dense_sample_outlives_the_frame_cache(monkeypatch)
     from omslam.pipeline.cache import FeatureStore, FrameProvider
 
     conf = preset("tum")
-    conf.features.extractor = "sift"  # the samples are the subject: 15 times faster than ALIKED
+    conf.features.extractor = "sift"  # the samples are the subject (ALIKED: 1.7 s of the test's 1.9)
     seq = open_sequence(FR1)
     kept = FrameProvider(seq, FeatureStore(None, conf.features), conf.registration, capacity=1, dense_points=300)
     kept[3], kept[4]  # keyframe 3 prepared, then dropped from the cache of 1

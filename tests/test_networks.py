@@ -420,7 +420,7 @@ def test_training_lowers_the_loss_checkpoints_and_resumes(tiny_synth, tmp_path, 
         batch=2,
         lr=1e-3,
         warmup=3,
-        save_every=100,  # only the final checkpoint: each save writes 600 MB (2 s)
+        save_every=100,  # only the final checkpoint: each save writes 243 MB (model.pth 61, last.pth 182)
         val_every=1000,
         seed=1,
         network_overrides={"roi_batch_per_image": 32, "modalities": ("color",)},

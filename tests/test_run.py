@@ -55,11 +55,12 @@ def assert_starts_afresh(conf, seq, out, elsewhere, warning):
 SMALL_RUN = ["--stride", "4", "--max-frames", "2", "--matcher", "sift", "--no-mesh"]
 
 
-def sift_conf(stride=2):
+def sift_conf(stride=2, refine=True):
     conf = preset("tum")
     conf.stride = stride
     conf.features.extractor = "sift"
     conf.mesh = False  # these tests read trajectories and caches (the mesh: test_end_to_end_fr1_desk9_aliked)
+    conf.graph.refine = refine
     return conf
 
 
@@ -379,8 +380,7 @@ def test_a_run_of_other_data_in_the_same_folder_does_not_use_its_cache(tmp_path)
     other = tmp_path / "fr1_other"  # a freiburg1 camera, by its name
     shutil.copytree(FR1, other)
     reverse_images(other)
-    conf = sift_conf(stride=4)
-    conf.graph.refine = False  # the features' and pairs' caches are the subject
+    conf = sift_conf(stride=4, refine=False)  # the features' and pairs' caches are the subject
     run(conf, open_sequence(FR1), tmp_path / "r")
     warning = "its cache was made from data .*fr1_desk9; this run starts without it"
     assert_starts_afresh(conf, open_sequence(other), tmp_path / "r", tmp_path / "fresh", warning)
@@ -480,12 +480,9 @@ def test_data_rewritten_in_place_is_not_read_from_the_cache(tmp_path):
     shutil.copytree(FR1, data)
     # Without the refinement, a third of the test's time: the features' and pairs' caches are the
     # subject (the refinement's cache: test_refine.py).
-    conf = sift_conf(stride=4)
-    conf.graph.refine = False
+    conf = sift_conf(stride=4, refine=False)
     run(conf, open_sequence(data), tmp_path / "r")
-    other = sift_conf(stride=2)  # other keyframes, same files
-    other.graph.refine = False
-    again = run(other, open_sequence(data), tmp_path / "r")
+    again = run(sift_conf(stride=2, refine=False), open_sequence(data), tmp_path / "r")  # other keyframes, same files
     assert again.summary.pairs_cached > 0
     reverse_images(data)
     warning = "changed on disk since it was cached; emptied"

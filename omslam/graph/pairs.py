@@ -38,8 +38,8 @@ def bag_of_words(
 
 
 def nearest_word(d: np.ndarray, centroids: np.ndarray, rows: int = 32) -> np.ndarray:
-    """[N] index of the centroid nearest each descriptor d [N x D] (squared distances, as
-    written). A few rows at a time: the differences of all N at once ([N x W x D] float64, 67 MB
+    """[N] index of the centroid nearest each descriptor d [N x D] (by squared distance). A
+    few rows at a time: the differences of all N at once ([N x W x D] float64, 67 MB
     for 1024 ALIKED descriptors and 64 words) took about twice as long, for the same words."""
     chunks = [
         np.argmin(((d[s : s + rows, None, :] - centroids[None]) ** 2).sum(-1), axis=1) for s in range(0, len(d), rows)
