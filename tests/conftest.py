@@ -1,5 +1,8 @@
+import fcntl
 import gc
 import os
+import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 # Under pytest-xdist (the default: pyproject's addopts) two workers share the 2 cores; one OpenMP
@@ -22,6 +25,26 @@ def pytest_configure(config):
         from omslam.cli import defer_open3d_extras
 
         defer_open3d_extras()
+
+
+def made_once(tmp_path_factory, name: str, make: Callable[[Path], object]) -> Path:
+    """The folder ``name`` that ``make(folder)`` fills, made once per run of the suite and shared by
+    the pytest-xdist workers (a session fixture is made once per worker: the synthetic rooms and
+    test networks that both workers' tests read were made twice, 4.5 s of the suite's CPU time
+    measured with a timer on fixture setup). The first worker to need it makes it under a lock,
+    the other waits for it; the tests read it and copy it before they change anything."""
+    base = tmp_path_factory.getbasetemp()
+    if "PYTEST_XDIST_WORKER" in os.environ:
+        base = base.parent  # the run's folder, above each worker's own
+    folder, done = base / f"shared-{name}", base / f"shared-{name}.done"
+    with open(base / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)  # a worker that failed while making it
+            folder.mkdir()
+            make(folder)
+            done.touch()
+    return folder
 
 
 @pytest.fixture

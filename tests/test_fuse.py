@@ -3,7 +3,7 @@ import json
 import numpy as np
 import open3d as o3d
 import pytest
-from conftest import FR1
+from conftest import FR1, made_once
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
@@ -21,10 +21,8 @@ runner = CliRunner()
 
 @pytest.fixture(scope="session")
 def synthetic(tmp_path_factory):
-    out = tmp_path_factory.mktemp("fuse") / "room"
     conf = SynthConfig(scene_seed=11, frames=12, fps=4.0, width=320, height=240, fx=262.5, fy=262.5, clean=True)
-    generate(conf, out)
-    return out, conf
+    return made_once(tmp_path_factory, "fuse_room", lambda d: generate(conf, d / "room")) / "room", conf
 
 
 @pytest.mark.parametrize("integrator", ["scalable", "vbg"])

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import made_once
 from typer.testing import CliRunner
 
 from omslam.cli import app
@@ -401,9 +402,8 @@ def test_average_precision():
 def tiny_synth(tmp_path_factory):
     from omslam.synth.generate import SynthConfig, generate
 
-    root = tmp_path_factory.mktemp("synth") / "room"
-    generate(SynthConfig(scene_seed=3, frames=6, fps=2.0, width=160, height=120), root)
-    return root
+    conf = SynthConfig(scene_seed=3, frames=6, fps=2.0, width=160, height=120)
+    return made_once(tmp_path_factory, "tiny_synth", lambda d: generate(conf, d / "room")) / "room"
 
 
 @pytest.mark.heavy
@@ -482,12 +482,15 @@ def test_objectid_training_lowers_the_triplet_loss(tiny_synth, tmp_path):
 def tiny_weights(tmp_path_factory):
     """An untrained small NOC net with a zero score threshold (so it detects something) and an
     untrained identification net: enough to exercise inference, caching and the run."""
-    d = tmp_path_factory.mktemp("weights")
-    torch.manual_seed(0)
-    noc = NOCNet(small_noc_conf(score_threshold=0.0, detections_per_image=5, input_scale=1.0))
-    ck.save(d / "noc.pth", "noc", noc.conf.to_dict(), noc)
-    idn = IDNet(IDNetConfig(norm="batch", crop_size=112))
-    ck.save(d / "id.pth", "objectid", idn.conf.to_dict(), idn)
+
+    def make(d):
+        torch.manual_seed(0)
+        noc = NOCNet(small_noc_conf(score_threshold=0.0, detections_per_image=5, input_scale=1.0))
+        ck.save(d / "noc.pth", "noc", noc.conf.to_dict(), noc)
+        idn = IDNet(IDNetConfig(norm="batch", crop_size=112))
+        ck.save(d / "id.pth", "objectid", idn.conf.to_dict(), idn)
+
+    d = made_once(tmp_path_factory, "tiny_weights", make)
     return d / "noc.pth", d / "id.pth"
 
 

@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import made_once
 from scipy.spatial.transform import Rotation
 
 from omslam.config import FeatureConfig, GraphConfig, RegistrationConfig
@@ -21,12 +22,9 @@ from omslam.synth.overlap import overlap
 
 @pytest.fixture(scope="session")
 def orbit(tmp_path_factory):
-    out = tmp_path_factory.mktemp("objects") / "orbit"
     # A narrow (34 deg) view orbiting a sofa: frames 0 and 7 see it from opposite sides.
-    generate(
-        SynthConfig(scene_seed=6, frames=8, fps=1.0, speed=1.1, path="orbit", width=320, height=240, clean=True), out
-    )
-    return out
+    conf = SynthConfig(scene_seed=6, frames=8, fps=1.0, speed=1.1, path="orbit", width=320, height=240, clean=True)
+    return made_once(tmp_path_factory, "orbit", lambda d: generate(conf, d / "orbit")) / "orbit"
 
 
 def prepared(seq, src, k, conf):

@@ -9,7 +9,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
-from conftest import FR1, FR3
+from conftest import FR1, FR3, made_once
 from typer.testing import CliRunner
 
 from omslam.cli import app
@@ -26,10 +26,11 @@ NEEDS = {"7scenes": {"fps": 2.0}, "folder": {"depth_scale": 1000.0, "fps": 2.0}}
 
 @pytest.fixture(scope="session")
 def layouts(tmp_path_factory):
-    root = tmp_path_factory.mktemp("layouts")
-    for layout in ("tum", "scannet", "open3d", "7scenes", "folder"):
-        generate(SynthConfig(**SMALL, layout=layout), root / layout)
-    return root
+    def make(root):
+        for layout in ("tum", "scannet", "open3d", "7scenes", "folder"):
+            generate(SynthConfig(**SMALL, layout=layout), root / layout)
+
+    return made_once(tmp_path_factory, "layouts", make)
 
 
 @pytest.mark.parametrize("layout", ["open3d", "7scenes", "folder"])

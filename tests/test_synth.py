@@ -4,7 +4,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
-from conftest import FR3
+from conftest import FR3, made_once
 from typer.testing import CliRunner
 
 from omslam.cli import app
@@ -20,10 +20,8 @@ W, H = 160, 120
 
 @pytest.fixture(scope="session")
 def clean_tum(tmp_path_factory):
-    out = tmp_path_factory.mktemp("synth") / "room"
     conf = SynthConfig(scene_seed=3, frames=6, fps=2.0, width=W, height=H, fx=130, fy=130, clean=True)
-    generate(conf, out)
-    return out, conf
+    return made_once(tmp_path_factory, "clean_tum", lambda d: generate(conf, d / "room")) / "room", conf
 
 
 def test_reader_takes_tum_layout_without_options(clean_tum):
