@@ -193,7 +193,7 @@ def test_release_noc_checkpoint_loads_completely_and_every_tensor_lands_where_it
 
 
 @pytest.mark.heavy
-def test_incomplete_checkpoints_fail_unless_partial(tmp_path):
+def test_incomplete_checkpoints_fail_unless_partial(tmp_path, monkeypatch):
     rows = [r for r in tsv("nocpred_model_sym.tsv") if not r[0].startswith(("depth_backbone", "normal_backbone"))]
     d2 = recognizable(rows)
     del d2["roi_heads.noc_head.output.bias"]  # missing
@@ -201,11 +201,22 @@ def test_incomplete_checkpoints_fail_unless_partial(tmp_path):
     d2["roi_heads.box_head.fc2.weight"] = torch.zeros(512, 1024)  # mis-shaped
     path = tmp_path / "broken.pth"
     torch.save({"model": d2}, path)
+    # Only a partial load initializes the network (1.1 s for this one): the refused load and the
+    # report of `checkpoints check` do not build it again to throw it away.
+    initialized = []
+    real_init = torch.nn.init.kaiming_uniform_
+    monkeypatch.setattr(
+        torch.nn.init, "kaiming_uniform_", lambda *a, **kw: initialized.append(1) or real_init(*a, **kw)
+    )
     with pytest.raises(OmslamError) as e:
         ck.load_noc(path)
     assert "1 missing, 1 unexpected, 1 mis-shaped" in str(e.value)
+    res = runner.invoke(app, ["checkpoints", "check", str(path)])
+    assert res.exit_code == 1 and "does not load completely" in res.output and "mis-shaped" in res.output
+    assert initialized == []
     torch.manual_seed(5)
     model, rep = ck.load_noc(path, partial=True)
+    assert initialized
     assert model.conf.modalities == ("color",)  # branches follow the file's keys
     assert rep.missing == ["roi_heads.noc_head.output.bias"]
     assert rep.unexpected == ["roi_heads.noc_head.extra.weight"]
@@ -216,8 +227,6 @@ def test_incomplete_checkpoints_fail_unless_partial(tmp_path):
     fresh = NOCNet(model.conf).state_dict()
     for key in ("roi_heads.noc_head.output.bias", "roi_heads.box_head.fc7.weight"):
         assert torch.equal(model.state_dict()[key], fresh[key]), key
-    res = runner.invoke(app, ["checkpoints", "check", str(path)])
-    assert res.exit_code == 1 and "does not load completely" in res.output and "mis-shaped" in res.output
 
 
 @pytest.mark.parametrize(
@@ -753,6 +762,23 @@ def test_run_with_network_objects_end_to_end(tiny_synth, tiny_weights, tmp_path)
     assert res.exit_code == 0, res.output
     assert (out / "trajectory.txt").is_file() and any((out / "objects").rglob("*.npz"))
     assert "network" in (out / "config.yaml").read_text()
+
+
+def test_weights_are_hashed_again_only_when_written_again(tmp_path, monkeypatch):
+    from omslam.objects import network
+
+    path = tmp_path / "w.pth"
+    path.write_bytes(b"a" * 1000)
+    first = network.file_digest(path)
+    monkeypatch.setattr(network, "open", None, raising=False)  # read again, it would fail
+    assert network.file_digest(path) == first
+    monkeypatch.undo()
+    path.write_bytes(b"b" * 1000)  # in place, the same size
+    assert network.file_digest(path) != first
+    replaced = tmp_path / "new.pth"
+    replaced.write_bytes(b"a" * 1000)
+    replaced.replace(path)  # by a rename onto it, back to the first bytes
+    assert network.file_digest(path) == first
 
 
 def test_network_objects_without_weights_say_how_to_get_them(tiny_synth, tmp_path):

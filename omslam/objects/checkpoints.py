@@ -278,15 +278,19 @@ def built_and_loaded(
     filled: list[str] | None = None,
     partial: bool = False,
     source: str | Path = "checkpoint",
+    report_only: bool = False,
 ) -> tuple[nn.Module, LoadReport]:
-    """``build()`` with ``state`` loaded (``load_state``). Where ``state`` holds every parameter and
-    buffer of the network, the network is built without its random initialization, which the load
-    overwrites anyway (the release's NOC network: 1.4 s -> 0.03 s); else it is built again, with
-    it, for what the state lacks."""
+    """``build()`` with ``state`` loaded (``load_state``). The network is built without its random
+    initialization, which the load overwrites anyway (the release's NOC network: 1.4 s -> 0.03 s).
+    Only a ``partial`` load of a state that lacks some of the network is built again, with it, for
+    what the state lacks; a load that is not partial raises then, with nothing built again.
+    ``report_only``: the report is wanted, not the network, which is never built again (what the
+    state lacks holds whatever memory it got)."""
     with _initialization_skipped():
         model = build()
     own = model.state_dict()
-    if any(k not in state or tuple(state[k].shape) != tuple(t.shape) for k, t in own.items()):
+    lacking = any(k not in state or tuple(state[k].shape) != tuple(t.shape) for k, t in own.items())
+    if lacking and partial and not report_only:
         model = build()
     return model, load_state(model, state, unknown, filled, partial, source)
 
@@ -301,9 +305,11 @@ def noc_config_for(state: dict[str, Tensor]):
     return replace(NOC_PRESETS["release"], modalities=tuple(mods))
 
 
-def load_noc(path: str | Path, trust: bool = False, partial: bool = False, ckpt: dict | None = None):
+def load_noc(
+    path: str | Path, trust: bool = False, partial: bool = False, ckpt: dict | None = None, report_only: bool = False
+):
     """(NOCNet in eval mode, LoadReport) from a released Detectron2 file or an omslam checkpoint;
-    ``ckpt``: the file's contents when already read."""
+    ``ckpt``: the file's contents when already read; ``report_only``: see ``built_and_loaded``."""
     from .nocnet import NOCNet, NOCNetConfig
 
     path = resolve(path)
@@ -317,7 +323,7 @@ def load_noc(path: str | Path, trust: bool = False, partial: bool = False, ckpt:
         conf = NOCNetConfig.from_dict(ckpt["config"])
     else:
         raise OmslamError(path, f"not a NOC network checkpoint (looks like: {kind})")
-    model, rep = built_and_loaded(lambda: NOCNet(conf), state, unknown, filled, partial, path)
+    model, rep = built_and_loaded(lambda: NOCNet(conf), state, unknown, filled, partial, path, report_only)
     return model.eval(), rep
 
 
@@ -359,10 +365,12 @@ def id_config_for(state: dict[str, Tensor]):
     )
 
 
-def load_id(path: str | Path, trust: bool = False, partial: bool = False, ckpt: dict | None = None):
+def load_id(
+    path: str | Path, trust: bool = False, partial: bool = False, ckpt: dict | None = None, report_only: bool = False
+):
     """(IDNet in eval mode, LoadReport) from the release folder (config.yaml + last_model.pth), a bare
     release .pth (branches inferred from its keys) or an omslam checkpoint; ``ckpt``: the weight
-    file's contents when already read."""
+    file's contents when already read; ``report_only``: see ``built_and_loaded``."""
     from .idnet import IDNet, IDNetConfig
 
     path = resolve(path)
@@ -385,7 +393,9 @@ def load_id(path: str | Path, trust: bool = False, partial: bool = False, ckpt: 
             conf = id_config_for(ckpt["model"])
         else:
             raise OmslamError(path, f"not an identification network checkpoint (looks like: {kind})")
-    model, rep = built_and_loaded(lambda: IDNet(conf), ckpt["model"], partial=partial, source=file)
+    model, rep = built_and_loaded(
+        lambda: IDNet(conf), ckpt["model"], partial=partial, source=file, report_only=report_only
+    )
     return model.eval(), rep
 
 
@@ -440,6 +450,6 @@ def describe(path: str | Path, trust: bool = False) -> dict:
     if loader is None:
         info["loads"], info["report"] = False, ["neither a NOC nor an identification network"]
         return info
-    _, rep = loader(path, trust, partial=True, ckpt=ckpt)
+    _, rep = loader(path, trust, partial=True, ckpt=ckpt, report_only=True)
     info["loads"], info["report"] = rep.complete, rep.lines()
     return info

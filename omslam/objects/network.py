@@ -42,14 +42,26 @@ def pick_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
+# Digests already computed in this process, by the files' identity and stamps: a file written
+# again, in place or by a rename onto it, has another modification or change time or inode.
+_DIGESTS: dict[tuple, str] = {}
+
+
 def file_digest(path: Path) -> str:
-    h = hashlib.sha1()
+    """The SHA-1 (16 hex digits) of a file, or of a folder's files in name order. The same files
+    unchanged in one process are read once (the tests' networks were hashed 26 times, 3.5 s)."""
     files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    stats = [(f, f.stat()) for f in files]
+    stamp = tuple((str(f.resolve()), s.st_dev, s.st_ino, s.st_size, s.st_mtime_ns, s.st_ctime_ns) for f, s in stats)
+    if stamp in _DIGESTS:
+        return _DIGESTS[stamp]
+    h = hashlib.sha1()
     for f in files:
         with open(f, "rb") as fh:
             for chunk in iter(lambda: fh.read(1 << 22), b""):
                 h.update(chunk)
-    return h.hexdigest()[:16]
+    _DIGESTS[stamp] = digest = h.hexdigest()[:16]
+    return digest
 
 
 class NetworkObjects:
