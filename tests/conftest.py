@@ -29,10 +29,10 @@ def pytest_configure(config):
 
 def made_once(tmp_path_factory, name: str, make: Callable[[Path], object]) -> Path:
     """The folder ``name`` that ``make(folder)`` fills, made once per run of the suite and shared by
-    the pytest-xdist workers (a session fixture is made once per worker: the synthetic rooms and
-    test networks that both workers' tests read were made twice, 4.5 s of the suite's CPU time
-    measured with a timer on fixture setup). The first worker to need it makes it under a lock,
-    the other waits for it; the tests read it and copy it before they change anything."""
+    the pytest-xdist workers. A session fixture is made once per worker, and the synthetic rooms
+    and test networks that both workers' tests read were made twice: the second copies took 3.9 s
+    in one run (a timer on fixture setup). The first worker to need the folder makes it under a
+    lock, the other waits for it; the tests read it and copy it before they change anything."""
     base = tmp_path_factory.getbasetemp()
     if "PYTEST_XDIST_WORKER" in os.environ:
         base = base.parent  # the run's folder, above each worker's own
