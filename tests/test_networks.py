@@ -201,7 +201,7 @@ def test_incomplete_checkpoints_fail_unless_partial(tmp_path, monkeypatch):
     d2["roi_heads.box_head.fc2.weight"] = torch.zeros(512, 1024)  # mis-shaped
     path = tmp_path / "broken.pth"
     torch.save({"model": d2}, path)
-    # Only a partial load initializes the network (1.1 s for this one): the refused load and the
+    # Only a partial load initializes the network (about 0.8 s for this one): the refused load and the
     # report of `checkpoints check` do not build it again to throw it away.
     initialized = []
     real_init = torch.nn.init.kaiming_uniform_
