@@ -347,7 +347,8 @@ def test_a_broken_cache_entry_is_recomputed_with_a_warning(tmp_path, monkeypatch
     monkeypatch.setattr(
         omslam.io, "_fsync", lambda path, *a, **kw: flushed.append(Path(path)) or real_fsync(path, *a, **kw)
     )
-    first = run_folder(sift_conf(), full, tmp_path / "r")
+    conf = sift_conf(stride=4)  # 3 keyframes: 3 feature and 3 pair entries, 2 of each broken below
+    first = run_folder(conf, full, tmp_path / "r")
     # Cache entries are not flushed to disk (their readers check them), the run's outputs are
     # (each file as its temporary name, before the rename).
     cache = tmp_path / "r" / "cache"
@@ -363,12 +364,12 @@ def test_a_broken_cache_entry_is_recomputed_with_a_warning(tmp_path, monkeypatch
     features[1].write_bytes(b"")
     pairs[1].write_bytes(bytes(len(pairs[1].read_bytes())))
     with pytest.warns(CacheWarning) as caught:
-        again = run_folder(sift_conf(), full, tmp_path / "r")
+        again = run_folder(conf, full, tmp_path / "r")
     named = " ".join(str(w.message) for w in caught)
     assert all(str(p) in named for p in (feature, pair, features[1], pairs[1]))
     assert again.pairs_cached == first.pairs_tried - 2
     assert (tmp_path / "r" / "trajectory.txt").read_text() == trajectory
-    assert run_folder(sift_conf(), full, tmp_path / "r").pairs_cached == first.pairs_tried  # healed
+    assert run_folder(conf, full, tmp_path / "r").pairs_cached == first.pairs_tried  # healed
 
 
 @pytest.mark.heavy
