@@ -487,40 +487,36 @@ def test_objectid_training_lowers_the_triplet_loss(tiny_synth, tmp_path):
     assert rep.complete
 
 
-@pytest.fixture(scope="session")
-def tiny_weights(tmp_path_factory):
+def untrained_weights(tmp_path_factory, name: str, every_branch: bool) -> tuple[Path, Path]:
     """An untrained small NOC net with a zero score threshold (so it detects something) and an
-    untrained identification net: enough to exercise inference, caching and the run."""
+    untrained identification net, saved once per run as ``name``: enough to exercise inference,
+    caching and the run. Without ``every_branch``, the NOC net has its colour backbone alone and the
+    identification net no background branches: 61 and 115 MB against 152 and 221 MB, loaded 0.45 s
+    sooner by every command (measured)."""
 
     def make(d):
         torch.manual_seed(0)
-        noc = NOCNet(small_noc_conf(score_threshold=0.0, detections_per_image=5, input_scale=1.0))
+        modalities = {} if every_branch else {"modalities": ("color",)}
+        noc = NOCNet(small_noc_conf(score_threshold=0.0, detections_per_image=5, input_scale=1.0, **modalities))
         ck.save(d / "noc.pth", "noc", noc.conf.to_dict(), noc)
-        idn = IDNet(IDNetConfig(norm="batch", crop_size=112))
+        idn = IDNet(IDNetConfig(norm="batch", crop_size=112, background=every_branch))
         ck.save(d / "id.pth", "objectid", idn.conf.to_dict(), idn)
 
-    d = made_once(tmp_path_factory, "tiny_weights", make)
+    d = made_once(tmp_path_factory, name, make)
     return d / "noc.pth", d / "id.pth"
+
+
+@pytest.fixture(scope="session")
+def tiny_weights(tmp_path_factory):
+    """Every branch the release has: for the tests of runs and pairs with network objects."""
+    return untrained_weights(tmp_path_factory, "tiny_weights", every_branch=True)
 
 
 @pytest.fixture(scope="session")
 def colour_weights(tmp_path_factory):
-    """``tiny_weights`` without the branches the tests of the ``objects`` command's cache, its
-    options and its weight folders do not need (the NOC network's depth and normal backbones, the
-    identification network's background branches), the same otherwise: 61 and 115 MB against 152
-    and 221 MB, each command loads them 0.45 s sooner (measured). The run and pair tests use
-    ``tiny_weights``, every branch the release has."""
-
-    def make(d):
-        torch.manual_seed(0)
-        conf = small_noc_conf(score_threshold=0.0, detections_per_image=5, input_scale=1.0, modalities=("color",))
-        noc = NOCNet(conf)
-        ck.save(d / "noc.pth", "noc", noc.conf.to_dict(), noc)
-        idn = IDNet(IDNetConfig(norm="batch", crop_size=112, background=False))
-        ck.save(d / "id.pth", "objectid", idn.conf.to_dict(), idn)
-
-    d = made_once(tmp_path_factory, "colour_weights", make)
-    return d / "noc.pth", d / "id.pth"
+    """For the tests of the ``objects`` command's cache, its options and its weight folders, which
+    need no depth, normal or background branch."""
+    return untrained_weights(tmp_path_factory, "colour_weights", every_branch=False)
 
 
 @pytest.mark.heavy

@@ -43,7 +43,10 @@ def pick_device(name: str = "auto") -> torch.device:
 
 
 # Digests already computed in this process, by the files' identity and stamps: a file written
-# again, in place or by a rename onto it, has another modification or change time or inode.
+# again, in place or by a rename onto it, has another modification or change time or inode. It is
+# stricter than ``Sequence.file_stamps`` (size and modification time), whose record stays on disk
+# beside a cache that may be copied elsewhere, where inodes and change times are new; this one
+# lives only as long as the process.
 _DIGESTS: dict[tuple, str] = {}
 
 
@@ -51,8 +54,10 @@ def file_digest(path: Path) -> str:
     """The SHA-1 (16 hex digits) of a file, or of a folder's files in name order. The same files
     unchanged in one process are read once (the tests' networks were hashed 26 times, 3.5 s)."""
     files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    stats = [(f, f.stat()) for f in files]
-    stamp = tuple((str(f.resolve()), s.st_dev, s.st_ino, s.st_size, s.st_mtime_ns, s.st_ctime_ns) for f, s in stats)
+    stamp = tuple(
+        (str(f.resolve()), s.st_dev, s.st_ino, s.st_size, s.st_mtime_ns, s.st_ctime_ns)
+        for f, s in ((f, f.stat()) for f in files)
+    )
     if stamp in _DIGESTS:
         return _DIGESTS[stamp]
     h = hashlib.sha1()
