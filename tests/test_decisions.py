@@ -362,6 +362,25 @@ def test_the_edges_that_join_agree_with_each_other_not_only_with_the_best():
     assert all(res.decisions[p].rule is Rule.JOIN for p in ((0, 10), (8, 10)))
 
 
+def test_the_placement_is_chosen_by_the_edges_that_agree_with_each_other():
+    """A held-out 0.5 Hz sweep: one weak edge (5 inliers) agreed with all six edges to a keyframe,
+    its allowance being wide, but only one of them agreed with it and with each other; it was
+    chosen over four precise edges that all agree, which became a rival, and the keyframe was
+    refused as joined two ways. The placement is now the largest set that is kept."""
+    P = _poses(7)
+    precise = {(k, 6): relative(P[k], P[6]) for k in (3, 4, 5)}
+    loops = {
+        **precise,
+        (2, 6): relative(P[2], P[6]) @ make_pose(np.eye(3), [0.30, 0, 0]),  # off the precise ones
+        (1, 6): relative(P[1], P[6]) @ make_pose(np.eye(3), [0.15, 0, 0]),  # weak: agrees with all
+    }
+    counts = {**{p: 15 for p in precise}, (2, 6): 16, (1, 6): 5}
+    _, res = _case(loops, n=7, inliers=counts)
+    assert 6 in res.registered
+    assert all(res.decisions[p].rule is Rule.JOIN for p in (*precise, (1, 6))), res.decisions
+    assert res.decisions[(2, 6)].rule is Rule.JOIN_DISAGREES
+
+
 def test_travel_between_frames_follows_the_edges_that_placed_them():
     """A walk that revisits a place: 0-1-2 and 3-4-5 are chains, a loop closure puts 5 beside 0.
     Through the join, 0 and 5 are 0.05 m apart; index order through 0..5 said 1.05 m."""

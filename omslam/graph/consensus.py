@@ -35,6 +35,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from functools import cache
 
 import numpy as np
 
@@ -230,6 +231,7 @@ def _consensus(
     (a symmetric object seen from its two sides gives an agreeing and a rival set)."""
     proposals = [_proposal(chains, i, j, results[(i, j)].T_ij) for i, j in group]
 
+    @cache  # the search for the largest agreeing set asks about each pair many times
     def agrees(k: int, m: int, factor: float = 1.0) -> bool:
         """Whether edge m says what edge k's placement predicts, up to (``factor`` times) the drift
         of the chain paths between their frames."""
@@ -244,35 +246,52 @@ def _consensus(
     def inliers(m: int) -> int:
         return results[group[m]].inliers.get("keypoints", 0)
 
-    def largest(among: list[int]) -> tuple[list[int], int]:
-        best: tuple | None = None
-        for k in among:
-            agree = [m for m in among if agrees(k, m)]
-            score = (len(agree), sum(inliers(m) for m in agree), -k)
-            if best is None or score > best[0]:
-                best = (score, agree, k)
-        if best is None:
-            return [], -1
-        # The edges that agree with k's placement must agree with each other too (strongest
-        # first): a placement proposed from far along a chain allows that chain's drift, and a
-        # wrong edge from near by passed it while the right edge beside it disagreed with it.
-        _, star, k = best
-        kept: list[int] = []
-        for m in sorted(star, key=lambda m: (m != k, -inliers(m), m)):
-            if all(agrees(q, m) and agrees(m, q) for q in kept):
-                kept.append(m)
-        return kept, k
-
     everything = list(range(len(group)))
     voting = [m for m in everything if not doubtful(results[group[m]], conf)]
-    agree, k = largest(voting)
+    agree, k = _largest_agreeing(voting, agrees, inliers)
     if k < 0:  # only doubtful edges: no placement
         return Consensus([], np.eye(4), [], [], group[0])
-    rival, _ = largest([m for m in voting if m not in agree])
+    rival, _ = _largest_agreeing([m for m in voting if m not in agree], agrees, inliers)
     near = []
     if conf.join_near_factor > 1:  # the pruned members of the star are near misses too
         near = [m for m in everything if m not in agree and agrees(k, m, conf.join_near_factor)]
     return Consensus(_pick(group, agree), proposals[k], _pick(group, rival), _pick(group, near), group[k])
+
+
+def _mutual(k: int, star: list[int], agrees: Callable[[int, int], bool], inliers: Callable[[int], int]) -> list[int]:
+    """Of the edges that agree with k's placement (``star``), those that agree with each other too
+    (strongest first): a placement proposed from far along a chain allows that chain's drift, and a
+    wrong edge from near by passed it while the right edge beside it disagreed with it."""
+    kept: list[int] = []
+    for m in sorted(star, key=lambda m: (m != k, -inliers(m), m)):
+        if all(agrees(q, m) and agrees(m, q) for q in kept):
+            kept.append(m)
+    return kept
+
+
+def _largest_agreeing(
+    among: list[int], agrees: Callable[[int, int], bool], inliers: Callable[[int], int]
+) -> tuple[list[int], int]:
+    """The largest set of edges that agree with each other (then the most inliers), and the edge
+    whose placement it is; ([], -1) for no edges. Ranked by the set that is kept, not by all that
+    agree with k: a weak edge's wide allowance agrees with edges that then disagree with each
+    other. On a held-out 0.5 Hz sweep the placement of one odometry edge of 5 inliers agreed with
+    at least as many edges as any other, but only one of them agreed with it and with the rest: it
+    won over 4 precise edges that all agree, which were then a rival and refused the join
+    (BENCHMARKS.md, 2026-12-23, session 27). Between edges whose kept sets tie, the placement is
+    that of the edge most others agree with: with the first of them instead, the forced-failure
+    walk of tests/test_wide_gaps.py placed a keyframe by its odometry where a loop closure that
+    more edges agree with had placed it, and lost 4 keyframes."""
+    best: tuple | None = None
+    for k in among:
+        star = [m for m in among if agrees(k, m)]
+        kept = _mutual(k, star, agrees, inliers)
+        score = (len(kept), sum(inliers(m) for m in kept), len(star), -k)
+        if best is None or score > best[0]:
+            best = (score, kept, k)
+    if best is None:
+        return [], -1
+    return best[1], best[2]
 
 
 def _pick(group: list[Pair], members: list[int]) -> list[Pair]:
