@@ -13,7 +13,8 @@ its pairs come from the cache and only the decisions after them are made again, 
 of the edge decisions are compared on exactly the same registrations (unless the data changed on
 disk since, new file times included: the run then empties the caches and registers everything
 again, and the row says ``reuse_emptied``). Runs one at a time;
-results go to benchmarks/results/wide-gaps-<label>.json.
+results go to benchmarks/results/wide-gaps-<label>.json (a second call with the same label and
+settings adds its rows to the first call's there; ``merged_rows``).
 """
 
 from __future__ import annotations
@@ -104,6 +105,18 @@ def motionless_ate(data: Path, stride: int) -> float:
     return evaluate(still, groundtruth(open_sequence(data)))[0]["ate_m"]["rmse"]
 
 
+def merged_rows(earlier: dict | None, settings: dict, rows: list[dict]) -> tuple[list[dict], list[str]]:
+    """This call's rows, after the rows of the sequences it did not run from an earlier call with
+    the same label and settings (``earlier``, its results file), so that ``--only`` with one label
+    adds rows instead of dropping the others; and the names of those kept. An earlier file of other
+    settings is replaced."""
+    if earlier is None or any(earlier.get(k) != v for k, v in settings.items()):
+        return rows, []
+    ran = {r["sequence"] for r in rows}
+    kept = [r for r in earlier.get("rows", []) if r["sequence"] not in ran]
+    return kept + rows, [r["sequence"] for r in kept]
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--work", type=Path, default=Path("/tmp/omslam-gaps"))
@@ -166,16 +179,24 @@ def main():
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "confusion"}), flush=True)
     dst = Path(__file__).parent / "results" / f"wide-gaps-{args.label}.json"
+    settings = {
+        "matcher": args.matcher,
+        "code": str(args.code or "installed"),
+        "reused": args.reuse,
+        "config": str(args.config or ""),
+    }
+    earlier = json.loads(dst.read_text()) if dst.is_file() else None
+    rows, kept = merged_rows(earlier, settings, rows)
+    if kept:
+        print(f"kept the rows of {', '.join(kept)} from an earlier call with the same label and settings")
     dst.write_text(
         json.dumps(
             {
                 "date": str(date.today()),
-                "matcher": args.matcher,
                 "cpus": os.cpu_count(),
-                "code": str(args.code or "installed"),
-                "reused": args.reuse,
-                "config": str(args.config or ""),
+                **settings,
                 "rows": rows,
+                "rows_from_earlier_calls": kept,
             },
             indent=2,
         )
