@@ -109,7 +109,8 @@ def merged_rows(earlier: dict | None, settings: dict, rows: list[dict]) -> tuple
     """This call's rows, after the rows of the sequences it did not run from an earlier call with
     the same label and settings (``earlier``, its results file), so that ``--only`` with one label
     adds rows instead of dropping the others; and the names of those kept. An earlier file of other
-    settings is replaced."""
+    settings is replaced. ``--code`` is compared as a folder: a worktree moved to another commit
+    between the two calls needs another label."""
     if earlier is None or any(earlier.get(k) != v for k, v in settings.items()):
         return rows, []
     ran = {r["sequence"] for r in rows}

@@ -363,10 +363,11 @@ def test_the_edges_that_join_agree_with_each_other_not_only_with_the_best():
 
 
 def test_the_placement_is_chosen_by_the_edges_that_agree_with_each_other():
-    """A held-out 0.5 Hz sweep: one weak edge (5 inliers) agreed with all six edges to a keyframe,
-    its allowance being wide, but only one of them agreed with it and with each other; it was
-    chosen over four precise edges that all agree, which became a rival, and the keyframe was
-    refused as joined two ways. The placement is now the largest set that is kept."""
+    """A held-out 0.5 Hz sweep: one weak edge (5 inliers), its allowance being wide, agreed with
+    at least as many of a keyframe's edges as any other edge did, but only one of them agreed with
+    it and with the rest; it was chosen over four precise edges that all agree, which became a
+    rival, and the keyframe was refused as joined two ways. The placement is now the largest set
+    that is kept. (Here the weak edge agrees with all five, a precise one with four.)"""
     P = _poses(7)
     precise = {(k, 6): relative(P[k], P[6]) for k in (3, 4, 5)}
     loops = {
