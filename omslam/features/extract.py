@@ -26,6 +26,12 @@ EXTRACTORS: dict[str, dict] = {
         "max_keypoints": 1024,
         "detection_threshold": 0.01,
         "nms_radius": 2,
+        # The network's tensors in channels-last memory order: oneDNN's convolutions take 0.43 s a
+        # 640 x 480 frame instead of 0.70 s on 2 cores (0.84 against 1.19 on one). The keypoints are
+        # the same to 6e-5 px and the scores to 1e-5 (measured on fr1/desk and a synthetic sweep),
+        # not to the bit: the order is part of the features' cache key. DISK gained nothing (1.82
+        # against 1.71 s a frame).
+        "layout": "channels_last",
     },
     "disk": {"name": "disk", "max_keypoints": 1024, "window_size": 5},
     "sift": {"name": "sift", "max_keypoints": 2048, "contrast_threshold": 0.02, "root_sift": True},
@@ -59,12 +65,15 @@ class Features:
         return cls(d["keypoints"], d["descriptors"], d["scores"], (w, h))
 
 
+_MEMORY_FORMATS = {"channels_last": torch.channels_last, "contiguous": torch.contiguous_format}
+
+
 def device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 @functools.lru_cache(maxsize=4)
-def _aliked(model: str, max_keypoints: int, detection_threshold: float, nms_radius: int):
+def _aliked(model: str, max_keypoints: int, detection_threshold: float, nms_radius: int, layout: str):
     from kornia.feature import ALIKED
 
     net = ALIKED(
@@ -79,7 +88,7 @@ def _aliked(model: str, max_keypoints: int, detection_threshold: float, nms_radi
     bad = [k for k in missing if k != "dkd.hw_grid"] + list(unexpected)
     if bad:
         raise InputError(weight_file(f"{model}.pth"), f"ALIKED weights do not fit the network: {bad[:5]}")
-    return net.eval().to(device())
+    return net.eval().to(device()).to(memory_format=_MEMORY_FORMATS[layout])
 
 
 @functools.lru_cache(maxsize=1)
@@ -102,9 +111,10 @@ def _empty(w: int, h: int, dim: int) -> Features:
 
 
 def _extract_aliked(color: np.ndarray, conf: dict) -> Features:
-    net = _aliked(conf["model"], conf["max_keypoints"], conf["detection_threshold"], conf["nms_radius"])
+    layout = _MEMORY_FORMATS[conf["layout"]]
+    net = _aliked(conf["model"], conf["max_keypoints"], conf["detection_threshold"], conf["nms_radius"], conf["layout"])
     with torch.inference_mode():
-        f = net(_to_tensor(color))[0]
+        f = net(_to_tensor(color).contiguous(memory_format=layout))[0]
     return Features(
         f.keypoints.cpu().numpy().astype(np.float32),
         f.descriptors.cpu().numpy().astype(np.float32),
