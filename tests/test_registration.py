@@ -236,6 +236,27 @@ def test_fr1_desk_pair_matches_ground_truth(fr1, extractor):
     assert set(r.timings) >= {"match", "filter", "gn", "icp"}
 
 
+def test_aliked_in_channels_last_order_finds_the_same_features_under_its_own_cache_key(fr1, monkeypatch):
+    """ALIKED runs in channels-last memory order for speed (benchmarks/aliked_layout.py). Its
+    features must be the plain layout's to within float rounding, and the layout must be part of
+    the cache key, since they are not equal to the bit."""
+    from omslam.features import EXTRACTORS, feature_key
+
+    color = np.ascontiguousarray(fr1[0].color[::2, ::2])  # 320 x 240: a quarter of the time
+    conf = FeatureConfig("aliked")
+    fast, key = extract(color, conf), feature_key(conf)
+    assert EXTRACTORS["aliked"]["layout"] == "channels_last"
+    monkeypatch.setitem(EXTRACTORS, "aliked", {**EXTRACTORS["aliked"], "layout": "contiguous"})
+    plain = extract(color, conf)
+    assert feature_key(conf) != key
+    assert len(fast) == len(plain) > 100
+    d = np.linalg.norm(plain.keypoints[:, None] - fast.keypoints[None], axis=2)
+    near = d.argmin(1)
+    assert d[np.arange(len(plain)), near].max() < 1e-3  # every keypoint found again
+    assert np.abs(plain.scores - fast.scores[near]).max() < 1e-4
+    assert np.abs(plain.descriptors - fast.descriptors[near]).max() < 1e-4
+
+
 def test_kabsch_removal_setting_reaches_the_filter(fr1, monkeypatch):
     """A spy on the filter (the real one runs): the setting picks how many violators go per refit."""
     import omslam.registration.pairwise as pairwise
