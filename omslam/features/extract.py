@@ -26,10 +26,10 @@ EXTRACTORS: dict[str, dict] = {
         "max_keypoints": 1024,
         "detection_threshold": 0.01,
         "nms_radius": 2,
-        # The network's tensors in channels-last memory order: oneDNN's convolutions take 0.43 s a
-        # 640 x 480 frame instead of 0.70 s on 2 cores (0.84 against 1.19 on one). The keypoints are
-        # the same to 6e-5 px and the scores to 1e-5 (measured on fr1/desk and a synthetic sweep),
-        # not to the bit: the order is part of the features' cache key. DISK gained nothing (1.82
+        # The network's tensors in channels-last memory order: oneDNN's convolutions take 0.52 s a
+        # 640 x 480 frame of fr3_cabinet58 instead of 0.78 s on 2 cores (benchmarks/aliked_layout.py).
+        # The keypoints are the same to 1e-3 px, the scores and descriptors to 6e-6, not to the
+        # bit: the memory order is part of the features' cache key. DISK gained nothing (1.82
         # against 1.71 s a frame).
         "layout": "channels_last",
     },
