@@ -44,10 +44,14 @@ def tsv(name: str) -> list[tuple[str, list[int]]]:
 
 def recognizable(rows) -> dict[str, torch.Tensor]:
     """Tensor number k holds the value k + 1 everywhere, except classifier-like tensors whose row r
-    holds 1000 (k + 1) + r, so reordered rows can be told apart."""
+    holds 1000 (k + 1) + r, so reordered rows can be told apart. A constant tensor is one value
+    broadcast to its shape (stride 0), which ``torch.save`` stores as that one value: the release's
+    NOC file saved as 570 MB of float32 took 0.9 s to write, read and delete, and this suite wrote 1.6
+    GB of such files. Loading copies each into the network's own contiguous tensor, as it copies a
+    real file's."""
     out = {}
     for k, (key, shape) in enumerate(rows):
-        t = torch.full(shape, float(k + 1))
+        t = torch.full([1] * len(shape), float(k + 1)).expand(shape)
         if len(shape) >= 1 and any(s in key for s in ("cls_score", "bbox_pred", "mask_head.predictor")):
             t = t * 1000 + torch.arange(shape[0], dtype=torch.float32).view(-1, *[1] * (len(shape) - 1))
         out[key] = t
