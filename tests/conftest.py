@@ -27,6 +27,22 @@ def pytest_configure(config):
         defer_open3d_extras()
 
 
+@pytest.fixture(scope="session", autouse=True)
+def cli_built_once():
+    """``CliRunner.invoke`` builds the whole click command from omslam's Typer app at every call:
+    every option of every command, its type hints evaluated again (14 ms a call; the suite makes
+    about 180 calls). The command it builds is the same each time: nothing in ``omslam.cli`` reads
+    the environment or the working folder before a command runs. So each worker builds it once."""
+    import functools
+
+    import typer.testing
+
+    built = typer.testing._get_command
+    typer.testing._get_command = functools.cache(built)
+    yield
+    typer.testing._get_command = built
+
+
 def made_once(tmp_path_factory, name: str, make: Callable[[Path], object]) -> Path:
     """The folder ``name`` that ``make(folder)`` fills, made once per run of the suite and shared by
     the pytest-xdist workers. A session fixture is made once per worker, and the synthetic rooms

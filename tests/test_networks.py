@@ -328,8 +328,11 @@ def small_noc_conf(**kw):
 
 @pytest.mark.heavy
 def test_own_checkpoint_round_trip(tmp_path):
+    # The colour branches alone: the tests of runs with network objects load every branch's own
+    # checkpoint (``tiny_weights``), and here the networks' outputs are compared, at 176 MB of files
+    # instead of 373.
     torch.manual_seed(0)
-    net = NOCNet(small_noc_conf(score_threshold=0.0)).eval()
+    net = NOCNet(small_noc_conf(score_threshold=0.0, modalities=("color",))).eval()
     ck.save(tmp_path / "m.pth", "noc", net.conf.to_dict(), net, step=7)
     raw = torch.load(tmp_path / "m.pth", weights_only=True)
     assert raw["format"] == "omslam-checkpoint" and raw["kind"] == "noc" and raw["step"] == 7
@@ -341,7 +344,7 @@ def test_own_checkpoint_round_trip(tmp_path):
     with torch.no_grad():
         a, b = net([x])[0], back([x])[0]
     assert len(a["boxes"]) > 0 and torch.equal(a["boxes"], b["boxes"]) and torch.equal(a["noc"], b["noc"])
-    idn = IDNet(IDNetConfig(norm="batch", crop_size=112))
+    idn = IDNet(IDNetConfig(norm="batch", crop_size=112, background=False))
     ck.save(tmp_path / "i.pth", "objectid", idn.conf.to_dict(), idn)
     back_id, rep = ck.load_id(tmp_path / "i.pth")
     assert rep.complete and back_id.conf == idn.conf
