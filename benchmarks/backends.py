@@ -22,14 +22,14 @@ from datetime import date
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from wide_gaps import CAB58, SEQUENCES, data_for  # noqa: E402
+from wide_gaps import TUM, data_for, stride_start  # noqa: E402
 
 FR1 = Path(__file__).resolve().parents[1] / "data" / "tum" / "fr1_desk9"
-ALL = {**{k: v for k, v in SEQUENCES.items()}, "fr1_desk9-s2": (None, 2)}
 
 
-def run(data: Path, stride: int, out: Path, backend: str) -> dict:
-    cmd = [sys.executable, "-m", "omslam", "run", str(data), "--stride", str(stride), "--no-mesh"]
+def run(data: Path, stride: int, start: int, out: Path, backend: str) -> dict:
+    cmd = [sys.executable, "-m", "omslam", "run", str(data), "--stride", str(stride), "--start", str(start)]
+    cmd.append("--no-mesh")
     subprocess.run([*cmd, "--out", str(out), "--backend", backend], check=True, capture_output=True, text=True)
     s = json.loads((out / "report.json").read_text())["summary"]
     return {
@@ -48,18 +48,18 @@ def main():
     args = ap.parse_args()
     rows = []
     for name in args.only.split(","):
-        data = FR1 if name.startswith("fr1_desk9") else data_for(name, args.work, CAB58)
-        stride = ALL[name][1]
+        data = FR1 if name.startswith("fr1_desk9") else data_for(name, args.work, TUM)
+        stride, start = (2, 0) if name == "fr1_desk9-s2" else stride_start(name)
         first = args.work / name / "gtsam"
         shutil.rmtree(first, ignore_errors=True)
         if args.reuse is not None and (args.reuse / name / "enough-0" / "cache").is_dir():
             shutil.copytree(args.reuse / name / "enough-0", first)
-        rows.append({"sequence": name, "backend": "gtsam", **run(data, stride, first, "gtsam")})
+        rows.append({"sequence": name, "backend": "gtsam", **run(data, stride, start, first, "gtsam")})
         print(json.dumps(rows[-1]), flush=True)
         second = args.work / name / "open3d"
         shutil.rmtree(second, ignore_errors=True)
         shutil.copytree(first, second)
-        rows.append({"sequence": name, "backend": "open3d", **run(data, stride, second, "open3d")})
+        rows.append({"sequence": name, "backend": "open3d", **run(data, stride, start, second, "open3d")})
         print(json.dumps(rows[-1]), flush=True)
     dst = Path(__file__).parent / "results" / "backends.json"
     dst.write_text(json.dumps({"date": str(date.today()), "cpus": os.cpu_count(), "rows": rows}, indent=2))

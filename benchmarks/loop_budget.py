@@ -24,7 +24,7 @@ from datetime import date
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from wide_gaps import CAB58, SEQUENCES, data_for  # noqa: E402
+from wide_gaps import TUM, data_for, stride_start  # noqa: E402
 
 
 def accepted_loops(out: Path) -> set[tuple[int, int]]:
@@ -36,8 +36,9 @@ def accepted_loops(out: Path) -> set[tuple[int, int]]:
         }
 
 
-def run(data: Path, stride: int, out: Path, enough: int, matcher: str) -> dict:
-    cmd = [sys.executable, "-m", "omslam", "run", str(data), "--stride", str(stride), "--no-mesh"]
+def run(data: Path, stride: int, start: int, out: Path, enough: int, matcher: str) -> dict:
+    cmd = [sys.executable, "-m", "omslam", "run", str(data), "--stride", str(stride), "--start", str(start)]
+    cmd.append("--no-mesh")
     cmd += ["--matcher", matcher, "--out", str(out), "--loop-enough", str(enough)]
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     s = json.loads((out / "report.json").read_text())["summary"]
@@ -61,10 +62,10 @@ def main():
     args = ap.parse_args()
     rows = []
     for name in args.only.split(","):
-        data, stride = data_for(name, args.work, CAB58), SEQUENCES[name][1]
+        data, (stride, start) = data_for(name, args.work, TUM), stride_start(name)
         full = args.work / name / "enough-0"
         shutil.rmtree(full, ignore_errors=True)
-        base = run(data, stride, full, 0, args.matcher)
+        base = run(data, stride, start, full, 0, args.matcher)
         reference = accepted_loops(full)
         rows.append({"sequence": name, "enough": 0, **base, "recall": 1.0, "fresh": True})
         print(json.dumps(rows[-1]), flush=True)
@@ -72,7 +73,7 @@ def main():
             out = args.work / name / f"enough-{enough}"
             shutil.rmtree(out, ignore_errors=True)
             shutil.copytree(full, out)
-            row = run(data, stride, out, enough, args.matcher)
+            row = run(data, stride, start, out, enough, args.matcher)
             recall = len(accepted_loops(out) & reference) / max(1, len(reference))
             rows.append({"sequence": name, "enough": enough, **row, "recall": round(recall, 3), "fresh": False})
             print(json.dumps(rows[-1]), flush=True)

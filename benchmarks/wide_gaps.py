@@ -84,12 +84,25 @@ LONG = {
     "walk-1hz-100": (["--path", "walk", "--speed", "0.3", "--fps", "1", "--frames", "100", "--scene-seed", "7"], 1),
     "walk-1hz-200": (["--path", "walk", "--speed", "0.3", "--fps", "1", "--frames", "200", "--scene-seed", "7"], 1),
 }
+# fr3_cabinet58 from other first frames (name -> sequence, stride, first frame): the same
+# camera and cabinet, keyframes the decisions were not tuned on.
+OFFSETS = {
+    f"cab58-s{stride}-o{start}": ("fr3_cabinet58", stride, start)
+    for stride, start in ((2, 1), (3, 1), (3, 2), (4, 1), (4, 2), (4, 3))
+}
 SEQUENCES.update(HELD_OUT)
 SEQUENCES.update(LONG)
+SEQUENCES.update(OFFSETS)
+
+
+def stride_start(name: str) -> tuple[int, int]:
+    """The row's stride and first frame (0 where the row names none)."""
+    stride, start = (*SEQUENCES[name][1:], 0)[:2]
+    return stride, start
 
 
 def data_for(name: str, work: Path, tum: Path) -> Path:
-    synth, _ = SEQUENCES[name]
+    synth = SEQUENCES[name][0]
     if isinstance(synth, str):
         return tum / synth
     out = work / "data" / name
@@ -99,8 +112,8 @@ def data_for(name: str, work: Path, tum: Path) -> Path:
     return out
 
 
-def motionless_ate(data: Path, stride: int) -> float:
-    seq = open_sequence(data).subsample(stride)
+def motionless_ate(data: Path, stride: int, start: int = 0) -> float:
+    seq = open_sequence(data).subsample(stride, start)
     still = Trajectory.from_poses(seq.timestamps, np.tile(np.eye(4), (len(seq), 1, 1)))
     return evaluate(still, groundtruth(open_sequence(data)))[0]["ate_m"]["rmse"]
 
@@ -124,8 +137,8 @@ def main():
     ap.add_argument("--code", type=Path, default=None)
     ap.add_argument("--label", default="after")
     ap.add_argument("--matcher", default="aliked")
-    default = ",".join(k for k in SEQUENCES if k not in HELD_OUT and k not in LONG)
-    ap.add_argument("--only", default=default, help="names, or heldout (walk-1hz-100, -200 only when named)")
+    default = ",".join(k for k in SEQUENCES if k not in HELD_OUT and k not in LONG and k not in OFFSETS)
+    ap.add_argument("--only", default=default, help="names, heldout or offsets (walk-1hz-100, -200 only when named)")
     ap.add_argument("--tum", type=Path, default=TUM, help="the folder of the TUM sequences")
     ap.add_argument("--reuse", default="", help="labels whose run folders to copy (pairs cached)")
     ap.add_argument("--config", type=Path, default=None, help="a YAML of settings for every run")
@@ -134,10 +147,11 @@ def main():
     if args.code is not None:
         env["PYTHONPATH"] = str(args.code)
     rows = []
-    names = list(HELD_OUT) if args.only == "heldout" else args.only.split(",")
+    groups = {"heldout": list(HELD_OUT), "offsets": list(OFFSETS)}
+    names = groups.get(args.only) or args.only.split(",")
     for name in names:
         data = data_for(name, args.work, args.tum)
-        stride = SEQUENCES[name][1]
+        stride, start = stride_start(name)
         out = args.work / args.label / name
         sources = [args.work / label / name for label in args.reuse.split(",") if label]
         source = next((d for d in sources if (d / "run.json").is_file()), None)
@@ -152,6 +166,8 @@ def main():
             str(data),
             "--stride",
             str(stride),
+            "--start",
+            str(start),
             "--no-mesh",
             "--matcher",
             args.matcher,
@@ -169,7 +185,7 @@ def main():
         row = {
             "sequence": name,
             "wall_s": time.perf_counter() - t0,
-            "motionless_ate_m": motionless_ate(data, stride),
+            "motionless_ate_m": motionless_ate(data, stride, start),
             **table(out),
         }
         # A reused folder whose data were restored or copied again since (new file times) has its
