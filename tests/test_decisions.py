@@ -64,18 +64,35 @@ def test_agreeing_edges_join_and_a_stray_one_is_rejected():
     np.testing.assert_allclose(relative(res.initial[0], res.initial[5]), relative(P[0], P[5]), atol=1e-9)
 
 
-def test_a_keyframe_placed_two_ways_is_left_unregistered():
-    """A symmetric object seen from its two sides: two edges say one place, two say another."""
+# A symmetric object seen from its two sides: two edges say one place, two (flipped) another.
+TWO_WAYS = {(0, 5): False, (1, 5): False, (2, 5): True, (3, 5): True}
+
+
+def _two_ways(conf=None):
     P = _poses(6)
-    loops = {
-        (0, 5): relative(P[0], P[5]),
-        (1, 5): relative(P[1], P[5]),
-        (2, 5): relative(P[2], P[5]) @ FLIP,
-        (3, 5): relative(P[3], P[5]) @ FLIP,
-    }
-    _, res = _case(loops)
+    loops = {(i, j): relative(P[i], P[j]) @ (FLIP if flip else np.eye(4)) for (i, j), flip in TWO_WAYS.items()}
+    return _case(loops, conf=conf)
+
+
+def test_a_keyframe_placed_two_ways_is_left_unregistered():
+    """Without the step check, nothing tells the two placements apart (as where a keyframe of
+    neither chain lies between them: fr3_cabinet58 at stride 4 from frame 1)."""
+    _, res = _two_ways(GraphConfig(min_fitness_ratio=0, join_step_factor=0))
     assert 5 not in res.registered
-    assert all(res.decisions[p].rule is Rule.JOIN_AMBIGUOUS and not res.decisions[p].accepted for p in loops)
+    assert all(res.decisions[p].rule is Rule.JOIN_AMBIGUOUS and not res.decisions[p].accepted for p in TWO_WAYS)
+
+
+def test_of_two_placements_the_one_the_odometry_steps_allow_joins():
+    """The flipped placement puts keyframe 5 metres from keyframe 4, where a verified step is
+    0.2 m: the step check refuses it, and the two edges of the other placement join alone
+    (fr3_cabinet58 at stride 3 from frame 2: 17 right edges against 9 flipped ones, 7 keyframes
+    left out before)."""
+    P, res = _two_ways()
+    assert 5 in res.registered
+    right = [p for p, flip in TWO_WAYS.items() if not flip]
+    assert all(res.decisions[p].accepted and res.decisions[p].rule is Rule.JOIN for p in right)
+    assert not any(res.decisions[p].accepted for p in TWO_WAYS if p not in right)
+    np.testing.assert_allclose(relative(res.initial[0], res.initial[5]), relative(P[0], P[5]), atol=1e-9)
 
 
 def test_a_rival_placement_with_half_the_edges_but_little_evidence_does_not_block_a_join():
@@ -89,8 +106,10 @@ def test_a_rival_placement_with_half_the_edges_but_little_evidence_does_not_bloc
     assert 7 in res.registered
     assert all(res.decisions[p].accepted and res.decisions[p].rule is Rule.JOIN for p in right)
     assert all(res.decisions[p].rule is Rule.JOIN_DISAGREES and not res.decisions[p].accepted for p in flipped)
-    # The same two rivals carrying as much evidence as the four: still refused.
-    _, res = _case({**right, **flipped}, n=8, inliers={**strong, **{p: 140 for p in flipped}})
+    # The same two rivals carrying as much evidence as the four, and no step check to tell them
+    # apart: still refused.
+    no_steps = GraphConfig(min_fitness_ratio=0, join_step_factor=0)
+    _, res = _case({**right, **flipped}, n=8, inliers={**strong, **{p: 140 for p in flipped}}, conf=no_steps)
     assert 7 not in res.registered
     assert all(res.decisions[p].rule is Rule.JOIN_AMBIGUOUS for p in {**right, **flipped})
 

@@ -12,7 +12,8 @@
    links two chains; loop closures that a join puts inside one chain are then checked against it.
    Two chains joined by one edge alone need that edge to have ``join_single_min_inliers``, unless
    it is odometry. Two chains that a rival set of edges places elsewhere with comparable support
-   stay apart (``ambiguous``), and so do two chains whose agreeing edges carry under
+   stay apart (``ambiguous``), unless the odometry's steps refuse one of the two placements and
+   not the other (``_steps_decide``, ``_leap``), and so do two chains whose agreeing edges carry under
    ``join_min_share`` of the inliers between them (edges that miss the placement by under
    ``join_near_factor`` times the allowance count neither way), or whose agreeing edge is one alone
    among others (``join_lone_uncontested``; both ``Rule.JOIN_CONTESTED``: what links them
@@ -334,7 +335,7 @@ def resolve(
                 groups.setdefault((min(a, b), max(a, b)), []).append((i, j))
         if not groups:
             break
-        best, unjoined = _best_join(groups, chains, results, decisions, travel, conf)
+        best, unjoined = _best_join(groups, chains, results, decisions, travel, steps, conf)
         if best is None:
             for p, (rule, why) in unjoined.items():
                 decisions[p] = _refused(decisions[p], rule, why)
@@ -515,6 +516,7 @@ def _best_join(
     results: dict[Pair, PairResult],
     decisions: dict[Pair, EdgeDecision],
     travel: Travel,
+    steps: np.ndarray,
     conf: GraphConfig,
 ) -> tuple[tuple | None, dict[Pair, tuple[Rule, str]]]:
     """The join with the most agreeing edges (then the most inliers among them), as (chain a,
@@ -542,7 +544,9 @@ def _best_join(
                 f"no other edge between its two chains agrees with {i}-{j}, of {support} inliers (alone: {weak} needed)"
             )
             unjoined.update({p: (Rule.JOIN_UNVERIFIED, why) for p in group})
-        elif ambiguous(agree, rival, results, conf):
+        elif ambiguous(agree, rival, results, conf) and not _steps_decide(
+            chains, a, b, (found, anchor), rival, results, travel, steps, conf
+        ):
             why = f"its two chains are joined two ways ({len(agree)} and {len(rival)} edges agree)"
             unjoined.update({p: (Rule.JOIN_AMBIGUOUS, why) for p in group})
         elif lone and len(group) > 1 and conf.join_lone_uncontested:
@@ -560,6 +564,31 @@ def _best_join(
     if not scored:
         return None, unjoined
     return max(scored, key=lambda s: s[0])[1], unjoined
+
+
+def _steps_decide(
+    chains: Chains,
+    a: int,
+    b: int,
+    chosen: tuple[Consensus, tuple[int, int, np.ndarray]],
+    rival: list[Pair],
+    results: dict[Pair, PairResult],
+    travel: Travel,
+    steps: np.ndarray,
+    conf: GraphConfig,
+) -> bool:
+    """Whether the odometry's steps (``_leap``) refuse exactly one of two placements of chain b in
+    chain a: the chosen edges' and the one the rival edges agree on. Then the join is not
+    ambiguous: the refused placement goes (if it is the chosen one, ``_refusal`` refuses its edges
+    and the rival's are weighed again without them). A symmetric cabinet seen from its two sides
+    gives two such placements, and the wrong one puts a keyframe metres from the next."""
+    found, anchor = chosen
+    other, other_anchor = _consensus_oriented(rival, a, chains, results, travel, conf)
+    leaps = [
+        _leap(chains, a, b, X, (i, j), steps, travel, conf) is not None
+        for X, (i, j, _) in ((found.placement, anchor), (other.placement, other_anchor))
+    ]
+    return leaps[0] != leaps[1]
 
 
 def placement_contradictions(
