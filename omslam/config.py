@@ -240,8 +240,9 @@ class GraphConfig:
     # right join of the 100-keyframe walk, 1.38 m apart after 6.9 m of travel (allowed now 1.64 m),
     # and was off by default (BENCHMARKS.md, 2026-12-18, session 18). The same check decides between
     # two placements that each have comparable support: the one it refuses goes, the other joins
-    # (fr3_cabinet58 at stride 3 from frame 2, 17 right edges against 9 flipped ones: 19 of 19
-    # keyframes instead of 11 and a segment; BENCHMARKS.md, 2026-12-23, session 29).
+    # (fr3_cabinet58 at stride 3 from frame 2: 17 edges agree on the cabinet seen from its other
+    # side, 9 on the right placement; 19 of 19 keyframes instead of 11 and a segment; BENCHMARKS.md,
+    # 2026-12-23, session 29).
     join_step_factor: float = 1.5
     join_step_min_links: int = 3
     join_check_frames: int = 8

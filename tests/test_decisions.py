@@ -85,8 +85,8 @@ def test_a_keyframe_placed_two_ways_is_left_unregistered():
 def test_of_two_placements_the_one_the_odometry_steps_allow_joins():
     """The flipped placement puts keyframe 5 metres from keyframe 4, where a verified step is
     0.2 m: the step check refuses it, and the two edges of the other placement join alone
-    (fr3_cabinet58 at stride 3 from frame 2: 17 right edges against 9 flipped ones, 7 keyframes
-    left out before)."""
+    (fr3_cabinet58 at stride 3 from frame 2: 17 edges agree on the flip and 9 on the right
+    placement; 8 keyframes were left out before)."""
     P, res = _two_ways()
     assert 5 in res.registered
     right = [p for p, flip in TWO_WAYS.items() if not flip]
