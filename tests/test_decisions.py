@@ -75,8 +75,8 @@ def _two_ways(conf=None):
 
 
 def test_a_keyframe_placed_two_ways_is_left_unregistered():
-    """Without the step check, nothing tells the two placements apart (as where a keyframe of
-    neither chain lies between them: fr3_cabinet58 at stride 4 from frame 1)."""
+    """Without the step check, nothing tells the two placements apart: nor with it, where no
+    step joins the two chains (a keyframe of neither chain lies between them)."""
     _, res = _two_ways(GraphConfig(min_fitness_ratio=0, join_step_factor=0))
     assert 5 not in res.registered
     assert all(res.decisions[p].rule is Rule.JOIN_AMBIGUOUS and not res.decisions[p].accepted for p in TWO_WAYS)
