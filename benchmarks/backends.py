@@ -28,8 +28,8 @@ FR1 = Path(__file__).resolve().parents[1] / "data" / "tum" / "fr1_desk9"
 
 
 def run(data: Path, stride: int, start: int, out: Path, backend: str) -> dict:
-    cmd = [sys.executable, "-m", "omslam", "run", str(data), "--stride", str(stride), "--start", str(start)]
-    cmd.append("--no-mesh")
+    cmd = [sys.executable, "-m", "omslam", "run", str(data), "--no-mesh"]
+    cmd += ["--stride", str(stride), "--start", str(start)]
     subprocess.run([*cmd, "--out", str(out), "--backend", backend], check=True, capture_output=True, text=True)
     s = json.loads((out / "report.json").read_text())["summary"]
     return {

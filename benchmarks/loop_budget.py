@@ -37,8 +37,8 @@ def accepted_loops(out: Path) -> set[tuple[int, int]]:
 
 
 def run(data: Path, stride: int, start: int, out: Path, enough: int, matcher: str) -> dict:
-    cmd = [sys.executable, "-m", "omslam", "run", str(data), "--stride", str(stride), "--start", str(start)]
-    cmd.append("--no-mesh")
+    cmd = [sys.executable, "-m", "omslam", "run", str(data), "--no-mesh"]
+    cmd += ["--stride", str(stride), "--start", str(start)]
     cmd += ["--matcher", matcher, "--out", str(out), "--loop-enough", str(enough)]
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     s = json.loads((out / "report.json").read_text())["summary"]

@@ -32,12 +32,16 @@ def cli_built_once():
     """``CliRunner.invoke`` builds the whole click command from omslam's Typer app at every call:
     every option of every command, its type hints evaluated again (14 ms a call; the suite makes
     about 180 calls). The command it builds is the same each time: nothing in ``omslam.cli`` reads
-    the environment or the working folder before a command runs. So each worker builds it once."""
+    the environment or the working folder before a command runs. So each worker builds it once.
+    ``_get_command`` is Typer's own name; a Typer without it runs the suite as before, slower."""
     import functools
 
     import typer.testing
 
-    built = typer.testing._get_command
+    built = getattr(typer.testing, "_get_command", None)
+    if built is None:
+        yield
+        return
     typer.testing._get_command = functools.cache(built)
     yield
     typer.testing._get_command = built

@@ -45,10 +45,10 @@ def tsv(name: str) -> list[tuple[str, list[int]]]:
 def recognizable(rows) -> dict[str, torch.Tensor]:
     """Tensor number k holds the value k + 1 everywhere, except classifier-like tensors whose row r
     holds 1000 (k + 1) + r, so reordered rows can be told apart. A constant tensor is one value
-    broadcast to its shape (stride 0), which ``torch.save`` stores as that one value: the release's
-    NOC file saved as 570 MB of float32 took 0.9 s to write, read and delete, and this suite wrote 1.6
-    GB of such files. Loading copies each into the network's own contiguous tensor, as it copies a
-    real file's."""
+    broadcast to its shape (stride 0), which ``torch.save`` stores as that one value. Written out,
+    the release's NOC file is 570 MB of float32 and the suite wrote 1.6 GB of such files (writing,
+    syncing, reading and deleting 240 MB takes 0.9 s here). Loading copies each value into the
+    network's own contiguous tensor, as it copies a real file's."""
     out = {}
     for k, (key, shape) in enumerate(rows):
         t = torch.full([1] * len(shape), float(k + 1)).expand(shape)

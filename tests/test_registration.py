@@ -1,4 +1,6 @@
 import dataclasses
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -240,6 +242,9 @@ def test_aliked_in_channels_last_order_finds_the_same_features_under_its_own_cac
     """ALIKED runs in channels-last memory order for speed (benchmarks/aliked_layout.py). Its
     features must be the plain layout's to within float rounding, and the layout must be part of
     the cache key, since they are not equal to the bit."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from aliked_layout import same_keypoints  # the benchmark's comparison of the two layouts
+
     from omslam.features import EXTRACTORS, feature_key
 
     color = np.ascontiguousarray(fr1[0].color[::2, ::2])  # 320 x 240: a quarter of the time
@@ -250,11 +255,9 @@ def test_aliked_in_channels_last_order_finds_the_same_features_under_its_own_cac
     plain = extract(color, conf)
     assert feature_key(conf) != key
     assert len(fast) == len(plain) > 100
-    d = np.linalg.norm(plain.keypoints[:, None] - fast.keypoints[None], axis=2)
-    near = d.argmin(1)
-    assert d[np.arange(len(plain)), near].max() < 1e-3  # every keypoint found again
-    assert np.abs(plain.scores - fast.scores[near]).max() < 1e-4
-    assert np.abs(plain.descriptors - fast.descriptors[near]).max() < 1e-4
+    found, score, descriptor = same_keypoints(plain, fast)
+    assert found == len(plain)  # every keypoint found again, within 1e-3 px
+    assert score < 1e-4 and descriptor < 1e-4
 
 
 def test_kabsch_removal_setting_reaches_the_filter(fr1, monkeypatch):

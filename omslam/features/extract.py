@@ -111,10 +111,10 @@ def _empty(w: int, h: int, dim: int) -> Features:
 
 
 def _extract_aliked(color: np.ndarray, conf: dict) -> Features:
-    layout = _MEMORY_FORMATS[conf["layout"]]
+    memory_format = _MEMORY_FORMATS[conf["layout"]]
     net = _aliked(conf["model"], conf["max_keypoints"], conf["detection_threshold"], conf["nms_radius"], conf["layout"])
     with torch.inference_mode():
-        f = net(_to_tensor(color).contiguous(memory_format=layout))[0]
+        f = net(_to_tensor(color).contiguous(memory_format=memory_format))[0]
     return Features(
         f.keypoints.cpu().numpy().astype(np.float32),
         f.descriptors.cpu().numpy().astype(np.float32),

@@ -545,7 +545,7 @@ def _best_join(
             )
             unjoined.update({p: (Rule.JOIN_UNVERIFIED, why) for p in group})
         elif ambiguous(agree, rival, results, conf) and not _steps_decide(
-            chains, a, b, (found, anchor), rival, results, travel, steps, conf
+            chains, a, b, X, anchor[:2], rival, results, travel, steps, conf
         ):
             why = f"its two chains are joined two ways ({len(agree)} and {len(rival)} edges agree)"
             unjoined.update({p: (Rule.JOIN_AMBIGUOUS, why) for p in group})
@@ -570,7 +570,8 @@ def _steps_decide(
     chains: Chains,
     a: int,
     b: int,
-    chosen: tuple[Consensus, tuple[int, int, np.ndarray]],
+    X: np.ndarray,
+    anchor: Pair,
     rival: list[Pair],
     results: dict[Pair, PairResult],
     travel: Travel,
@@ -578,17 +579,15 @@ def _steps_decide(
     conf: GraphConfig,
 ) -> bool:
     """Whether the odometry's steps (``_leap``) refuse exactly one of two placements of chain b in
-    chain a: the chosen edges' and the one the rival edges agree on. Then the join is not
+    chain a: X, the chosen edges' (placed by the edge ``anchor``), and the one the rival edges
+    agree on. Then the join is not
     ambiguous: the refused placement goes (if it is the chosen one, ``_refusal`` refuses its edges
     and the rival's are weighed again without them). A symmetric cabinet seen from its two sides
     gives two such placements, and the wrong one puts a keyframe metres from the next."""
-    found, anchor = chosen
-    other, other_anchor = _consensus_oriented(rival, a, chains, results, travel, conf)
-    leaps = [
-        _leap(chains, a, b, X, (i, j), steps, travel, conf) is not None
-        for X, (i, j, _) in ((found.placement, anchor), (other.placement, other_anchor))
-    ]
-    return leaps[0] != leaps[1]
+    other, (i, j, _) = _consensus_oriented(rival, a, chains, results, travel, conf)
+    chosen_leaps = _leap(chains, a, b, X, anchor, steps, travel, conf) is not None
+    rival_leaps = _leap(chains, a, b, other.placement, (i, j), steps, travel, conf) is not None
+    return chosen_leaps != rival_leaps
 
 
 def placement_contradictions(
