@@ -242,7 +242,10 @@ class GraphConfig:
     # two placements that each have comparable support: the one it refuses goes, the other joins
     # (fr3_cabinet58 at stride 3 from frame 2: 17 edges agree on the cabinet seen from its other
     # side, 9 on the right placement; 19 of 19 keyframes instead of 11 and a segment; BENCHMARKS.md,
-    # 2026-12-23, session 29).
+    # 2026-12-23, session 29). Across a keyframe of neither chain (k in one, k + 2 in the other) the
+    # check places it by its odometry that is too weak to link (odometry_link_min_inliers), if that
+    # odometry is no longer than a step itself: fr3_cabinet58 at stride 4 from frame 3 (57.0 ->
+    # 2.0 cm; BENCHMARKS.md, 2026-12-24, session 30).
     join_step_factor: float = 1.5
     join_step_min_links: int = 3
     join_check_frames: int = 8

@@ -95,6 +95,45 @@ def test_of_two_placements_the_one_the_odometry_steps_allow_joins():
     np.testing.assert_allclose(relative(res.initial[0], res.initial[5]), relative(P[0], P[5]), atol=1e-9)
 
 
+def _across_a_weak_odometry(one_two: np.ndarray, flip: bool):
+    """Keyframes 0 and 1 share nothing (their odometry failed); 1's odometry to the chain 2..7 is
+    ``one_two``, too weak to link (16 inliers); two strong loop closures place 0 in that chain,
+    ``flip``: on the cabinet seen from its other side."""
+    n = 8
+    P = _poses(n)
+    results = _odometry(P, range(2, n - 1))
+    results[(0, 1)] = PairResult(0, 1, np.eye(4), False, "no matches")
+    results[(1, 2)] = PairResult(1, 2, one_two, True, inliers={"keypoints": 16})
+    for j in (5, 6):
+        T = relative(P[0], P[j])
+        results[(0, j)] = PairResult(0, j, FLIP @ T if flip else T, True, inliers={"keypoints": 100})
+    conf = GraphConfig(min_fitness_ratio=0)
+    return P, resolve(n, results, {p: gate(p[0], p[1], r, conf) for p, r in results.items()}, conf)
+
+
+def test_a_keyframe_between_two_chains_is_placed_by_its_weak_odometry_to_check_the_join_across_it():
+    """fr3_cabinet58 at stride 4 from frame 3: with no step from 0 to the chain (keyframe 1 lies
+    between, in neither), 0 joined it 3 m off, on 2 loop closures that saw the cabinet from its
+    other side, and the right but weak 1-2 was then refused for putting 1 metres from 0. Keyframe
+    1 placed by its odometry 1-2 shows the flip 2 m from 0, where a step is 0.2 m: refused, and 1
+    joins. A right placement of 0 joins; odometry 1-2 that is itself longer than a step places
+    nothing (8 of the 18 weak odometry edges in the wide-gap benchmark's rows are wrong, most by metres)."""
+    P = _poses(8)
+    right = relative(P[1], P[2])
+    _, res = _across_a_weak_odometry(right, flip=True)
+    assert res.registered == list(range(1, 8))
+    assert res.decisions[(1, 2)].accepted and res.decisions[(1, 2)].rule is Rule.JOIN
+    for p in ((0, 5), (0, 6)):
+        d = res.decisions[p]
+        assert d.rule is Rule.JOIN_STEP and not d.accepted
+        assert "puts keyframes 0 and 1 2.01 m apart (1 placed by its odometry 1-2)" in d.message
+    np.testing.assert_allclose(relative(res.initial[1], res.initial[7]), relative(P[1], P[7]), atol=1e-9)
+    _, res = _across_a_weak_odometry(right, flip=False)
+    assert res.registered == list(range(8))
+    _, res = _across_a_weak_odometry(make_pose(np.eye(3), [3.0, 0, 0]), flip=False)
+    assert 0 in res.registered and res.decisions[(0, 5)].rule is Rule.JOIN
+
+
 def test_a_rival_placement_with_half_the_edges_but_little_evidence_does_not_block_a_join():
     """fr3_cabinet58 at stride 3: 4 correct edges (273 inliers) close the loop onto keyframe 0,
     2 edges (114) see the cabinet from its other side. Counting edges alone called that ambiguous."""

@@ -13,18 +13,20 @@
    Two chains joined by one edge alone need that edge to have ``join_single_min_inliers``, unless
    it is odometry. Two chains that a rival set of edges places elsewhere with comparable support
    stay apart (``ambiguous``), unless the odometry's steps refuse one of the two placements and
-   not the other (``_steps_decide``, ``_leap``), and so do two chains whose agreeing edges carry under
-   ``join_min_share`` of the inliers between them (edges that miss the placement by under
-   ``join_near_factor`` times the allowance count neither way), or whose agreeing edge is one alone
-   among others (``join_lone_uncontested``; both ``Rule.JOIN_CONTESTED``: what links them
-   disagrees, on one placement or many). Edges agree up to the drift allowance, widened for weak
-   edges (``filters.edge_spread``). An edge whose pose puts more than ``edge_max_free_space`` of
-   a frame in the other's free space (``doubtful``) links and joins nothing and is refused
-   (``Rule.FREE_SPACE``), but counts against a join it misses. Where the frames' depth is at hand
-   (``check``) and ``join_contradicted_share`` is set, the placement a join agrees on must also
-   fit the free space of the frames around it (``placement_contradictions``, the bound widened
-   by the join's ``edge_spread``); a contradicted one rejects its edges
-   (``Rule.JOIN_CONTRADICTED``) and the two chains' other edges are weighed again.
+   not the other (``_steps_decide``, ``_leap``: consecutive keyframes, one in each chain, or two
+   keyframes across one of neither chain placed by its weak odometry), and so do two chains
+   whose agreeing edges carry under ``join_min_share`` of the inliers between them (edges that
+   miss the placement by under ``join_near_factor`` times the allowance count neither way), or
+   whose agreeing edge is one alone among others (``join_lone_uncontested``; both
+   ``Rule.JOIN_CONTESTED``: what links them disagrees, on one placement or many). Edges agree up
+   to the drift allowance, widened for weak edges (``filters.edge_spread``). An edge whose pose
+   puts more than ``edge_max_free_space`` of a frame in the other's free space (``doubtful``)
+   links and joins nothing and is refused (``Rule.FREE_SPACE``), but counts against a join it
+   misses. Where the frames' depth is at hand (``check``) and ``join_contradicted_share`` is set,
+   the placement a join agrees on must also fit the free space of the frames around it
+   (``placement_contradictions``, the bound widened by the join's ``edge_spread``); a
+   contradicted one rejects its edges (``Rule.JOIN_CONTRADICTED``) and the two chains' other
+   edges are weighed again.
 4. The registered keyframes are the largest chain. Edges outside it are ``Rule.UNREGISTERED``: a
    keyframe no verified edge reaches is reported, never placed by a motion model. After the back
    end, so is one whose edges it all turned down (``after_backend``). The other chains of two
@@ -127,6 +129,15 @@ class Chains:
             links.setdefault(si, []).append((sj, i, j, step))
             links.setdefault(sj, []).append((si, j, i, step))
         return Travel(self._along, self.segment, links)
+
+
+@dataclass
+class Steps:
+    """What the odometry says about the camera's steps between consecutive keyframes."""
+
+    verified: np.ndarray  # [M] the length (m) of each odometry edge that links a chain
+    # (k, k + 1) -> T: accepted odometry too weak to link (odometry_link_min_inliers), not decided yet
+    unlinked: dict[Pair, np.ndarray] = field(default_factory=dict)
 
 
 def build_chains(n: int, edges: dict[Pair, np.ndarray]) -> Chains:
@@ -316,10 +327,16 @@ def resolve(
     accepted = {p: d for p, d in decisions.items() if d.accepted}
     links = {p for p, d in accepted.items() if d.kind in CHAIN_KINDS and links_chain(d, results[p], conf)}
     chains = build_chains(n, {p: results[p].T_ij for p in links})
-    steps = np.array([np.linalg.norm(results[p].T_ij[:3, 3]) for p in links if p[1] == p[0] + 1])
+    verified = np.array([np.linalg.norm(results[p].T_ij[:3, 3]) for p in links if p[1] == p[0] + 1])
     pending = sorted((p for p in accepted if p not in links), key=lambda p: (p[1], p[0]))
     while True:
         travel = chains.travel()
+        unlinked = {
+            p: results[p].T_ij
+            for p in pending
+            if p[1] == p[0] + 1 and decisions[p].accepted and not doubtful(results[p], conf)
+        }
+        steps = Steps(verified, unlinked)
         between: list[Pair] = []
         groups: dict[tuple[int, int], list[Pair]] = {}
         for i, j in pending:
@@ -382,7 +399,7 @@ def _refusal(
     anchor: Pair,
     n_edges: int,
     spread: float,
-    steps: np.ndarray,
+    steps: Steps,
     travel: Travel,
     check: FreeSpaceCheck | None,
     conf: GraphConfig,
@@ -402,33 +419,61 @@ def _refusal(
 
 
 def _leap(
-    chains: Chains, a: int, b: int, X: np.ndarray, anchor: Pair, steps: np.ndarray, travel: Travel, conf: GraphConfig
+    chains: Chains, a: int, b: int, X: np.ndarray, anchor: Pair, steps: Steps, travel: Travel, conf: GraphConfig
 ) -> str | None:
-    """Why the verified odometry steps ``steps`` [M] (m) refuse chain b at X in chain a:
-    consecutive keyframes, one in each, put further apart than a step could be. A step may be
-    ``join_step_factor`` times the longest verified one (at least ``chain_base_m``), plus what the
-    two chains may have drifted (``chain_drift``) over the travel from the join's edge ``anchor``
-    (frame in a, frame in b) to those two keyframes: the placement is exact only at that edge.
-    None without enough steps (or with the factor 0). Only the length: a fast turn is what
-    odometry misses most (a 1 Hz sweep: verified steps up to 31 deg, unverified ones of 73 deg)."""
-    if conf.join_step_factor <= 0 or len(steps) < max(1, conf.join_step_min_links):
+    """Why the odometry's steps refuse chain b at X in chain a: consecutive keyframes, one in
+    each, put further apart than a step could be. A step may be ``join_step_factor`` times the
+    longest verified one (``steps.verified``, at least ``chain_base_m``), plus what the two chains
+    may have drifted (``chain_drift``) over the travel from the join's edge ``anchor`` (frame in a,
+    frame in b) to those two keyframes: the placement is exact only at that edge. None without
+    enough verified steps (or with the factor 0). Only the length: a fast turn is what odometry
+    misses most (a 1 Hz sweep: verified steps up to 31 deg, unverified ones of 73 deg).
+
+    A keyframe of neither chain between the two (k in one, k + 2 in the other) is placed by its
+    unlinked odometry to one of them (``steps.unlinked``, itself no longer than a step), and its
+    step to the other is checked the same way: otherwise a join across a keyframe whose own
+    odometry is weak has no step to check, and fr3_cabinet58 at stride 4 from frame 1 joined two
+    chains 2.2 m apart across one such keyframe, on the cabinet seen from its other side."""
+    if conf.join_step_factor <= 0 or len(steps.verified) < max(1, conf.join_step_min_links):
         return None
-    longest = float(steps.max())
+    longest = float(steps.verified.max())
     step = conf.join_step_factor * max(longest, conf.chain_base_m)
-    for k in range(len(chains.label) - 1):
-        ends = int(chains.label[k]), int(chains.label[k + 1])
-        if ends not in ((a, b), (b, a)):
-            continue
-        first, second = (X @ chains.poses[q] if chains.label[q] == b else chains.poses[q] for q in (k, k + 1))
+    label = chains.label
+
+    def placed(q: int) -> np.ndarray:
+        return X @ chains.poses[q] if label[q] == b else chains.poses[q]
+
+    def drift(q: int) -> float:
+        """The drift allowance over the travel from the join's edge to keyframe q."""
+        return conf.chain_drift * float(travel.between(anchor[0] if label[q] == a else anchor[1], q)[0])
+
+    def apart(x: int, y: int, first: np.ndarray, second: np.ndarray, bound: float, how: str = "") -> str | None:
         length = float(np.linalg.norm(relative(first, second)[:3, 3]))
-        in_a, in_b = (k, k + 1) if ends[0] == a else (k + 1, k)
-        path = float(travel.between(anchor[0], in_a)[0] + travel.between(anchor[1], in_b)[0])
-        bound = step + conf.chain_drift * path
-        if length > bound:
-            return (
-                f"puts keyframes {k} and {k + 1} {length:.2f} m apart (verified odometry: up to {longest:.2f} m; "
-                f"allowed {bound:.2f} m)"
-            )
+        if length <= bound:
+            return None
+        x, y = sorted((x, y))
+        return (
+            f"puts keyframes {x} and {y} {length:.2f} m apart{how} (verified odometry: up to {longest:.2f} m; "
+            f"allowed {bound:.2f} m)"
+        )
+
+    for k in range(len(label) - 1):
+        if {int(label[k]), int(label[k + 1])} == {a, b}:
+            if why := apart(k, k + 1, placed(k), placed(k + 1), step + drift(k) + drift(k + 1)):
+                return why
+    for (k, m), T in steps.unlinked.items():  # odometry k -> m = k + 1
+        own = float(np.linalg.norm(T[:3, 3]))
+        if own > step:
+            continue
+        for known, free, far, pose in ((k, m, m + 1, T), (m, k, k - 1, invert(T))):
+            if not (0 <= far < len(label)) or {int(label[known]), int(label[far])} != {a, b}:
+                continue
+            if int(label[free]) in (a, b):
+                continue
+            bound = step + drift(known) + drift(far) + conf.chain_drift * own
+            how = f" ({free} placed by its odometry {k}-{m})"
+            if why := apart(free, far, placed(known) @ pose, placed(far), bound, how):
+                return why
     return None
 
 
@@ -516,7 +561,7 @@ def _best_join(
     results: dict[Pair, PairResult],
     decisions: dict[Pair, EdgeDecision],
     travel: Travel,
-    steps: np.ndarray,
+    steps: Steps,
     conf: GraphConfig,
 ) -> tuple[tuple | None, dict[Pair, tuple[Rule, str]]]:
     """The join with the most agreeing edges (then the most inliers among them), as (chain a,
@@ -575,7 +620,7 @@ def _steps_decide(
     rival: list[Pair],
     results: dict[Pair, PairResult],
     travel: Travel,
-    steps: np.ndarray,
+    steps: Steps,
     conf: GraphConfig,
 ) -> bool:
     """Whether the odometry's steps (``_leap``) refuse exactly one of two placements of chain b in
