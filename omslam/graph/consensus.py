@@ -331,12 +331,7 @@ def resolve(
     pending = sorted((p for p in accepted if p not in links), key=lambda p: (p[1], p[0]))
     while True:
         travel = chains.travel()
-        unlinked = {
-            p: results[p].T_ij
-            for p in pending
-            if p[1] == p[0] + 1 and decisions[p].accepted and not doubtful(results[p], conf)
-        }
-        steps = Steps(verified, unlinked)
+        steps = Steps(verified, _weak_odometry(pending, decisions, results, conf))
         between: list[Pair] = []
         groups: dict[tuple[int, int], list[Pair]] = {}
         for i, j in pending:
@@ -365,21 +360,46 @@ def resolve(
             decisions.update({p: _refused(decisions[p], *refusal) for p in refused})
             pending = [p for p in pending if p not in refused]
             continue
-        for p in group:
-            if p in agree:
-                message = f"joins two chains ({len(agree)} of {len(group)} edges agree)"
-                decisions[p] = replace(decisions[p], certain=False, rule=Rule.JOIN, message=message)
-            elif doubtful(results[p], conf):
-                decisions[p] = _refused(decisions[p], Rule.FREE_SPACE, _doubtful_why(results[p], conf))
-            else:
-                message = f"disagrees with the {len(agree)} edges joining its two chains"
-                decisions[p] = _refused(decisions[p], Rule.JOIN_DISAGREES, message)
+        decisions.update(_join_decisions(group, agree, decisions, results, conf))
         chains.join(a, b, X, i, j, T_ij)
         joined = set(group)
         pending = [p for p in between if p not in joined]
     registered = _largest(chains.label, range(n))
     decisions, outside = _outside_unregistered(decisions, registered)
     return Resolution(decisions, registered, chains.poses.copy(), chains, outside)
+
+
+def _weak_odometry(
+    pending: list[Pair], decisions: dict[Pair, EdgeDecision], results: dict[Pair, PairResult], conf: GraphConfig
+) -> dict[Pair, np.ndarray]:
+    """The odometry among the undecided edges ``pending`` that is still accepted and not doubtful:
+    (k, k + 1) -> its pose (``Steps.unlinked``)."""
+    return {
+        p: results[p].T_ij
+        for p in pending
+        if p[1] == p[0] + 1 and decisions[p].accepted and not doubtful(results[p], conf)
+    }
+
+
+def _join_decisions(
+    group: list[Pair],
+    agree: list[Pair],
+    decisions: dict[Pair, EdgeDecision],
+    results: dict[Pair, PairResult],
+    conf: GraphConfig,
+) -> dict[Pair, EdgeDecision]:
+    """The decisions on the edges between two chains once ``agree`` joined them."""
+    out = {}
+    for p in group:
+        if p in agree:
+            message = f"joins two chains ({len(agree)} of {len(group)} edges agree)"
+            out[p] = replace(decisions[p], certain=False, rule=Rule.JOIN, message=message)
+        elif doubtful(results[p], conf):
+            out[p] = _refused(decisions[p], Rule.FREE_SPACE, _doubtful_why(results[p], conf))
+        else:
+            message = f"disagrees with the {len(agree)} edges joining its two chains"
+            out[p] = _refused(decisions[p], Rule.JOIN_DISAGREES, message)
+    return out
 
 
 def _doubtful_why(r: PairResult, conf: GraphConfig) -> str:
