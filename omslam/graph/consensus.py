@@ -452,8 +452,9 @@ def _leap(
     A keyframe of neither chain between the two (k in one, k + 2 in the other) is placed by its
     unlinked odometry to one of them (``steps.unlinked``, itself no longer than a step), and its
     step to the other is checked the same way: otherwise a join across a keyframe whose own
-    odometry is weak has no step to check, and fr3_cabinet58 at stride 4 from frame 1 joined two
-    chains 2.2 m apart across one such keyframe, on the cabinet seen from its other side."""
+    odometry is weak has no step to check. fr3_cabinet58 at stride 4 from frame 3 joined keyframe
+    0 across keyframe 1 on two loop closures that saw the cabinet from its other side (57.0 cm;
+    placed by its odometry 1-2, keyframe 1 shows 0 1.96 m away, and the row is at 2.0 cm)."""
     if conf.join_step_factor <= 0 or len(steps.verified) < max(1, conf.join_step_min_links):
         return None
     longest = float(steps.verified.max())
