@@ -4,10 +4,11 @@ between chains (agreement, a weak single edge, two placements)."""
 from dataclasses import replace
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from omslam.config import GraphConfig
-from omslam.geometry import make_pose, relative
+from omslam.geometry import invert, make_pose, relative
 from omslam.graph.consensus import doubtful, links_chain, resolve
 from omslam.graph.filters import Rule, gate
 from omslam.registration.pairwise import PairResult
@@ -95,10 +96,12 @@ def test_of_two_placements_the_one_the_odometry_steps_allow_joins():
     np.testing.assert_allclose(relative(res.initial[0], res.initial[5]), relative(P[0], P[5]), atol=1e-9)
 
 
-def _across_a_weak_odometry(one_two: np.ndarray, flip: bool):
+def _across_a_weak_odometry(one_two: np.ndarray, flip: bool, mirrored: bool = False):
     """Keyframes 0 and 1 share nothing (their odometry failed); 1's odometry to the chain 2..7 is
     ``one_two``, too weak to link (16 inliers); two strong loop closures place 0 in that chain,
-    ``flip``: on the cabinet seen from its other side."""
+    ``flip``: on the cabinet seen from its other side. ``mirrored``: the same in reverse order
+    (keyframe k is 7 - k: the weak odometry 5-6 leads from the chain 0..5 to 6, and 7 is the
+    keyframe placed by loop closures)."""
     n = 8
     P = _poses(n)
     results = _odometry(P, range(2, n - 1))
@@ -107,31 +110,44 @@ def _across_a_weak_odometry(one_two: np.ndarray, flip: bool):
     for j in (5, 6):
         T = relative(P[0], P[j])
         results[(0, j)] = PairResult(0, j, FLIP @ T if flip else T, True, inliers={"keypoints": 100})
+    if mirrored:
+        P = P[::-1]
+        results = {
+            (n - 1 - j, n - 1 - i): replace(r, i=n - 1 - j, j=n - 1 - i, T_ij=invert(r.T_ij))
+            for (i, j), r in results.items()
+        }
     conf = GraphConfig(min_fitness_ratio=0)
     return P, resolve(n, results, {p: gate(p[0], p[1], r, conf) for p, r in results.items()}, conf)
 
 
-def test_a_keyframe_between_two_chains_is_placed_by_its_weak_odometry_to_check_the_join_across_it():
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_a_keyframe_between_two_chains_is_placed_by_its_weak_odometry_to_check_the_join_across_it(mirrored):
     """fr3_cabinet58 at stride 4 from frame 3: with no step from 0 to the chain (keyframe 1 lies
     between, in neither), 0 joined it 3 m off, on 2 loop closures that saw the cabinet from its
     other side, and the right but weak 1-2 was then refused for putting 1 metres from 0. Keyframe
     1 placed by its odometry 1-2 shows the flip 2 m from 0, where a step is 0.2 m: refused, and 1
-    joins. A right placement of 0 joins; odometry 1-2 that is itself longer than a step places
-    nothing (8 of the 18 weak odometry edges in the wide-gap benchmark's rows are wrong, most by metres)."""
+    joins. The same with the keyframe between placed from the chain before it (``mirrored``). A
+    right placement of 0 joins; odometry 1-2 that is itself longer than a step places nothing (8
+    of the 18 weak odometry edges in the wide-gap benchmark's rows are wrong, most by metres)."""
+    k = (lambda q: 7 - q) if mirrored else (lambda q: q)
     P = _poses(8)
     right = relative(P[1], P[2])
-    _, res = _across_a_weak_odometry(right, flip=True)
-    assert res.registered == list(range(1, 8))
-    assert res.decisions[(1, 2)].accepted and res.decisions[(1, 2)].rule is Rule.JOIN
+    P, res = _across_a_weak_odometry(right, flip=True, mirrored=mirrored)
+    assert res.registered == sorted(k(q) for q in range(1, 8))
+    weak = tuple(sorted((k(1), k(2))))
+    assert res.decisions[weak].accepted and res.decisions[weak].rule is Rule.JOIN
     for p in ((0, 5), (0, 6)):
-        d = res.decisions[p]
+        d = res.decisions[tuple(sorted((k(p[0]), k(p[1]))))]
         assert d.rule is Rule.JOIN_STEP and not d.accepted
-        assert "puts keyframes 0 and 1 2.01 m apart (1 placed by its odometry 1-2)" in d.message
-    np.testing.assert_allclose(relative(res.initial[1], res.initial[7]), relative(P[1], P[7]), atol=1e-9)
-    _, res = _across_a_weak_odometry(right, flip=False)
+        x, y = sorted((k(0), k(1)))
+        assert (
+            f"puts keyframes {x} and {y} 2.01 m apart ({k(1)} placed by its odometry {weak[0]}-{weak[1]})" in d.message
+        )
+    np.testing.assert_allclose(relative(res.initial[k(1)], res.initial[k(7)]), relative(P[k(1)], P[k(7)]), atol=1e-9)
+    _, res = _across_a_weak_odometry(right, flip=False, mirrored=mirrored)
     assert res.registered == list(range(8))
-    _, res = _across_a_weak_odometry(make_pose(np.eye(3), [3.0, 0, 0]), flip=False)
-    assert 0 in res.registered and res.decisions[(0, 5)].rule is Rule.JOIN
+    _, res = _across_a_weak_odometry(make_pose(np.eye(3), [3.0, 0, 0]), flip=False, mirrored=mirrored)
+    assert k(0) in res.registered and res.decisions[tuple(sorted((k(0), k(5))))].rule is Rule.JOIN
 
 
 def test_a_rival_placement_with_half_the_edges_but_little_evidence_does_not_block_a_join():
