@@ -646,10 +646,10 @@ def _steps_decide(
 ) -> bool:
     """Whether the odometry's steps (``_leap``) refuse exactly one of two placements of chain b in
     chain a: X, the chosen edges' (placed by the edge ``anchor``), and the one the rival edges
-    agree on. Then the join is not
-    ambiguous: the refused placement goes (if it is the chosen one, ``_refusal`` refuses its edges
-    and the rival's are weighed again without them). A symmetric cabinet seen from its two sides
-    gives two such placements, and the wrong one puts a keyframe metres from the next."""
+    agree on. Then the join is not ambiguous: the refused placement goes (if it is the chosen one,
+    ``_refusal`` refuses its edges and the rival's are weighed again without them). A symmetric
+    cabinet seen from its two sides gives two such placements, and the wrong one puts a keyframe
+    metres from the next."""
     other, (i, j, _) = _consensus_oriented(rival, a, chains, results, travel, conf)
     chosen_leaps = _leap(chains, a, b, X, anchor, steps, travel, conf) is not None
     rival_leaps = _leap(chains, a, b, other.placement, (i, j), steps, travel, conf) is not None
