@@ -245,7 +245,11 @@ class GraphConfig:
     # 2026-12-23, session 29). Across a keyframe of neither chain (k in one, k + 2 in the other) the
     # check places it by its odometry that is too weak to link (odometry_link_min_inliers), if that
     # odometry is no longer than a step itself: fr3_cabinet58 at stride 4 from frame 3 (57.0 ->
-    # 2.0 cm; BENCHMARKS.md, 2026-12-24, session 30).
+    # 2.0 cm; BENCHMARKS.md, 2026-12-24, session 30). A join that, with another join sharing one
+    # of its chains, puts the third chain where edges between them were refused by this check
+    # before is refused, and so is the other join (Rule.JOIN_CLASH; either may be the wrong one):
+    # fr3_cabinet58 at stride 4 from frame 1 (103.7 -> 1.7 cm; BENCHMARKS.md, 2026-12-24, session
+    # 31).
     join_step_factor: float = 1.5
     join_step_min_links: int = 3
     join_check_frames: int = 8

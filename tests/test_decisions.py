@@ -150,6 +150,64 @@ def test_a_keyframe_between_two_chains_is_placed_by_its_weak_odometry_to_check_t
     assert k(0) in res.registered and res.decisions[tuple(sorted((k(0), k(5))))].rule is Rule.JOIN
 
 
+# The room seen from its other side, as a placement of one chain in another.
+W = make_pose(Rotation.from_euler("y", 180, degrees=True).as_matrix(), [1.0, 0, 2.0])
+
+
+def _three_chains(a_c_flipped: bool, b_c_flipped: bool, a_b: bool = True, stray: bool = False):
+    """Chains A = 0..4, B = 6..7 and C = 9..10 (strong odometry within each; 4-5, 7-8 and 8-9
+    failed). Keyframe 5's odometry to 6 is right but too weak to link (16 inliers). A and B share
+    four loop closures that see the room from its other side (``a_b``); A and C three strong ones,
+    B and C two weaker ones, each set flipped or not; ``stray``: one more between A and C, 3-10,
+    strong enough to join alone and wrong another way. No step lies between A and C or B and C."""
+    n = 11
+    P = _poses(n)
+    results = _odometry(P, (0, 1, 2, 3, 6, 9))
+    for k in (4, 7, 8):
+        results[(k, k + 1)] = PairResult(k, k + 1, np.eye(4), False, "no matches")
+    results[(5, 6)] = PairResult(5, 6, relative(P[5], P[6]), True, inliers={"keypoints": 16})
+    loops = {p: (True, 40) for p in ((0, 6), (1, 7), (2, 6), (3, 7))} if a_b else {}
+    loops |= {p: (a_c_flipped, 80) for p in ((0, 9), (1, 10), (2, 9))}
+    loops |= {p: (b_c_flipped, 30) for p in ((6, 9), (7, 10))}
+    for (i, j), (flip, count) in loops.items():  # a flip puts j's chain at W in i's
+        T = relative(P[i], W @ P[j] if flip else P[j])
+        results[(i, j)] = PairResult(i, j, T, True, inliers={"keypoints": count})
+    if stray:
+        off = make_pose(Rotation.from_euler("y", 90, degrees=True).as_matrix(), [0.5, 0, 1.0])
+        results[(3, 10)] = PairResult(3, 10, relative(P[3], off @ P[10]), True, inliers={"keypoints": 40})
+    conf = GraphConfig(min_fitness_ratio=0)
+    return resolve(n, results, {p: gate(p[0], p[1], r, conf) for p, r in results.items()}, conf)
+
+
+A_C, B_C = ((0, 9), (1, 10), (2, 9)), ((6, 9), (7, 10))
+
+
+def test_two_joins_that_carry_a_chain_to_where_the_steps_refused_it_both_go():
+    """fr3_cabinet58 at stride 4 from frame 1: the steps refused 10-12 on the cabinet's other side
+    of 1-8 (keyframe 9, placed by its odometry to 10, lay metres from 8); then 13-14 joined 1-8 on
+    6 flipped edges (no step between them), which put 10-12, tied to 13-14 by 3 right edges, in
+    that very place: 103.7 cm. Either of the two joins may be the wrong one, so neither is made,
+    nor one by what is left of their edges (at stride 5 one edge left, 162 cm off, joined alone).
+    Where nothing had been refused there, the join is made and the tie refused by the steps, as
+    the 0.5 Hz walk needs; where all agree with the steps, the chains join."""
+    for a_c_flipped in (True, False):
+        res = _three_chains(a_c_flipped=a_c_flipped, b_c_flipped=not a_c_flipped, stray=True)
+        assert res.registered == [0, 1, 2, 3, 4]
+        for p in (*A_C, *B_C, (3, 10)):
+            d = res.decisions[p]
+            assert not d.accepted and d.rule is Rule.JOIN_CLASH
+            assert "placed by its odometry 5-6" in d.message
+        assert "join clashes with the 2 edges joining keyframes 6-7 and keyframes 9-10" in res.decisions[(0, 9)].message
+        assert "join clashes with the 3 edges joining keyframes 0-4 and keyframes 9-10" in res.decisions[(6, 9)].message
+    res = _three_chains(a_c_flipped=False, b_c_flipped=True, a_b=False)
+    assert res.registered == [0, 1, 2, 3, 4, 9, 10]
+    assert all(res.decisions[p].accepted for p in A_C)
+    assert all(res.decisions[p].rule is Rule.JOIN_STEP for p in B_C)
+    res = _three_chains(a_c_flipped=False, b_c_flipped=False)
+    assert res.registered == [0, 1, 2, 3, 4, 5, 6, 7, 9, 10]
+    assert all(res.decisions[p].accepted for p in (*A_C, *B_C))
+
+
 def test_a_rival_placement_with_half_the_edges_but_little_evidence_does_not_block_a_join():
     """fr3_cabinet58 at stride 3: 4 correct edges (273 inliers) close the loop onto keyframe 0,
     2 edges (114) see the cabinet from its other side. Counting edges alone called that ambiguous."""

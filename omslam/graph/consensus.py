@@ -14,10 +14,12 @@
    it is odometry. Two chains that a rival set of edges places elsewhere with comparable support
    stay apart (``ambiguous``), unless the odometry's steps refuse one of the two placements and
    not the other (``_steps_decide``, ``_leap``: consecutive keyframes, one in each chain, or two
-   keyframes across one of neither chain placed by its weak odometry), and so do two chains
-   whose agreeing edges carry under ``join_min_share`` of the inliers between them (edges that
+   keyframes across one of neither chain placed by its weak odometry). A join that, with another
+   join sharing one of its chains, carries the third chain to where the steps refused edges
+   before is refused, and so is the other (``_carried_leap``, ``Rule.JOIN_CLASH``). Two chains also stay apart
+   where their agreeing edges carry under ``join_min_share`` of the inliers between them (edges that
    miss the placement by under ``join_near_factor`` times the allowance count neither way), or
-   whose agreeing edge is one alone among others (``join_lone_uncontested``; both
+   where their agreeing edge is one alone among others (``join_lone_uncontested``; both
    ``Rule.JOIN_CONTESTED``: what links them disagrees, on one placement or many). Edges agree up
    to the drift allowance, widened for weak edges (``filters.edge_spread``). An edge whose pose
    puts more than ``edge_max_free_space`` of a frame in the other's free space (``doubtful``)
@@ -225,6 +227,35 @@ def _proposal(chains: Chains, i: int, j: int, T_ij: np.ndarray) -> np.ndarray:
     return chains.poses[i] @ T_ij @ invert(chains.poses[j])
 
 
+def _fits(
+    chains: Chains,
+    X: np.ndarray,
+    anchor: Pair,
+    p: Pair,
+    T_ij: np.ndarray,
+    travel: Travel,
+    spread: float,
+    conf: GraphConfig,
+    factor: float = 1.0,
+    carried: float = 0.0,
+) -> bool:
+    """Whether the edge p = (i, j) at T_ij (i in chain a, j in chain b) says what X, a placement of
+    chain b in chain a proposed at ``anchor`` (frame in a, frame in b), predicts: up to ``factor``
+    times the drift allowance (``spread``) of the travel from the anchor's frames to i and j, and
+    ``carried`` metres more (a placement composed through a third chain)."""
+    (i, j), (ia, jb) = p, anchor
+    dt, dr = pose_error(T_ij, relative(chains.poses[i], X @ chains.poses[j]))
+    path, turn = travel.between(ia, i) + travel.between(jb, j)
+    max_t, max_r = drift_allowance(conf, float(path) + carried, float(turn), spread)
+    return dt / 100.0 <= factor * max_t and dr <= factor * max_r
+
+
+def _oriented(p: Pair, r: PairResult, chains: Chains, a: int) -> tuple[Pair, np.ndarray]:
+    """Edge p and its pose seen from chain ``a``: (frame in a, other frame), T that way round."""
+    q = p if chains.label[p[0]] == a else (p[1], p[0])
+    return q, (r.T_ij if q == p else invert(r.T_ij))
+
+
 @dataclass
 class Consensus:
     """What the edges between two chains say about where one lies in the other."""
@@ -234,6 +265,26 @@ class Consensus:
     rival: list[Pair]  # the largest set among the others that agrees on another placement
     near: list[Pair]  # others that miss the placement by under join_near_factor x the allowance
     anchor: Pair  # the edge whose proposal the placement is
+
+
+@dataclass
+class Join:
+    """Two chains that the edges between them would join."""
+
+    a: int  # the chains (each its first keyframe's index)
+    b: int
+    group: list[Pair]  # every edge between them, as stored
+    agree: list[Pair]  # those that agree on the placement
+    placement: np.ndarray  # [4 x 4] where chain b lies in chain a
+    anchor: tuple[int, int, np.ndarray]  # the edge it came from: frame in a, frame in b, its pose
+
+    def frame_in(self, chain: int) -> int:
+        """The anchor's frame in ``chain`` (a or b)."""
+        return self.anchor[0] if chain == self.a else self.anchor[1]
+
+    def placing(self, chain: int) -> np.ndarray:
+        """Where the other chain lies in ``chain`` (a or b)."""
+        return self.placement if chain == self.a else invert(self.placement)
 
 
 def _consensus(
@@ -247,13 +298,8 @@ def _consensus(
     def agrees(k: int, m: int, factor: float = 1.0) -> bool:
         """Whether edge m says what edge k's placement predicts, up to (``factor`` times) the drift
         of the chain paths between their frames."""
-        (ik, jk), (i, j) = group[k], group[m]
-        predicted = relative(chains.poses[i], proposals[k] @ chains.poses[j])
-        dt, dr = pose_error(results[(i, j)].T_ij, predicted)
-        path, turn = travel.between(ik, i) + travel.between(jk, j)
-        spread = edge_spread(conf, results[group[k]], results[(i, j)])
-        max_t, max_r = drift_allowance(conf, float(path), float(turn), spread)
-        return dt / 100.0 <= factor * max_t and dr <= factor * max_r
+        spread = edge_spread(conf, results[group[k]], results[group[m]])
+        return _fits(chains, proposals[k], group[k], group[m], results[group[m]].T_ij, travel, spread, conf, factor)
 
     def inliers(m: int) -> int:
         return results[group[m]].inliers.get("keypoints", 0)
@@ -310,10 +356,6 @@ def _pick(group: list[Pair], members: list[int]) -> list[Pair]:
     return [group[m] for m in members]
 
 
-def _orient(p: Pair, chains: Chains, a: int) -> Pair:
-    return p if chains.label[p[0]] == a else (p[1], p[0])
-
-
 def resolve(
     n: int,
     results: dict[Pair, PairResult],
@@ -329,6 +371,7 @@ def resolve(
     chains = build_chains(n, {p: results[p].T_ij for p in links})
     verified = np.array([np.linalg.norm(results[p].T_ij[:3, 3]) for p in links if p[1] == p[0] + 1])
     pending = sorted((p for p in accepted if p not in links), key=lambda p: (p[1], p[0]))
+    stepped: set[Pair] = set()  # the edges the odometry's steps refused (Rule.JOIN_STEP)
     while True:
         travel = chains.travel()
         steps = Steps(verified, _weak_odometry(pending, decisions, results, conf))
@@ -347,22 +390,22 @@ def resolve(
                 groups.setdefault((min(a, b), max(a, b)), []).append((i, j))
         if not groups:
             break
-        best, unjoined = _best_join(groups, chains, results, decisions, travel, steps, conf)
-        if best is None:
+        candidates, unjoined = _candidate_joins(groups, chains, results, decisions, travel, steps, conf)
+        if not candidates:
             for p, (rule, why) in unjoined.items():
                 decisions[p] = _refused(decisions[p], rule, why)
             break
-        a, b, group, agree, X, (i, j, T_ij) = best
-        spread = edge_spread(conf, *(results[p] for p in agree))
-        refusal = _refusal(chains, a, b, X, (i, j), len(agree), spread, steps, travel, check, conf)
-        if refusal is not None:
-            refused = set(agree)
-            decisions.update({p: _refused(decisions[p], *refusal) for p in refused})
+        best, others = candidates[0], candidates[1:]
+        refused = _refusals(chains, best, others, stepped, results, steps, travel, check, conf)
+        if refused:
+            decisions.update({p: _refused(decisions[p], *why) for p, why in refused.items()})
+            stepped |= {p for p, (rule, _) in refused.items() if rule is Rule.JOIN_STEP}
             pending = [p for p in pending if p not in refused]
             continue
-        decisions.update(_join_decisions(group, agree, decisions, results, conf))
-        chains.join(a, b, X, i, j, T_ij)
-        joined = set(group)
+        decisions.update(_join_decisions(best.group, best.agree, decisions, results, conf))
+        i, j, T_ij = best.anchor
+        chains.join(best.a, best.b, best.placement, i, j, T_ij)
+        joined = set(best.group)
         pending = [p for p in between if p not in joined]
     registered = _largest(chains.label, range(n))
     decisions, outside = _outside_unregistered(decisions, registered)
@@ -438,8 +481,143 @@ def _refusal(
     return None
 
 
+def _refusals(
+    chains: Chains,
+    join: Join,
+    others: list[Join],
+    stepped: set[Pair],
+    results: dict[Pair, PairResult],
+    steps: Steps,
+    travel: Travel,
+    check: FreeSpaceCheck | None,
+    conf: GraphConfig,
+) -> dict[Pair, tuple[Rule, str]]:
+    """The edges refused instead of making ``join`` (none: it is made), and why: its agreeing
+    edges, where its placement is refused (``_refusal``); all its edges and another join's, where
+    the two carry a third chain to a place the steps refused before (``_carried_leap``)."""
+    a, b = join.a, join.b
+    spread = edge_spread(conf, *(results[p] for p in join.agree))
+    own = _refusal(chains, a, b, join.placement, join.anchor[:2], len(join.agree), spread, steps, travel, check, conf)
+    if own is not None:
+        return dict.fromkeys(join.agree, own)
+    carried = _carried_leap(chains, join, others, stepped, results, steps, travel, conf)
+    if carried is None:
+        return {}
+    tie, why = carried
+
+    def span(chain: int) -> str:
+        members = np.flatnonzero(chains.label == chain)
+        return f"keyframes {members.min()}-{members.max()}" if len(members) > 1 else f"keyframe {members[0]}"
+
+    def refusals(one: Join, other: Join) -> dict[Pair, tuple[Rule, str]]:
+        """Every edge between one's two chains: they are not joined now, and what is left of them
+        would be weighed without the edges that agreed (fr3_cabinet58 at stride 5: one edge of
+        31 inliers, 162 cm off, then joined keyframe 0 alone)."""
+        ends = " and ".join(span(c) for c in (other.a, other.b))
+        clash = Rule.JOIN_CLASH, f"its chains' join clashes with the {len(other.agree)} edges joining {ends}: {why}"
+        return {
+            p: (Rule.FREE_SPACE, _doubtful_why(results[p], conf)) if doubtful(results[p], conf) else clash
+            for p in one.group
+        }
+
+    return {**refusals(tie, join), **refusals(join, tie)}
+
+
+def _carried_leap(
+    chains: Chains,
+    join: Join,
+    others: list[Join],
+    stepped: set[Pair],
+    results: dict[Pair, PairResult],
+    steps: Steps,
+    travel: Travel,
+    conf: GraphConfig,
+) -> tuple[Join, str] | None:
+    """Another join (``others``) that shares one chain with ``join`` and, with it, puts its third
+    chain next to ``join``'s other chain where the steps refuse it (``_leap``), at the place where
+    edges between those two put it that the steps refused before (``stepped``); and why. It is the
+    same wrong placement again, carried by one of the two joins, and nothing here tells which:
+    both go. fr3_cabinet58 at stride 4 from frame 1 joined keyframes 13-14 to 1-8 on 6 edges that
+    saw the cabinet from its other side, with no step between them to check; 3 right edges tie
+    10-12 to 13-14, and 10-12's own flipped edges to 1-8 had been refused (keyframe 9, placed by
+    its odometry to 10, lay 2.46 m from 8). A clash with no refused edges behind it stays a
+    clash: on the 0.5 Hz walk a right join of keyframe 0 (2 edges) clashed with 0-3, one edge
+    180 deg off that the steps refuse once 0 has joined, and refusing both cost the walk 34 cm."""
+    label = chains.label
+    for tie in others:
+        shared = {join.a, join.b} & {tie.a, tie.b}
+        if len(shared) != 1:
+            continue
+        (s,) = shared
+        o = join.b if s == join.a else join.a
+        c = tie.b if s == tie.a else tie.a
+        before = [p for p in stepped if {int(label[p[0]]), int(label[p[1]])} == {o, c}]
+        if not before:
+            continue
+        carried = float(travel.between(join.frame_in(s), tie.frame_in(s))[0])  # through chain s
+        X = invert(join.placing(s)) @ tie.placing(s)  # chain c in chain o
+        anchor = (join.frame_in(o), tie.frame_in(c))
+        if not any(_refused_here(chains, X, anchor, p, results[p], o, travel, carried, conf) for p in before):
+            continue
+        if _leap(chains, tie.a, tie.b, tie.placement, tie.anchor[:2], steps, travel, conf):
+            continue  # the tie is refused on its own when its turn comes
+        if why := _leap(chains, o, c, X, anchor, steps, travel, conf, carried):
+            return tie, why
+    return None
+
+
+def _refused_here(
+    chains: Chains,
+    X: np.ndarray,
+    anchor: Pair,
+    p: Pair,
+    r: PairResult,
+    a: int,
+    travel: Travel,
+    carried: float,
+    conf: GraphConfig,
+) -> bool:
+    """Whether the refused edge p between chain a and another one says what X (that chain in a,
+    composed through a third chain) predicts, as an edge agrees with a join (``_fits``)."""
+    q, T = _oriented(p, r, chains, a)
+    return _fits(chains, X, anchor, q, T, travel, edge_spread(conf, r), conf, carried=carried)
+
+
+@dataclass
+class _Placed:
+    """Chain b placed at X in another chain by the edge ``anchor`` (frame in that chain, frame in
+    b), with ``carried`` metres of travel through a third chain where X was composed through it."""
+
+    chains: Chains
+    b: int
+    X: np.ndarray
+    anchor: Pair
+    travel: Travel
+    chain_drift: float
+    carried: float = 0.0
+
+    def pose(self, q: int) -> np.ndarray:
+        """Keyframe q's pose in the other chain's frame."""
+        return self.X @ self.chains.poses[q] if self.chains.label[q] == self.b else self.chains.poses[q]
+
+    def drift(self, q: int) -> float:
+        """The drift allowance over the travel from the join's edge to keyframe q (and, for chain
+        b's keyframes, the travel ``carried``)."""
+        in_b = self.chains.label[q] == self.b
+        path = float(self.travel.between(self.anchor[1] if in_b else self.anchor[0], q)[0])
+        return self.chain_drift * (path + (self.carried if in_b else 0.0))
+
+
 def _leap(
-    chains: Chains, a: int, b: int, X: np.ndarray, anchor: Pair, steps: Steps, travel: Travel, conf: GraphConfig
+    chains: Chains,
+    a: int,
+    b: int,
+    X: np.ndarray,
+    anchor: Pair,
+    steps: Steps,
+    travel: Travel,
+    conf: GraphConfig,
+    carried: float = 0.0,
 ) -> str | None:
     """Why the odometry's steps refuse chain b at X in chain a: consecutive keyframes, one in
     each, put further apart than a step could be. A step may be ``join_step_factor`` times the
@@ -460,13 +638,7 @@ def _leap(
     longest = float(steps.verified.max())
     step = conf.join_step_factor * max(longest, conf.chain_base_m)
     label = chains.label
-
-    def placed(q: int) -> np.ndarray:
-        return X @ chains.poses[q] if label[q] == b else chains.poses[q]
-
-    def drift(q: int) -> float:
-        """The drift allowance over the travel from the join's edge to keyframe q."""
-        return conf.chain_drift * float(travel.between(anchor[0] if label[q] == a else anchor[1], q)[0])
+    at = _Placed(chains, b, X, anchor, travel, conf.chain_drift, carried)
 
     def apart(x: int, y: int, first: np.ndarray, second: np.ndarray, bound: float, how: str = "") -> str | None:
         length = float(np.linalg.norm(relative(first, second)[:3, 3]))
@@ -478,10 +650,10 @@ def _leap(
             f"allowed {bound:.2f} m)"
         )
 
-    for k in range(len(label) - 1):
-        if {int(label[k]), int(label[k + 1])} == {a, b}:
-            if why := apart(k, k + 1, placed(k), placed(k + 1), step + drift(k) + drift(k + 1)):
-                return why
+    ends = ((label[:-1] == a) & (label[1:] == b)) | ((label[:-1] == b) & (label[1:] == a))
+    for k in map(int, np.flatnonzero(ends)):  # each k with k in one chain and k + 1 in the other
+        if why := apart(k, k + 1, at.pose(k), at.pose(k + 1), step + at.drift(k) + at.drift(k + 1)):
+            return why
     for (k, m), T in steps.unlinked.items():  # odometry k -> m = k + 1
         own = float(np.linalg.norm(T[:3, 3]))
         if own > step:
@@ -491,9 +663,9 @@ def _leap(
                 continue
             if int(label[free]) in (a, b):
                 continue
-            bound = step + drift(known) + drift(far) + conf.chain_drift * own
+            bound = step + at.drift(known) + at.drift(far) + conf.chain_drift * own
             how = f" ({free} placed by its odometry {k}-{m})"
-            if why := apart(free, far, placed(known) @ pose, placed(far), bound, how):
+            if why := apart(free, far, at.pose(known) @ pose, at.pose(far), bound, how):
                 return why
     return None
 
@@ -576,7 +748,7 @@ def after_backend(resolution: Resolution, overturned: dict[Pair, EdgeDecision]) 
     return replace(resolution, decisions=decisions, registered=registered, outside={**resolution.outside, **outside})
 
 
-def _best_join(
+def _candidate_joins(
     groups: dict[tuple[int, int], list[Pair]],
     chains: Chains,
     results: dict[Pair, PairResult],
@@ -584,12 +756,12 @@ def _best_join(
     travel: Travel,
     steps: Steps,
     conf: GraphConfig,
-) -> tuple[tuple | None, dict[Pair, tuple[Rule, str]]]:
-    """The join with the most agreeing edges (then the most inliers among them), as (chain a,
-    chain b, edges, agreeing edges, placement of b in a, the edge it came from), or None; and why
-    each refused group's edges were refused (one weak edge alone that is not odometry, two
-    placements each with several edges, as a symmetric object seen from its two sides gives, or
-    agreeing edges that carry too little of the evidence)."""
+) -> tuple[list[Join], dict[Pair, tuple[Rule, str]]]:
+    """The joins that the groups of edges between two chains propose, best first (the most
+    agreeing edges, then the most inliers among them), and why each refused group's edges were
+    refused (one weak edge alone that is not odometry, two placements each with several edges, as
+    a symmetric object seen from its two sides gives, or agreeing edges that carry too little of
+    the evidence)."""
     scored = []
     unjoined: dict[Pair, tuple[Rule, str]] = {}
     for (a, b), group in groups.items():
@@ -625,11 +797,10 @@ def _best_join(
             )
             unjoined.update({p: (Rule.JOIN_CONTESTED, why) for p in group})
         else:
-            scored.append(((len(agree), support, -a, -b), (a, b, group, agree, X, anchor)))
+            scored.append(((len(agree), support, -a, -b), Join(a, b, group, agree, X, anchor)))
         unjoined.update(doubts)
-    if not scored:
-        return None, unjoined
-    return max(scored, key=lambda s: s[0])[1], unjoined
+    scored.sort(key=lambda s: s[0], reverse=True)
+    return [join for _, join in scored], unjoined
 
 
 def _steps_decide(
@@ -710,9 +881,8 @@ def _consensus_oriented(
     oriented_group = []
     back: dict[Pair, Pair] = {}
     for p in group:
-        q = _orient(p, chains, a)
-        r = results[p]
-        oriented_results[q] = r if q == p else replace(r, T_ij=invert(r.T_ij))
+        q, T = _oriented(p, results[p], chains, a)
+        oriented_results[q] = results[p] if q == p else replace(results[p], T_ij=T)
         oriented_group.append(q)
         back[q] = p
     found = _consensus(oriented_group, chains, oriented_results, travel, conf)

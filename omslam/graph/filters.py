@@ -33,6 +33,7 @@ class Rule(StrEnum):
     JOIN_CONTESTED = "the edges joining two chains mostly disagree"
     JOIN_CONTRADICTED = "free space contradicts a join"
     JOIN_STEP = "a join's step between consecutive keyframes"
+    JOIN_CLASH = "two joins that carry a chain to where the steps refused it"
     RELOCALIZATION_WEAK = "a relocalization too weak for its many tries"
     OBJECT_FILTER = "object filter"
     TRANSLATION_FILTER = "translation filter"
