@@ -356,6 +356,21 @@ def _pick(group: list[Pair], members: list[int]) -> list[Pair]:
     return [group[m] for m in members]
 
 
+@dataclass
+class _Round:
+    """What one round of joins decides by: the chains as they are, every pair's registration, the
+    travel along the chains, the odometry's steps, the edges the steps refused in earlier rounds
+    (``stepped``) and the free-space check of a placement (None: none)."""
+
+    chains: Chains
+    results: dict[Pair, PairResult]
+    travel: Travel
+    steps: Steps
+    stepped: set[Pair]
+    check: FreeSpaceCheck | None
+    conf: GraphConfig
+
+
 def resolve(
     n: int,
     results: dict[Pair, PairResult],
@@ -390,13 +405,14 @@ def resolve(
                 groups.setdefault((min(a, b), max(a, b)), []).append((i, j))
         if not groups:
             break
-        candidates, unjoined = _candidate_joins(groups, chains, results, decisions, travel, steps, conf)
+        rnd = _Round(chains, results, travel, steps, stepped, check, conf)
+        candidates, unjoined = _candidate_joins(groups, decisions, rnd)
         if not candidates:
             for p, (rule, why) in unjoined.items():
                 decisions[p] = _refused(decisions[p], rule, why)
             break
         best, others = candidates[0], candidates[1:]
-        refused = _refusals(chains, best, others, stepped, results, steps, travel, check, conf)
+        refused = _refusals(rnd, best, others)
         if refused:
             decisions.update({p: _refused(decisions[p], *why) for p, why in refused.items()})
             stepped |= {p for p, (rule, _) in refused.items() if rule is Rule.JOIN_STEP}
@@ -455,58 +471,40 @@ def _refused(d: EdgeDecision, rule: Rule, message: str) -> EdgeDecision:
 
 
 def _refusal(
-    chains: Chains,
-    a: int,
-    b: int,
-    X: np.ndarray,
-    anchor: Pair,
-    n_edges: int,
-    spread: float,
-    steps: Steps,
-    travel: Travel,
-    check: FreeSpaceCheck | None,
-    conf: GraphConfig,
+    rnd: _Round, a: int, b: int, X: np.ndarray, anchor: Pair, n_edges: int, spread: float
 ) -> tuple[Rule, str] | None:
     """What refuses chain b at X in chain a (proposed by the edge ``anchor``, frame in a and frame
-    in b), and why: the odometry's steps (``_leap``), then free space (without ``check``, or with
+    in b), and why: the odometry's steps (``_leap``), then free space (without ``rnd.check``, or with
     ``join_contradicted_share`` 0, it refuses nothing)."""
-    if (leap := _leap(chains, a, b, X, anchor, steps, travel, conf)) is not None:
+    if (leap := _leap(rnd, a, b, X, anchor)) is not None:
         return Rule.JOIN_STEP, leap
-    if check is None or conf.join_contradicted_share <= 0:
+    conf = rnd.conf
+    if rnd.check is None or conf.join_contradicted_share <= 0:
         return None
-    bad, overlapping = placement_contradictions(chains, a, b, X, check, conf, conf.join_max_violation * spread)
+    bound = conf.join_max_violation * spread
+    bad, overlapping = placement_contradictions(rnd.chains, a, b, X, rnd.check, conf, bound)
     if bad >= 2 and bad >= conf.join_contradicted_share * overlapping:
         pairs = f"{bad} of {overlapping} overlapping frame pairs"
         return Rule.JOIN_CONTRADICTED, f"free space contradicts where its {n_edges} edges put the two chains ({pairs})"
     return None
 
 
-def _refusals(
-    chains: Chains,
-    join: Join,
-    others: list[Join],
-    stepped: set[Pair],
-    results: dict[Pair, PairResult],
-    steps: Steps,
-    travel: Travel,
-    check: FreeSpaceCheck | None,
-    conf: GraphConfig,
-) -> dict[Pair, tuple[Rule, str]]:
+def _refusals(rnd: _Round, join: Join, others: list[Join]) -> dict[Pair, tuple[Rule, str]]:
     """The edges refused instead of making ``join`` (none: it is made), and why: its agreeing
     edges, where its placement is refused (``_refusal``); all its edges and another join's, where
     the two carry a third chain to a place the steps refused before (``_carried_leap``)."""
-    a, b = join.a, join.b
+    results, conf = rnd.results, rnd.conf
     spread = edge_spread(conf, *(results[p] for p in join.agree))
-    own = _refusal(chains, a, b, join.placement, join.anchor[:2], len(join.agree), spread, steps, travel, check, conf)
+    own = _refusal(rnd, join.a, join.b, join.placement, join.anchor[:2], len(join.agree), spread)
     if own is not None:
         return dict.fromkeys(join.agree, own)
-    carried = _carried_leap(chains, join, others, stepped, results, steps, travel, conf)
+    carried = _carried_leap(rnd, join, others)
     if carried is None:
         return {}
     tie, why = carried
 
     def span(chain: int) -> str:
-        members = np.flatnonzero(chains.label == chain)
+        members = np.flatnonzero(rnd.chains.label == chain)
         return f"keyframes {members.min()}-{members.max()}" if len(members) > 1 else f"keyframe {members[0]}"
 
     def refusals(one: Join, other: Join) -> dict[Pair, tuple[Rule, str]]:
@@ -523,19 +521,10 @@ def _refusals(
     return {**refusals(tie, join), **refusals(join, tie)}
 
 
-def _carried_leap(
-    chains: Chains,
-    join: Join,
-    others: list[Join],
-    stepped: set[Pair],
-    results: dict[Pair, PairResult],
-    steps: Steps,
-    travel: Travel,
-    conf: GraphConfig,
-) -> tuple[Join, str] | None:
+def _carried_leap(rnd: _Round, join: Join, others: list[Join]) -> tuple[Join, str] | None:
     """Another join (``others``) that shares one chain with ``join`` and, with it, puts its third
     chain next to ``join``'s other chain where the steps refuse it (``_leap``), at the place where
-    edges between those two put it that the steps refused before (``stepped``); and why. It is the
+    edges between those two put it that the steps refused before (``rnd.stepped``); and why. It is the
     same wrong placement again, carried by one of the two joins, and nothing here tells which:
     both go. fr3_cabinet58 at stride 4 from frame 1 joined keyframes 13-14 to 1-8 on 6 edges that
     saw the cabinet from its other side, with no step between them to check; 3 right edges tie
@@ -543,7 +532,7 @@ def _carried_leap(
     its odometry to 10, lay 2.46 m from 8). A clash with no refused edges behind it stays a
     clash: on the 0.5 Hz walk a right join of keyframe 0 (2 edges) clashed with 0-3, one edge
     180 deg off that the steps refuse once 0 has joined, and refusing both cost the walk 34 cm."""
-    label = chains.label
+    label = rnd.chains.label
     for tie in others:
         shared = {join.a, join.b} & {tie.a, tie.b}
         if len(shared) != 1:
@@ -551,36 +540,27 @@ def _carried_leap(
         (s,) = shared
         o = join.b if s == join.a else join.a
         c = tie.b if s == tie.a else tie.a
-        before = [p for p in stepped if {int(label[p[0]]), int(label[p[1]])} == {o, c}]
+        before = [p for p in rnd.stepped if {int(label[p[0]]), int(label[p[1]])} == {o, c}]
         if not before:
             continue
-        carried = float(travel.between(join.frame_in(s), tie.frame_in(s))[0])  # through chain s
+        carried = float(rnd.travel.between(join.frame_in(s), tie.frame_in(s))[0])  # through chain s
         X = invert(join.placing(s)) @ tie.placing(s)  # chain c in chain o
         anchor = (join.frame_in(o), tie.frame_in(c))
-        if not any(_refused_here(chains, X, anchor, p, results[p], o, travel, carried, conf) for p in before):
+        if not any(_refused_here(rnd, X, anchor, p, o, carried) for p in before):
             continue
-        if _leap(chains, tie.a, tie.b, tie.placement, tie.anchor[:2], steps, travel, conf):
+        if _leap(rnd, tie.a, tie.b, tie.placement, tie.anchor[:2]):
             continue  # the tie is refused on its own when its turn comes
-        if why := _leap(chains, o, c, X, anchor, steps, travel, conf, carried):
+        if why := _leap(rnd, o, c, X, anchor, carried):
             return tie, why
     return None
 
 
-def _refused_here(
-    chains: Chains,
-    X: np.ndarray,
-    anchor: Pair,
-    p: Pair,
-    r: PairResult,
-    a: int,
-    travel: Travel,
-    carried: float,
-    conf: GraphConfig,
-) -> bool:
+def _refused_here(rnd: _Round, X: np.ndarray, anchor: Pair, p: Pair, a: int, carried: float) -> bool:
     """Whether the refused edge p between chain a and another one says what X (that chain in a,
     composed through a third chain) predicts, as an edge agrees with a join (``_fits``)."""
-    q, T = _oriented(p, r, chains, a)
-    return _fits(chains, X, anchor, q, T, travel, edge_spread(conf, r), conf, carried=carried)
+    r = rnd.results[p]
+    q, T = _oriented(p, r, rnd.chains, a)
+    return _fits(rnd.chains, X, anchor, q, T, rnd.travel, edge_spread(rnd.conf, r), rnd.conf, carried=carried)
 
 
 @dataclass
@@ -608,17 +588,7 @@ class _Placed:
         return self.chain_drift * (path + (self.carried if in_b else 0.0))
 
 
-def _leap(
-    chains: Chains,
-    a: int,
-    b: int,
-    X: np.ndarray,
-    anchor: Pair,
-    steps: Steps,
-    travel: Travel,
-    conf: GraphConfig,
-    carried: float = 0.0,
-) -> str | None:
+def _leap(rnd: _Round, a: int, b: int, X: np.ndarray, anchor: Pair, carried: float = 0.0) -> str | None:
     """Why the odometry's steps refuse chain b at X in chain a: consecutive keyframes, one in
     each, put further apart than a step could be. A step may be ``join_step_factor`` times the
     longest verified one (``steps.verified``, at least ``chain_base_m``), plus what the two chains
@@ -633,12 +603,13 @@ def _leap(
     odometry is weak has no step to check. fr3_cabinet58 at stride 4 from frame 3 joined keyframe
     0 across keyframe 1 on two loop closures that saw the cabinet from its other side (57.0 cm;
     placed by its odometry 1-2, keyframe 1 shows 0 1.96 m away, and the row is at 2.0 cm)."""
+    steps, conf = rnd.steps, rnd.conf
     if conf.join_step_factor <= 0 or len(steps.verified) < max(1, conf.join_step_min_links):
         return None
     longest = float(steps.verified.max())
     step = conf.join_step_factor * max(longest, conf.chain_base_m)
-    label = chains.label
-    at = _Placed(chains, b, X, anchor, travel, conf.chain_drift, carried)
+    label = rnd.chains.label
+    at = _Placed(rnd.chains, b, X, anchor, rnd.travel, conf.chain_drift, carried)
 
     def apart(x: int, y: int, first: np.ndarray, second: np.ndarray, bound: float, how: str = "") -> str | None:
         length = float(np.linalg.norm(relative(first, second)[:3, 3]))
@@ -749,23 +720,18 @@ def after_backend(resolution: Resolution, overturned: dict[Pair, EdgeDecision]) 
 
 
 def _candidate_joins(
-    groups: dict[tuple[int, int], list[Pair]],
-    chains: Chains,
-    results: dict[Pair, PairResult],
-    decisions: dict[Pair, EdgeDecision],
-    travel: Travel,
-    steps: Steps,
-    conf: GraphConfig,
+    groups: dict[tuple[int, int], list[Pair]], decisions: dict[Pair, EdgeDecision], rnd: _Round
 ) -> tuple[list[Join], dict[Pair, tuple[Rule, str]]]:
     """The joins that the groups of edges between two chains propose, best first (the most
     agreeing edges, then the most inliers among them), and why each refused group's edges were
     refused (one weak edge alone that is not odometry, two placements each with several edges, as
     a symmetric object seen from its two sides gives, or agreeing edges that carry too little of
     the evidence)."""
+    results, conf = rnd.results, rnd.conf
     scored = []
     unjoined: dict[Pair, tuple[Rule, str]] = {}
     for (a, b), group in groups.items():
-        found, anchor = _consensus_oriented(group, a, chains, results, travel, conf)
+        found, anchor = _consensus_oriented(group, a, rnd.chains, results, rnd.travel, conf)
         agree, rival, X = found.agree, found.rival, found.placement
         doubts = {p: (Rule.FREE_SPACE, _doubtful_why(results[p], conf)) for p in group if doubtful(results[p], conf)}
         if not agree:
@@ -782,9 +748,7 @@ def _candidate_joins(
                 f"no other edge between its two chains agrees with {i}-{j}, of {support} inliers (alone: {weak} needed)"
             )
             unjoined.update({p: (Rule.JOIN_UNVERIFIED, why) for p in group})
-        elif ambiguous(agree, rival, results, conf) and not _steps_decide(
-            chains, a, b, X, anchor[:2], rival, results, travel, steps, conf
-        ):
+        elif ambiguous(agree, rival, results, conf) and not _steps_decide(rnd, a, b, X, anchor[:2], rival):
             why = f"its two chains are joined two ways ({len(agree)} and {len(rival)} edges agree)"
             unjoined.update({p: (Rule.JOIN_AMBIGUOUS, why) for p in group})
         elif lone and len(group) > 1 and conf.join_lone_uncontested:
@@ -803,27 +767,16 @@ def _candidate_joins(
     return [join for _, join in scored], unjoined
 
 
-def _steps_decide(
-    chains: Chains,
-    a: int,
-    b: int,
-    X: np.ndarray,
-    anchor: Pair,
-    rival: list[Pair],
-    results: dict[Pair, PairResult],
-    travel: Travel,
-    steps: Steps,
-    conf: GraphConfig,
-) -> bool:
+def _steps_decide(rnd: _Round, a: int, b: int, X: np.ndarray, anchor: Pair, rival: list[Pair]) -> bool:
     """Whether the odometry's steps (``_leap``) refuse exactly one of two placements of chain b in
     chain a: X, the chosen edges' (placed by the edge ``anchor``), and the one the rival edges
     agree on. Then the join is not ambiguous: the refused placement goes (if it is the chosen one,
     ``_refusal`` refuses its edges and the rival's are weighed again without them). A symmetric
     cabinet seen from its two sides gives two such placements, and the wrong one puts a keyframe
     metres from the next."""
-    other, (i, j, _) = _consensus_oriented(rival, a, chains, results, travel, conf)
-    chosen_leaps = _leap(chains, a, b, X, anchor, steps, travel, conf) is not None
-    rival_leaps = _leap(chains, a, b, other.placement, (i, j), steps, travel, conf) is not None
+    other, (i, j, _) = _consensus_oriented(rival, a, rnd.chains, rnd.results, rnd.travel, rnd.conf)
+    chosen_leaps = _leap(rnd, a, b, X, anchor) is not None
+    rival_leaps = _leap(rnd, a, b, other.placement, (i, j)) is not None
     return chosen_leaps != rival_leaps
 
 
