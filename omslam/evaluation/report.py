@@ -80,6 +80,7 @@ def write_evo_zip(path: str | Path, ate: AteResult, gt_name: str, est_name: str)
 
 
 PLOT_FORMATS = ("png", "pdf", "svg")
+PLOT_MARGINS = {"left": 0.075, "right": 0.985, "bottom": 0.11, "top": 0.86, "wspace": 0.24}
 
 
 def plot_format(path: str | Path) -> str:
@@ -106,7 +107,9 @@ def plot_ate(path: str | Path, ate: AteResult, title: str = "", segments: Sequen
     drop = int(np.argmin(gt.std(0) if len(gt) > 1 else np.ones(3)))
     ax_ids = [a for a in range(3) if a != drop]
     names = "xyz"
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.5))
+    # Fixed margins, wide enough for 7-character tick labels: tight_layout measured every text to
+    # place them and was half of the plot's time (0.31 -> 0.17 s on fr1_desk9's demo run).
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.5), gridspec_kw=PLOT_MARGINS)
     a1.plot(gt[:, ax_ids[0]], gt[:, ax_ids[1]], "k-", lw=1.5, label="ground truth")
     a1.plot(est[:, ax_ids[0]], est[:, ax_ids[1]], "-", color="tab:blue", lw=1.2, label="estimate (aligned)")
     # Each pose's error as one segment from its ground truth: one collection (a line per pose drew
@@ -133,7 +136,6 @@ def plot_ate(path: str | Path, ate: AteResult, title: str = "", segments: Sequen
     a2.legend(loc="best", fontsize=8)
     a2.set_title("error along the path")
     fig.suptitle(title or f"ATE ({ate.align_method} alignment)")
-    fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format=fmt)
     plt.close(fig)
