@@ -222,3 +222,37 @@ def test_a_setting_run_twice_on_one_sequence_shows_one_jobs_ate_with_its_own_cov
         JobResult("b", ate_rmse_m=0.0102, registered=30, segments=0, **common),
     ]
     assert "| x | 1.81 (14 of 30) | n/a |" in summary_markdown(results)
+
+
+def test_jobs_run_at_once_share_the_cores_unless_the_user_set_their_threads(tmp_path, monkeypatch):
+    """Each job's process got every core for its thread pools: two at once on 2 cores ran 1.5
+    times as long as they needed (BENCHMARKS.md). The processes here are a test double that records
+    the environment it was given: what is checked is what batch hands each job."""
+    import os
+    import subprocess
+
+    from omslam.pipeline import batch
+
+    cores = len(os.sched_getaffinity(0))
+    env = batch.job_environment(2, {"PATH": "/bin"})
+    assert env == {
+        "PATH": "/bin",
+        "OMP_NUM_THREADS": str(max(1, cores // 2)),
+        "OPENCV_FOR_THREADS_NUM": str(max(1, cores // 2)),
+    }
+    assert batch.job_environment(2, {"OMP_NUM_THREADS": "3"})["OMP_NUM_THREADS"] == "3"  # the user's
+    assert batch.job_environment(1, {}) == {}  # one job at a time: as it was, every core its own
+    assert batch.job_environment(cores * 2, {})["OMP_NUM_THREADS"] == "1"
+    given = []
+
+    def process(cmd, env=None, **kw):
+        given.append(env)
+        return subprocess.CompletedProcess(cmd, 1)
+
+    monkeypatch.setattr(batch.subprocess, "run", process)
+    for name in batch.THREAD_SETTINGS:  # the suite's workers set them for themselves (conftest.py)
+        monkeypatch.delenv(name, raising=False)
+    jobs = [batch.Job(name, str(FR1), 4, "--matcher sift") for name in ("a", "b")]
+    results = batch.run_batch(jobs, tmp_path / "out", workers=2)
+    assert [r.status for r in results] == ["failed", "failed"] and len(given) == 2
+    assert all(e["OMP_NUM_THREADS"] == str(max(1, cores // 2)) for e in given)

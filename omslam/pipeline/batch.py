@@ -294,7 +294,26 @@ def complete(job: Job, out: Path) -> dict | None:
     return _report_summary(out) if same and is_complete(out) else None
 
 
-def run_job(job: Job, root: Path) -> JobResult:
+# The thread pools of a job's process that do not see the others: torch's and Open3D's OpenMP,
+# and OpenCV's own.
+THREAD_SETTINGS = ("OMP_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
+
+
+def job_environment(workers: int, environ: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of each job's process: with ``workers`` jobs at once, each job's thread
+    pools get their share of the cores, where the user has not set them. Each process took every
+    core for itself: two fr1_desk9 runs at once on 2 cores took 15.9 s, 9.6 s on a thread each."""
+    env = dict(os.environ if environ is None else environ)
+    if workers > 1:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        for name in THREAD_SETTINGS:
+            env.setdefault(name, str(max(1, cores // workers)))
+    return env
+
+
+def run_job(job: Job, root: Path, env: dict[str, str] | None = None) -> JobResult:
+    """``job`` run in its own process into ``root/<name>`` (``env``: that process's environment,
+    this one's if None), or skipped where it finished before, or failed where it cannot run."""
     if job.problem:
         return _failed(job, 0.0, job.problem)
     out = root / job.name
@@ -312,7 +331,9 @@ def run_job(job: Job, root: Path) -> JobResult:
         # there, and they must not pass for this row's the next time.
         recorded.unlink(missing_ok=True)
         with open(out / "omslam.log", "w") as log:
-            cp = subprocess.run(job.command(out), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            cp = subprocess.run(
+                job.command(out), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+            )
         if cp.returncode == 0 and is_complete(out):
             write_json(recorded, {"command": job.command(out)[1:]})
     except (OSError, OmslamError) as e:  # e.g. DIR/<name> is a file: this job fails, the others run
@@ -328,8 +349,9 @@ def run_job(job: Job, root: Path) -> JobResult:
 def run_batch(jobs: list[Job], root: Path, workers: int = 1, on_done=None) -> list[JobResult]:
     root.mkdir(parents=True, exist_ok=True)
     results: dict[str, JobResult] = {}
+    env = job_environment(workers)
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        for res in pool.map(lambda j: run_job(j, root), jobs):
+        for res in pool.map(lambda j: run_job(j, root, env), jobs):
             results[res.name] = res
             if on_done:
                 on_done(res)
