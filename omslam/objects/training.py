@@ -159,10 +159,14 @@ def camera_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def _optimizer(conf: TrainConfig, params):
+    """All parameters updated in one call per operation (``foreach``), which torch picks by itself
+    only on a GPU: on the CPU the cpu_small NOC network's AdamW step took 0.123 s looping over its
+    121 parameters and 0.056 s at once, with bitwise the same parameters after 3 steps."""
     params = [p for p in params if p.requires_grad]
     if conf.optimizer == "sgd":
-        return torch.optim.SGD(params, lr=conf.lr, momentum=conf.momentum, weight_decay=conf.weight_decay)
-    return torch.optim.AdamW(params, lr=conf.lr, weight_decay=conf.weight_decay)  # "adam": check() refused others
+        return torch.optim.SGD(params, lr=conf.lr, momentum=conf.momentum, weight_decay=conf.weight_decay, foreach=True)
+    # "adam": check() refused the others
+    return torch.optim.AdamW(params, lr=conf.lr, weight_decay=conf.weight_decay, foreach=True)
 
 
 def _lr_at(conf: TrainConfig, step: int) -> float:
