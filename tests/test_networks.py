@@ -878,13 +878,30 @@ def test_cuda_is_refused_clearly_without_a_gpu():
         pick_device("cuda")
 
 
+# What ``python -m omslam ARGS`` runs (runpy's run of the package's __main__), once for each
+# command line given, in one fresh interpreter: a process each spent 1 s of CPU on its imports.
+MODULE_RUNS = """
+import runpy, sys
+for line in sys.argv[1:]:
+    sys.argv = ["omslam", *line.split()]
+    try:
+        runpy.run_module("omslam", run_name="__main__", alter_sys=True)
+    except SystemExit as e:
+        print(f"{line}: exit {e.code}", file=sys.stderr, flush=True)
+"""
+
+
 def test_module_entry_point_runs_the_commands():
     """``python -m omslam`` reaches each network command (a command that exists parses its own
     options: a missing required argument is a usage error naming it, not "No such command")."""
-    for cmd in ("objects", "checkpoints check", "train noc"):
-        cp = subprocess.run([sys.executable, "-m", "omslam", *cmd.split()], capture_output=True, text=True)
-        assert cp.returncode == 2 and "Missing argument" in cp.stderr, cp.stderr
-        assert "No such command" not in cp.stderr
+    commands = ("objects", "checkpoints check", "train noc")
+    cp = subprocess.run([sys.executable, "-c", MODULE_RUNS, *commands], capture_output=True, text=True)
+    assert cp.returncode == 0, cp.stderr
+    said = cp.stderr
+    for cmd in commands:
+        own, _, said = said.partition(f"{cmd}: exit ")
+        assert said.startswith("2") and "Missing argument" in own, cp.stderr
+        assert "No such command" not in own
 
 
 @pytest.mark.heavy

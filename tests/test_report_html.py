@@ -29,8 +29,11 @@ def test_report_page_renders_and_filters_in_chromium(demo_run, tmp_path):
     page = out / "report.html"
     assert page.is_file()
     edges = list(csv.DictReader((out / "edges.csv").open()))
+    shot = tmp_path / "page.png"
     for filters in ({}, {"decision": "accepted", "kind": "loop"}, {"decision": "rejected"}, {"rule": "chain"}):
-        res = browser("--dump-dom", page.as_uri() + fragment(**filters))
+        # The unfiltered page's picture in the same start of the browser (1.4 s of CPU each).
+        picture = [f"--screenshot={shot}", "--window-size=1200,2400"] if not filters else []
+        res = browser(*picture, "--dump-dom", page.as_uri() + fragment(**filters))
         assert res.returncode == 0 and 'data-ready="1"' in res.stdout, res.stderr[-2000:]
         assert "Uncaught" not in res.stderr, res.stderr[-2000:]
         expected = [
@@ -41,10 +44,8 @@ def test_report_page_renders_and_filters_in_chromium(demo_run, tmp_path):
             and filters.get("rule", "") in f"{e['rule']} {e['decided_by']} {e['reason']}".lower()
         ]
         assert f"{len(expected)} of {len(edges)} pairs shown" in res.stdout, (filters, len(expected))
-    shot = tmp_path / "page.png"
-    res = browser(f"--screenshot={shot}", "--window-size=1200,2400", page.as_uri())
     img = cv2.imread(str(shot))
-    assert res.returncode == 0 and img is not None and img.shape[:2] == (2400, 1200), res.stderr[-2000:]
+    assert img is not None and img.shape[:2] == (2400, 1200)
     assert img.std() > 20 and (img < 250).any(axis=2).mean() > 0.05  # text, tables and the inlined pictures
 
 
