@@ -1,14 +1,18 @@
 import fcntl
 import gc
+import hashlib
 import os
 import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 # Under pytest-xdist (the default: pyproject's addopts) two workers share the 2 cores; one OpenMP
-# thread each keeps them from oversubscribing (measured: 149 s for the suite, 205 s serial).
+# thread each keeps them from oversubscribing (measured: 149 s for the suite, 205 s serial), and
+# one OpenCV thread each (its own pthreads pool, which OMP_NUM_THREADS does not reach: SIFT on a
+# 640 x 480 frame took 0.153 s of CPU on 2 threads, 0.136 s on 1).
 if "PYTEST_XDIST_WORKER" in os.environ:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("OPENCV_FOR_THREADS_NUM", "1")
 
 import pytest
 
@@ -45,6 +49,64 @@ def cli_built_once():
     typer.testing._get_command = functools.cache(built)
     yield
     typer.testing._get_command = built
+
+
+def _digest(*arrays) -> str:
+    import numpy as np
+
+    h = hashlib.sha1()
+    for a in arrays:
+        a = np.asarray(a)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def pure_kernels_once_per_input():
+    """Three of the pipeline's kernels are computed once per worker for each input they are given:
+    SIFT on an image, the ratio test on two frames' descriptors, and ICP on two clouds from one
+    start. Each test's run folder has its own caches, so the suite asked OpenCV and Open3D the same
+    questions again and again: fr1_desk9's 9 frames were extracted 112 times (11.5 s of CPU, 20
+    different images and settings), and its pairs matched and aligned as often. Each is a pure
+    function of what the key holds (the pixels, the descriptors, the clouds' points and normals,
+    the start and the settings; one OpenCV and one OpenMP thread), and each caller gets copies of
+    the arrays. Everything around them runs as before: every run still reads and writes its
+    folder's caches, and a test that changes a frame changes the key."""
+    import copy
+    import importlib
+    import json
+
+    # The packages' names are their functions (omslam.features.extract is extract()).
+    extract_mod = importlib.import_module("omslam.features.extract")
+    match_mod = importlib.import_module("omslam.features.match")
+    pairwise = importlib.import_module("omslam.registration.pairwise")
+
+    def once(call, key_of):
+        found: dict = {}
+
+        def cached(*args, **kwargs):
+            key = key_of(*args, **kwargs)
+            if key not in found:
+                found[key] = call(*args, **kwargs)
+            return copy.deepcopy(found[key])
+
+        return cached
+
+    def cloud(pc):
+        return _digest(pc.points, pc.normals)
+
+    real = (extract_mod._EXTRACT["sift"], match_mod._match_ratio, pairwise.icp)
+    extract_mod._EXTRACT["sift"] = once(real[0], lambda color, conf: (_digest(color), json.dumps(conf, sort_keys=True)))
+    match_mod._match_ratio = once(
+        real[1], lambda f0, f1, conf: (_digest(f0.descriptors, f1.descriptors), json.dumps(conf, sort_keys=True))
+    )
+    pairwise.icp = once(
+        real[2],
+        lambda src, dst, init, *rest, **kw: (cloud(src), cloud(dst), _digest(init), rest, tuple(sorted(kw.items()))),
+    )
+    yield
+    extract_mod._EXTRACT["sift"], match_mod._match_ratio, pairwise.icp = real
 
 
 def made_once(tmp_path_factory, name: str, make: Callable[[Path], object]) -> Path:
