@@ -167,6 +167,12 @@ def pytest_collection_modifyitems(config, items):
 def pytest_collection_finish(session):
     """What collection imported (torch, Open3D, ...: about 520 thousand objects) lives as long as
     the process: frozen, no full garbage collection walks it again (0.26 s each; measured 11-12 of
-    them per worker in a whole run, and 5 more at pytest's exit)."""
+    them per worker in a whole run, and 5 more at pytest's exit). Then a full collection waits for
+    100 collections of the middle generation, not 10: what the tests leave grows the heap, and
+    the two younger generations free their garbage. Over a whole run of the suite (a gc callback)
+    full collections took 4.9 s of the two workers' CPU (40 of them), and 3.9 s (25) with this;
+    nearly all of those 25 happen while collecting, before this."""
     gc.collect()
     gc.freeze()
+    young, middle, _ = gc.get_threshold()
+    gc.set_threshold(young, middle, 100)
