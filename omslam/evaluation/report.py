@@ -107,8 +107,8 @@ def plot_ate(path: str | Path, ate: AteResult, title: str = "", segments: Sequen
     drop = int(np.argmin(gt.std(0) if len(gt) > 1 else np.ones(3)))
     ax_ids = [a for a in range(3) if a != drop]
     names = "xyz"
-    # Fixed margins, wide enough for 7-character tick labels: tight_layout measured every text to
-    # place them and was half of the plot's time (0.31 -> 0.17 s on fr1_desk9's demo run).
+    # Fixed margins, wide enough for tick labels such as -1200 (checked): tight_layout measured every
+    # text to place them and was half of the plot's time (0.31 -> 0.17 s on fr1_desk9's demo run).
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.5), gridspec_kw=PLOT_MARGINS)
     a1.plot(gt[:, ax_ids[0]], gt[:, ax_ids[1]], "k-", lw=1.5, label="ground truth")
     a1.plot(est[:, ax_ids[0]], est[:, ax_ids[1]], "-", color="tab:blue", lw=1.2, label="estimate (aligned)")
