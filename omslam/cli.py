@@ -912,7 +912,12 @@ def fuse_cmd(
 def batch_cmd(
     manifest: Path = typer.Argument(..., help="CSV (name,data,stride,options) or YAML (jobs: / grid:) manifest."),
     out: Path = typer.Option(..., help="Folder of the job folders and summary.csv / summary.md."),
-    jobs: int = typer.Option(1, "--jobs", help="Local worker processes."),
+    jobs: int = typer.Option(
+        1,
+        "--jobs",
+        help="Jobs run at once; each gets its share of the cores for its threads "
+        "(OMP_NUM_THREADS and OPENCV_FOR_THREADS_NUM, unless set).",
+    ),
     shard: str | None = typer.Option(
         None,
         help="Run shard I/N of the jobs (I from 0); default from the array-job "
