@@ -40,7 +40,7 @@ def correspondences():
                 if k not in feats:
                     feats[k] = (seq[k], extract(seq[k].color, fc))
             (fa, ea), (fb, eb) = feats[a], feats[b]
-            m, _ = match(ea, eb, "aliked")
+            m, _ = match(ea, eb, fc)
             p_i, p_j, _ = lift_matches(ea.keypoints, eb.keypoints, m, fa.depth, fb.depth, fa.K)
             k = kabsch_filter(p_j, p_i, 0.2)
             if k.success:

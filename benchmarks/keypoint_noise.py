@@ -31,7 +31,6 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-import torch
 from registration_ablations import errors, frames
 from scipy.ndimage import maximum_filter, minimum_filter
 
@@ -63,8 +62,8 @@ class WhitenedKeypoints(KeypointBlock):
     """The keypoint term with a fixed [3 x 3] whitening per correspondence (mean scale 1)."""
 
     def __init__(self, block: KeypointBlock, R: np.ndarray, f: float, anisotropic: bool):
-        super().__init__(block.p_i.numpy(), block.p_j.numpy(), block.weight, block.camera)
-        p_i, p_j = block.p_i.numpy(), block.p_j.numpy()
+        super().__init__(block.p_i, block.p_j, block.weight, block.camera)
+        p_i, p_j = block.p_i, block.p_j
         if anisotropic:
             S = point_covariance(p_i, f) + R @ point_covariance(p_j, f) @ R.T
             W = np.transpose(np.linalg.cholesky(np.linalg.inv(S)), (0, 2, 1))
@@ -72,11 +71,11 @@ class WhitenedKeypoints(KeypointBlock):
         else:
             w = 1 / np.sqrt(axial_sigma(p_i[:, 2]) ** 2 + axial_sigma(p_j[:, 2]) ** 2)
             W = (w / w.mean())[:, None, None] * np.eye(3)
-        self.W = torch.tensor(W, dtype=DTYPE)
+        self.W = np.asarray(W, dtype=DTYPE)
 
-    def residuals(self, values: dict) -> torch.Tensor:
+    def residuals(self, values: dict) -> np.ndarray:
         n = max(int(self.active.sum()), 1)
-        whitened = torch.einsum("kab,kb->ka", self.W, self._diff(values))[self.active]
+        whitened = np.einsum("kab,kb->ka", self.W, self._diff(values))[self.active]
         return (self.weight / n) * whitened.reshape(-1)
 
 

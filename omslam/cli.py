@@ -1025,11 +1025,6 @@ def main() -> None:
     import warnings
 
     defer_open3d_extras()
-
-    # torch's forward-mode autodiff (the LM energy's Jacobian of a block without a closed form,
-    # registration/energy.py) scripts its decompositions on first use and warns that
-    # torch.jit.script is deprecated: a note for torch's developers, not ours.
-    warnings.filterwarnings("ignore", message="`torch.jit.script` is deprecated", category=FutureWarning)
     warnings.formatwarning = lambda message, *args, **kwargs: f"warning: {message}\n"
     app()
 

@@ -4,7 +4,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from conftest import FR1, FR3
 from scipy.spatial.transform import Rotation
 
@@ -101,13 +100,22 @@ def test_gauss_newton_converges_from_perturbed_start(rotation):
     assert dt < 0.3 and dr < 0.1
 
 
-@pytest.mark.parametrize("rotation", ["euler", "lie"])
-def test_closed_form_jacobians_equal_autodiff(rotation):
-    """The keypoint and object blocks' own Jacobians, which the solver uses, against forward-mode
-    autodiff of their residuals, away from the start (updated variables, some points inactive,
-    a negative scale) so that no term vanishes by accident."""
-    from torch.func import jacfwd
+def _five_point_jacobian(f, n: int, h: float = 1e-3) -> np.ndarray:
+    """[rows x n] derivative of f at 0 by the five-point stencil (error h^4: about 1e-12 here)."""
+    columns = []
+    for k in range(n):
+        e = np.zeros(n)
+        e[k] = h
+        columns.append((-f(2 * e) + 8 * f(e) - 8 * f(-e) + f(-2 * e)) / (12 * h))
+    return np.stack(columns, axis=1)
 
+
+@pytest.mark.parametrize("rotation", ["euler", "lie"])
+def test_closed_form_jacobians_equal_the_derivative_of_the_residuals(rotation):
+    """The keypoint and object blocks' own Jacobians, which the solver uses, against the residuals'
+    derivative (a fourth-order difference, to 1e-8), away from the start (updated variables, some
+    points inactive, a negative scale) so that no term vanishes by accident. A block without a
+    closed form gets the solver's own central differences, which agree to 1e-6."""
     rng = np.random.default_rng(7)
     prob = Problem()
     prob.add_variable("camera", PoseVariable(random_pose(2, angle=40), rotation))
@@ -120,11 +128,11 @@ def test_closed_form_jacobians_equal_autodiff(rotation):
     for v in prob.variables.values():
         v.update(rng.normal(scale=0.2, size=v.dim))
     slices, n = prob._slices()
-    autodiff = jacfwd(lambda d: prob.residual_vector(d, slices))(torch.zeros(n, dtype=torch.float64))
+    derivative = _five_point_jacobian(lambda d: prob.residual_vector(d, slices), n)
     closed = prob.jacobian(slices, n)
-    assert closed.shape == autodiff.shape == (3 * (22 + 15), 15)
-    assert float(autodiff.abs().max(dim=0).values.min()) > 0  # every column is exercised
-    torch.testing.assert_close(closed, autodiff, rtol=1e-10, atol=1e-12)
+    assert closed.shape == derivative.shape == (3 * (22 + 15), 15)
+    assert float(np.abs(derivative).max(axis=0).min()) > 0  # every column is exercised
+    np.testing.assert_allclose(closed, derivative, rtol=1e-8, atol=1e-10)
 
     class ResidualsOnly:  # a block without a closed form: the solver differentiates it itself
         name, reject_floor = "keypoints", 0.0
@@ -133,7 +141,7 @@ def test_closed_form_jacobians_equal_autodiff(rotation):
             self.residuals = block.residuals
 
     prob.blocks = [ResidualsOnly(kp), obj]
-    torch.testing.assert_close(prob.jacobian(slices, n), closed, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(prob.jacobian(slices, n), closed, rtol=1e-6, atol=1e-8)
 
 
 def test_keypoint_tightening_removes_matches_a_few_centimetres_off_and_leaves_object_points():
@@ -166,7 +174,7 @@ def test_keypoint_tightening_removes_matches_a_few_centimetres_off_and_leaves_ob
 
     loose, kp_loose, _ = solved({}, False)
     tight, kp_tight, _ = solved({"keypoints": (0.03, 0.02)}, False)
-    assert kp_loose.active.all() and not kp_tight.active[:40].any() and kp_tight.active[40:].float().mean() > 0.95
+    assert kp_loose.active.all() and not kp_tight.active[:40].any() and kp_tight.active[40:].mean() > 0.95
     (dt_loose, dr_loose), (dt_tight, dr_tight) = (pose_error(p.variables["camera"].matrix, T) for p in (loose, tight))
     assert dt_loose > 1.5 * dt_tight and dr_loose > 3 * dr_tight, (dt_loose, dr_loose, dt_tight, dr_tight)
     few = Problem()  # with few matches left a step is not applied: dropping one moves the pose too much
@@ -180,7 +188,7 @@ def test_keypoint_tightening_removes_matches_a_few_centimetres_off_and_leaves_ob
 
     conf = RegistrationConfig()
     assert int(_support(tight, kp_tight, conf).sum()) == len(p_i) > kp_tight.n_active
-    assert torch.equal(_support(loose, kp_loose, dataclasses.replace(conf, gn_reject_keypoints=())), kp_loose.active)
+    assert np.array_equal(_support(loose, kp_loose, dataclasses.replace(conf, gn_reject_keypoints=())), kp_loose.active)
     prob, kp, obj = solved({"keypoints": (0.03, 0.02)}, True)
     e = obj.errors(prob.current_values())
     assert not kp.active[:40].any()
@@ -211,7 +219,7 @@ def test_object_reject_floor_keeps_object_points_the_shared_schedule_would_cut()
         prob.add_block(obj)
         prob.solve_robust((0.15, 0.10, 0.05))
         assert not kp.active[:10].any() and kp.active[10:].all()
-        kept[floor] = obj.active.clone()
+        kept[floor] = obj.active.copy()
     assert not kept[0.0][:20].any() and not kept[0.0][60:80].any()
     assert kept[0.10].all()
 

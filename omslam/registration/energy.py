@@ -3,10 +3,13 @@
 Variables live on manifolds and are updated through a local parameter vector; residual blocks
 are functions of the variables. A block's Jacobian is its own closed form where it has one
 (``jacobian``: the keypoint and object terms, through each variable's derivative at the update
-0), else torch's forward-mode autodiff of its residuals, so a new block is a new class, not a new
-solver. Autodiff of these small problems costs about 4 ms per iteration in per-operation overhead
-(a quarter of a registered pair's time on 2 cores); the closed forms are a fraction of that and
-agree with autodiff to rounding (tests/test_registration.py, BENCHMARKS.md 2026-12-18).
+0), else central differences of its residuals, so a new block is a new class, not a new solver.
+
+NumPy, not torch: the problems are small (a 6-DoF camera, 9 unknowns per matched object) and a
+solve is thousands of small array operations, where torch's per-operation overhead was most of
+the time (15.5 -> 3.9 ms a pair problem over 116 that runs solved, the same iterations and
+rejections; benchmarks/pair_solve.py, BENCHMARKS.md session 33), and a run with SIFT features
+imports no torch at all.
 
 Frame i is the identity; the camera variable ``"camera"`` is T_ij, mapping frame-j points into i.
 """
@@ -16,68 +19,72 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
-from torch.func import jacfwd
 
-DTYPE = torch.float64
-
-
-def _skew(w: torch.Tensor) -> torch.Tensor:
-    z = torch.zeros((), dtype=w.dtype)
-    return torch.stack([torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]), torch.stack([-w[1], w[0], z])])
+DTYPE = np.float64
+# The step of the central differences for a block without a closed-form Jacobian (radians,
+# metres, scale units): their truncation error is h^2 times the third derivative, rounding
+# eps / h; at 1e-6 both are near 1e-10 of these residuals' size.
+DIFFERENCE_STEP = 1e-6
 
 
-def so3_exp(w: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula, smooth at zero (needed for Jacobians at the identity)."""
-    theta2 = (w * w).sum()
+def _skew(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula, with its series near zero (the Jacobians are taken at the identity)."""
+    theta2 = float(w @ w)
     K = _skew(w)
-    small = theta2 < 1e-12
-    theta = torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))
-    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / (theta * theta))
-    return torch.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
+    if theta2 < 1e-12:
+        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
+    else:
+        theta = np.sqrt(theta2)
+        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / (theta * theta)
+    return np.eye(3) + a * K + b * (K @ K)
 
 
-def _axis_matrix(axis: int, c: torch.Tensor, s: torch.Tensor, one: torch.Tensor) -> torch.Tensor:
+def _axis_matrix(axis: int, c: float, s: float, one: float) -> np.ndarray:
     """The rotation about x, y or z (axis 0, 1, 2) written in (c, s, one): (cos, sin, 1) gives the
     rotation, (-sin, cos, 0) its derivative by the angle."""
-    zero = torch.zeros_like(one)
-    # One stack of the nine entries (row-major), for this axis only: a stack a row, with every
-    # axis's rows built, made euler_xyz 2.7 times as slow (283 against 105 us a call, 1 thread).
     if axis == 0:
-        entries = (one, zero, zero, zero, c, -s, zero, s, c)
+        entries = (one, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)
     elif axis == 1:
-        entries = (c, zero, s, zero, one, zero, -s, zero, c)
+        entries = (c, 0.0, s, 0.0, one, 0.0, -s, 0.0, c)
     else:
-        entries = (c, -s, zero, s, c, zero, zero, zero, one)
-    return torch.stack(entries).reshape(3, 3)
+        entries = (c, -s, 0.0, s, c, 0.0, 0.0, 0.0, one)
+    return np.array(entries).reshape(3, 3)
 
 
-def _axis_rotations(angles: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def _axis_rotations(angles: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """[(R_axis, dR_axis / d angle)] for x, y, z: the factors of euler_xyz and their derivatives."""
-    one, zero = torch.ones((), dtype=angles.dtype), torch.zeros((), dtype=angles.dtype)
     out = []
     for axis in range(3):
-        c, s = torch.cos(angles[axis]), torch.sin(angles[axis])
-        out.append((_axis_matrix(axis, c, s, one), _axis_matrix(axis, -s, c, zero)))
+        c, s = np.cos(angles[axis]), np.sin(angles[axis])
+        out.append((_axis_matrix(axis, c, s, 1.0), _axis_matrix(axis, -s, c, 0.0)))
     return out
 
 
-def euler_xyz(angles: torch.Tensor) -> torch.Tensor:
+def euler_xyz(angles: np.ndarray) -> np.ndarray:
     """R = Rx(a) Ry(b) Rz(c), the ObjectMatch parametrization."""
-    one = torch.ones((), dtype=angles.dtype)
-    Rx, Ry, Rz = (_axis_matrix(k, torch.cos(angles[k]), torch.sin(angles[k]), one) for k in range(3))
+    Rx, Ry, Rz = (_axis_matrix(k, np.cos(angles[k]), np.sin(angles[k]), 1.0) for k in range(3))
     return Rx @ Ry @ Rz
 
 
-def _rotation_jacobian(R: torch.Tensor, angles: torch.Tensor, rotation: str) -> torch.Tensor:
+def _rotation_jacobian(R: np.ndarray, angles: np.ndarray, rotation: str) -> np.ndarray:
     """[3 x 3 x 3] dR / d(rotation update) at the update 0: the pose's R for ``lie``
     (R <- exp(w) R), R = euler_xyz(angles) for ``euler``."""
     if rotation == "lie":
-        basis = torch.eye(3, dtype=R.dtype)
-        return torch.stack([_skew(basis[k]) @ R for k in range(3)], dim=-1)
+        basis = np.eye(3)
+        return np.stack([_skew(basis[k]) @ R for k in range(3)], axis=-1)
     (Rx, dRx), (Ry, dRy), (Rz, dRz) = _axis_rotations(angles)
-    return torch.stack([dRx @ Ry @ Rz, Rx @ dRy @ Rz, Rx @ Ry @ dRz], dim=-1)
+    return np.stack([dRx @ Ry @ Rz, Rx @ dRy @ Rz, Rx @ Ry @ dRz], axis=-1)
+
+
+def _through(points: np.ndarray, dR: np.ndarray) -> np.ndarray:
+    """[N x 3 x k]: sum_b dR[a, b, k] points[n, b], each point through a matrix derivative; one
+    matrix product (np.einsum's loop was 10 times as slow on 300 points)."""
+    k = dR.shape[-1]
+    return (points @ dR.transpose(1, 0, 2).reshape(3, 3 * k)).reshape(-1, 3, k)
 
 
 def matrix_to_euler_xyz(R: np.ndarray) -> np.ndarray:
@@ -96,26 +103,26 @@ class PoseVariable:
         if rotation not in ("lie", "euler"):
             raise ValueError("rotation must be 'lie' or 'euler'")
         self.rotation = rotation
-        self.R = torch.tensor(T[:3, :3], dtype=DTYPE)
-        self.t = torch.tensor(T[:3, 3], dtype=DTYPE)
-        self.angles = torch.tensor(matrix_to_euler_xyz(T[:3, :3]), dtype=DTYPE)
+        self.R = np.array(T[:3, :3], dtype=DTYPE)
+        self.t = np.array(T[:3, 3], dtype=DTYPE)
+        self.angles = np.array(matrix_to_euler_xyz(T[:3, :3]), dtype=DTYPE)
 
-    def at(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def at(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(R, t) after the local update ``d`` [6] = [rotation 3, translation 3]."""
         if self.rotation == "lie":
             return so3_exp(d[:3]) @ self.R, self.t + d[3:]
         return euler_xyz(self.angles + d[:3]), self.t + d[3:]
 
-    def jacobian(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def jacobian(self) -> tuple[np.ndarray, np.ndarray]:
         """(dR [3 x 3 x 6], dt [3 x 6]): how ``at(d)`` changes with d at d = 0."""
-        dR = torch.zeros(3, 3, self.dim, dtype=DTYPE)
+        dR = np.zeros((3, 3, self.dim))
         dR[:, :, :3] = _rotation_jacobian(self.R, self.angles, self.rotation)
-        dt = torch.zeros(3, self.dim, dtype=DTYPE)
-        dt[:, 3:] = torch.eye(3, dtype=DTYPE)
+        dt = np.zeros((3, self.dim))
+        dt[:, 3:] = np.eye(3)
         return dR, dt
 
     def update(self, d: np.ndarray) -> None:
-        step = torch.as_tensor(d, dtype=DTYPE)
+        step = np.asarray(d, dtype=DTYPE)
         if self.rotation == "lie":
             self.R, self.t = self.at(step)
         else:
@@ -123,16 +130,16 @@ class PoseVariable:
             self.R, self.t = euler_xyz(self.angles), self.t + step[3:]
 
     def state(self):
-        return (self.R.clone(), self.t.clone(), self.angles.clone())
+        return (self.R.copy(), self.t.copy(), self.angles.copy())
 
     def restore(self, s) -> None:
-        self.R, self.t, self.angles = (v.clone() for v in s)
+        self.R, self.t, self.angles = (v.copy() for v in s)
 
     @property
     def matrix(self) -> np.ndarray:
         T = np.eye(4)
-        T[:3, :3] = self.R.numpy()
-        T[:3, 3] = self.t.numpy()
+        T[:3, :3] = self.R
+        T[:3, 3] = self.t
         return T
 
 
@@ -143,33 +150,33 @@ class ObjectVariable:
 
     def __init__(self, T: np.ndarray, scale: np.ndarray, rotation: str = "lie"):
         self.pose = PoseVariable(T, rotation)
-        self.s = torch.tensor(np.asarray(scale, float), dtype=DTYPE)
+        self.s = np.array(scale, dtype=DTYPE)
 
-    def at(self, d: torch.Tensor):
+    def at(self, d: np.ndarray):
         R, t = self.pose.at(d[:6])
         return R, t, self.s + d[6:]
 
-    def jacobian(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def jacobian(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(dR [3 x 3 x 9], dt [3 x 9], ds [3 x 9]): how ``at(d)`` changes with d at d = 0."""
         dR6, dt6 = self.pose.jacobian()
-        dR = torch.zeros(3, 3, self.dim, dtype=DTYPE)
-        dt = torch.zeros(3, self.dim, dtype=DTYPE)
-        ds = torch.zeros(3, self.dim, dtype=DTYPE)
+        dR = np.zeros((3, 3, self.dim))
+        dt = np.zeros((3, self.dim))
+        ds = np.zeros((3, self.dim))
         dR[:, :, :6], dt[:, :6] = dR6, dt6
-        ds[:, 6:] = torch.eye(3, dtype=DTYPE)
+        ds[:, 6:] = np.eye(3)
         return dR, dt, ds
 
     def update(self, d) -> None:
-        d = torch.as_tensor(d, dtype=DTYPE)
+        d = np.asarray(d, dtype=DTYPE)
         self.pose.update(d[:6])
         self.s = self.s + d[6:]
 
     def state(self):
-        return (self.pose.state(), self.s.clone())
+        return (self.pose.state(), self.s.copy())
 
     def restore(self, st) -> None:
         self.pose.restore(st[0])
-        self.s = st[1].clone()
+        self.s = st[1].copy()
 
     @property
     def matrix(self) -> np.ndarray:
@@ -177,7 +184,7 @@ class ObjectVariable:
 
     @property
     def scale(self) -> np.ndarray:
-        return self.s.numpy().copy()
+        return self.s.copy()
 
 
 class ObjectBlock:
@@ -202,30 +209,30 @@ class ObjectBlock:
     ):
         self.name = variable
         self.reject_floor = reject_floor
-        self.x = torch.tensor(np.concatenate([noc_i, noc_j]), dtype=DTYPE)
-        self.d = torch.tensor(np.concatenate([d_i, d_j]), dtype=DTYPE)
-        self.in_j = torch.zeros(len(self.x), dtype=torch.bool)
+        self.x = np.concatenate([noc_i, noc_j]).astype(DTYPE)
+        self.d = np.concatenate([d_i, d_j]).astype(DTYPE)
+        self.in_j = np.zeros(len(self.x), dtype=bool)
         self.in_j[len(noc_i) :] = True
-        self.active = torch.ones(len(self.x), dtype=torch.bool)
+        self.active = np.ones(len(self.x), dtype=bool)
         self.weight, self.variable, self.camera = weight, variable, camera
 
-    def _diff(self, values: dict) -> torch.Tensor:
+    def _diff(self, values: dict) -> np.ndarray:
         R_o, t_o, s_o = values[self.variable]
         R_c, t_c = values[self.camera]
-        model = (self.x * torch.abs(s_o)) @ R_o.T + t_o
-        target = torch.where(self.in_j[:, None], self.d @ R_c.T + t_c, self.d)
+        model = (self.x * np.abs(s_o)) @ R_o.T + t_o
+        target = np.where(self.in_j[:, None], self.d @ R_c.T + t_c, self.d)
         return model - target
 
-    def _coefficients(self) -> torch.Tensor:
+    def _coefficients(self) -> np.ndarray:
         """[K x 1] weight x c_w of every point."""
         n_i = max(int((self.active & ~self.in_j).sum()), 1)
         n_j = max(int((self.active & self.in_j).sum()), 1)
-        return self.weight * torch.where(self.in_j, 1.0 / np.sqrt(n_j), 1.0 / np.sqrt(n_i))[:, None]
+        return self.weight * np.where(self.in_j, 1.0 / np.sqrt(n_j), 1.0 / np.sqrt(n_i))[:, None]
 
-    def residuals(self, values: dict) -> torch.Tensor:
+    def residuals(self, values: dict) -> np.ndarray:
         return (self._coefficients() * self._diff(values))[self.active].reshape(-1)
 
-    def jacobian(self, values: dict, derivatives: dict, slices: dict, n: int) -> torch.Tensor:
+    def jacobian(self, values: dict, derivatives: dict, slices: dict, n: int) -> np.ndarray:
         """[rows of ``residuals`` x n] at the update 0; ``derivatives``: each variable's ``jacobian()``."""
         R_o, _, s_o = values[self.variable]
         dR_o, dt_o, ds_o = derivatives[self.variable]
@@ -234,19 +241,15 @@ class ObjectBlock:
         x, d, in_j = self.x[act], self.d[act], self.in_j[act]
         c = self._coefficients()[act][:, :, None]
         # model_a = sum_b R_o[a, b] |s_b| x_b + t_o[a]; target = R_c d + t_c for frame j's points.
-        d_model = (
-            torch.einsum("nb,abk->nak", x * torch.abs(s_o), dR_o)
-            + dt_o
-            + torch.einsum("ab,nb,bk->nak", R_o, x * torch.sign(s_o), ds_o)
-        )
-        d_target = (torch.einsum("nb,abk->nak", d, dR_c) + dt_c) * in_j[:, None, None]
-        J = torch.zeros(3 * len(x), n, dtype=DTYPE)
+        d_model = _through(x * np.abs(s_o), dR_o) + dt_o + _through(x * np.sign(s_o), R_o[:, :, None] * ds_o[None])
+        d_target = (_through(d, dR_c) + dt_c) * in_j[:, None, None]
+        J = np.zeros((3 * len(x), n))
         J[:, slices[self.variable]] = (c * d_model).reshape(-1, d_model.shape[-1])
         J[:, slices[self.camera]] -= (c * d_target).reshape(-1, d_target.shape[-1])
         return J
 
-    def errors(self, values: dict) -> torch.Tensor:
-        return torch.linalg.norm(self._diff(values), dim=1)
+    def errors(self, values: dict) -> np.ndarray:
+        return np.linalg.norm(self._diff(values), axis=1)
 
     @property
     def n_active(self) -> int:
@@ -263,33 +266,33 @@ class KeypointBlock:
     reject_floor = 0.0  # the shared rejection schedule applies in full (ObjectBlock's may be raised)
 
     def __init__(self, p_i: np.ndarray, p_j: np.ndarray, weight: float = 1.0, camera: str = "camera"):
-        self.p_i = torch.tensor(p_i, dtype=DTYPE)
-        self.p_j = torch.tensor(p_j, dtype=DTYPE)
-        self.active = torch.ones(len(p_i), dtype=torch.bool)
+        self.p_i = np.array(p_i, dtype=DTYPE)
+        self.p_j = np.array(p_j, dtype=DTYPE)
+        self.active = np.ones(len(p_i), dtype=bool)
         self.weight = weight
         self.camera = camera
 
-    def _diff(self, values: dict) -> torch.Tensor:
+    def _diff(self, values: dict) -> np.ndarray:
         R, t = values[self.camera]
         return self.p_j @ R.T + t - self.p_i
 
-    def residuals(self, values: dict) -> torch.Tensor:
+    def residuals(self, values: dict) -> np.ndarray:
         n = max(int(self.active.sum()), 1)
         diff = self._diff(values)[self.active]
         return (self.weight / n) * diff.reshape(-1)
 
-    def jacobian(self, values: dict, derivatives: dict, slices: dict, n: int) -> torch.Tensor:
+    def jacobian(self, values: dict, derivatives: dict, slices: dict, n: int) -> np.ndarray:
         """[rows of ``residuals`` x n] at the update 0; ``derivatives``: each variable's ``jacobian()``."""
         dR, dt = derivatives[self.camera]
         p = self.p_j[self.active]
         w = self.weight / max(len(p), 1)
-        J = torch.zeros(3 * len(p), n, dtype=DTYPE)
-        J[:, slices[self.camera]] = w * (torch.einsum("nb,abk->nak", p, dR) + dt).reshape(-1, dR.shape[-1])
+        J = np.zeros((3 * len(p), n))
+        J[:, slices[self.camera]] = w * (_through(p, dR) + dt).reshape(-1, dR.shape[-1])
         return J
 
-    def errors(self, values: dict) -> torch.Tensor:
+    def errors(self, values: dict) -> np.ndarray:
         """[N] metric error of every correspondence (also inactive ones)."""
-        return torch.linalg.norm(self._diff(values), dim=1)
+        return np.linalg.norm(self._diff(values), axis=1)
 
     @property
     def n_active(self) -> int:
@@ -325,40 +328,50 @@ class Problem:
             k += v.dim
         return out, k
 
-    def _values(self, d: torch.Tensor, slices) -> dict:
+    def _values(self, d: np.ndarray, slices) -> dict:
         return {name: v.at(d[slices[name]]) for name, v in self.variables.items()}
 
-    def residual_vector(self, d: torch.Tensor, slices) -> torch.Tensor:
+    def residual_vector(self, d: np.ndarray, slices) -> np.ndarray:
         values = self._values(d, slices)
         parts = [b.residuals(values) for b in self.blocks]
-        return torch.cat(parts) if parts else torch.zeros(0, dtype=DTYPE)
+        return np.concatenate(parts) if parts else np.zeros(0)
 
     def cost(self) -> float:
         slices, n = self._slices()
-        r = self.residual_vector(torch.zeros(n, dtype=DTYPE), slices)
+        r = self.residual_vector(np.zeros(n), slices)
         return float((r * r).sum())
 
-    def jacobian(self, slices, n: int) -> torch.Tensor:
+    def _differences(self, block, slices, n: int) -> np.ndarray:
+        """[rows x n] central differences of ``block.residuals`` at the update 0."""
+        columns = []
+        for k in range(n):
+            step = np.zeros(n)
+            step[k] = DIFFERENCE_STEP
+            plus = block.residuals(self._values(step, slices))
+            minus = block.residuals(self._values(-step, slices))
+            columns.append((plus - minus) / (2 * DIFFERENCE_STEP))
+        return np.stack(columns, axis=1)
+
+    def jacobian(self, slices, n: int) -> np.ndarray:
         """[residuals x n] d residual_vector / d update at the update 0: each block's closed form
-        where it has one, forward-mode autodiff for the others."""
-        zero = torch.zeros(n, dtype=DTYPE)
-        values = self._values(zero, slices)
+        where it has one, central differences for the others."""
+        values = self._values(np.zeros(n), slices)
         derivatives = {name: v.jacobian() for name, v in self.variables.items()}
         parts = []
         for b in self.blocks:
             if hasattr(b, "jacobian"):
                 parts.append(b.jacobian(values, derivatives, slices, n))
             else:
-                parts.append(jacfwd(lambda d, b=b: b.residuals(self._values(d, slices)))(zero))
-        return torch.cat(parts) if parts else torch.zeros(0, n, dtype=DTYPE)
+                parts.append(self._differences(b, slices, n))
+        return np.concatenate(parts) if parts else np.zeros((0, n))
 
     def current_values(self) -> dict:
         slices, n = self._slices()
-        return self._values(torch.zeros(n, dtype=DTYPE), slices)
+        return self._values(np.zeros(n), slices)
 
     def solve(self, iterations: int = 30, lambda0: float = 1e-5, tol: float = 1e-12) -> SolveReport:
         slices, n = self._slices()
-        zero = torch.zeros(n, dtype=DTYPE)
+        zero = np.zeros(n)
         lam = lambda0
         r = self.residual_vector(zero, slices)
         cost0 = cost = float((r * r).sum())
@@ -368,10 +381,10 @@ class Problem:
             J = self.jacobian(slices, n)
             JtJ = J.T @ J
             g = J.T @ r
-            A = JtJ + lam * torch.diag(torch.clamp(torch.diagonal(JtJ), min=1e-12))
+            A = JtJ + lam * np.diag(np.clip(np.diagonal(JtJ), 1e-12, None))
             try:
-                step = -torch.linalg.solve(A, g)
-            except RuntimeError:
+                step = -np.linalg.solve(A, g)
+            except np.linalg.LinAlgError:
                 break
             saved = {k: v.state() for k, v in self.variables.items()}
             for name, v in self.variables.items():
@@ -381,7 +394,7 @@ class Problem:
             if cost_new <= cost:
                 gain = cost - cost_new
                 r, cost, lam = r_new, cost_new, max(lam / 10.0, 1e-12)
-                if gain <= tol * max(cost, 1e-30) or float(step.abs().max()) < 1e-10:
+                if gain <= tol * max(cost, 1e-30) or float(np.abs(step).max()) < 1e-10:
                     converged = True
                     break
             else:
@@ -422,7 +435,7 @@ class Problem:
             for _ in range(rounds):
                 values = self.current_values()
                 keeps = [
-                    b.errors(values) <= max(distance, b.reject_floor) if only in (None, b.name) else b.active.clone()
+                    b.errors(values) <= max(distance, b.reject_floor) if only in (None, b.name) else b.active.copy()
                     for b in self.blocks
                 ]
                 # A block with too few consistent correspondences left (a wrong object match) is
@@ -434,10 +447,10 @@ class Problem:
                     if not ok:
                         others = any(v for v, other in zip(viable, self.blocks) if other is not b)
                         if only is None and others and b.n_active:
-                            keep = torch.zeros_like(keep)
+                            keep = np.zeros_like(keep)
                         else:
                             continue
-                    if not torch.equal(keep, b.active):
+                    if not np.array_equal(keep, b.active):
                         b.active = keep
                         changed = True
                 if not changed:

@@ -7,7 +7,6 @@ from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 import numpy as np
-import torch
 
 from ..config import FeatureConfig, RegistrationConfig
 from ..data.frame import Frame
@@ -229,7 +228,7 @@ def _solved(a: FrameData, b: FrameData, p_i, p_j, kab, obj_matches: list, conf: 
     return problem, kp, obj_blocks
 
 
-def _support(problem: Problem, kp: KeypointBlock, conf: RegistrationConfig) -> torch.Tensor:
+def _support(problem: Problem, kp: KeypointBlock, conf: RegistrationConfig) -> np.ndarray:
     """[N] bool: the keypoint matches the final pose explains within the shared cut (gn_reject's
     last distance), the evidence an edge's weight, the graph's inlier thresholds and ICP's
     confidence test count. The keypoint-only tightening removes matches from the solve, not from
@@ -240,11 +239,11 @@ def _support(problem: Problem, kp: KeypointBlock, conf: RegistrationConfig) -> t
     return kp.active | (kp.errors(problem.current_values()) <= min(conf.gn_reject))
 
 
-def _support_pairs(km: KeypointMatches, support: torch.Tensor) -> list[list[int]]:
+def _support_pairs(km: KeypointMatches, support: np.ndarray) -> list[list[int]]:
     """The keypoint indices [[in i, in j], ...] of the support matches (the keypoint block holds
     the Kabsch inliers, in order)."""
     assert km.pairs is not None and km.kab is not None
-    return km.pairs[km.kab.inliers][support.numpy()].astype(int).tolist()
+    return km.pairs[km.kab.inliers][support].astype(int).tolist()
 
 
 def _objects_alone_if_better(joint, solve_alone, a: FrameData, b: FrameData, conf: RegistrationConfig):
@@ -288,7 +287,7 @@ def _object_summaries(problem: Problem, obj_blocks: list, T: np.ndarray) -> list
 
 
 def _refine_with_icp(
-    result: PairResult, a: FrameData, b: FrameData, kp, support: torch.Tensor | None, conf: RegistrationConfig
+    result: PairResult, a: FrameData, b: FrameData, kp, support: np.ndarray | None, conf: RegistrationConfig
 ) -> None:
     T = result.T_ij
     r = icp(b.cloud, a.cloud, T, conf.icp_max_correspondence)
@@ -299,9 +298,7 @@ def _refine_with_icp(
     # ICP must not contradict the keypoints: trusted blindly it moved TUM fr1 pairs by 1 cm on
     # average away from ground truth (BENCHMARKS.md). Its pose is kept only inside the keypoint
     # pose's 95 % confidence region, so it refines pairs with few or noisy keypoints.
-    agrees = kp is None or _within_confidence(
-        kp.p_j[support].numpy(), kp.p_i[support].numpy(), T, r.T, conf.icp_keypoint_noise
-    )
+    agrees = kp is None or _within_confidence(kp.p_j[support], kp.p_i[support], T, r.T, conf.icp_keypoint_noise)
     if r.fitness >= conf.icp_min_fitness and dt_cm <= conf.icp_max_shift_m * 100 and dr <= conf.icp_max_shift_deg:
         if agrees:
             result.T_ij, result.icp_used = r.T, True
@@ -329,11 +326,7 @@ def _solved_result(i: int, j: int, context: str, km: KeypointMatches, solved, co
     obj_blocks = [(blk, oa) for blk, oa in obj_blocks if blk.n_active > 0]  # dropped: contradicted by the rest
     if obj_blocks:
         inliers["objects"] = sum(blk.n_active for blk, _ in obj_blocks)
-    info_points = (
-        kp.p_i[kp.active].numpy()
-        if kp
-        else np.concatenate([blk.d[~blk.in_j & blk.active].numpy() for blk, _ in obj_blocks])
-    )
+    info_points = kp.p_i[kp.active] if kp else np.concatenate([blk.d[~blk.in_j & blk.active] for blk, _ in obj_blocks])
     result = PairResult(
         i,
         j,
