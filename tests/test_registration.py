@@ -291,6 +291,27 @@ def test_no_overlap_reports_failure(fr1):
     assert not r.success and r.reason
 
 
+def test_a_sift_registration_imports_no_torch():
+    """A run with SIFT features needs no torch (the energy is NumPy, the learned extractors import
+    it when they run): a fresh interpreter registers two fr1/desk frames with omslam's run and
+    output modules loaded, as `omslam run --matcher sift` has them, and torch is not among its
+    modules (its import was 1.7 s of every such process's start)."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys; import omslam.cli, omslam.pipeline.run, omslam.pipeline.outputs; "
+        "from omslam.config import FeatureConfig, RegistrationConfig; from omslam.data import open_sequence; "
+        "from omslam.features import extract; from omslam.registration.pairwise import prepare_frame, register_pair; "
+        f"seq = open_sequence({str(FR1)!r}); conf = RegistrationConfig(); "
+        "a, b = (prepare_frame(f, extract(f.color, FeatureConfig('sift')), conf) for f in (seq[0], seq[2])); "
+        "r = register_pair(a, b, FeatureConfig('sift'), conf); "
+        "print(r.success, sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'kornia', 'torchvision')))"
+    )
+    cp = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert cp.returncode == 0 and cp.stdout.split() == ["True", "[]"], cp.stdout + cp.stderr
+
+
 def test_textureless_and_depthless_frames_fail_with_reason(fr1):
     a = fr1[0]
     flat = Frame(1, 0.0, np.full_like(a.color, 128), a.depth, a.K, None)

@@ -10,14 +10,20 @@ import functools
 import hashlib
 import json
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import torch
 
 from ..config import FeatureConfig
 from ..errors import InputError
 from .weights import weight_file
+
+if TYPE_CHECKING:
+    import torch
+
+# torch is imported by the learned extractors when they run: a run with SIFT features does not
+# import it (1.7 s of each process's start, and nothing of it is used).
 
 EXTRACTORS: dict[str, dict] = {
     "aliked": {
@@ -65,15 +71,21 @@ class Features:
         return cls(d["keypoints"], d["descriptors"], d["scores"], (w, h))
 
 
-_MEMORY_FORMATS = {"channels_last": torch.channels_last, "contiguous": torch.contiguous_format}
+def _memory_format(layout: str) -> torch.memory_format:
+    import torch
+
+    return {"channels_last": torch.channels_last, "contiguous": torch.contiguous_format}[layout]
 
 
 def device() -> torch.device:
+    import torch
+
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 @functools.lru_cache(maxsize=4)
 def _aliked(model: str, max_keypoints: int, detection_threshold: float, nms_radius: int, layout: str):
+    import torch
     from kornia.feature import ALIKED
 
     net = ALIKED(
@@ -88,11 +100,12 @@ def _aliked(model: str, max_keypoints: int, detection_threshold: float, nms_radi
     bad = [k for k in missing if k != "dkd.hw_grid"] + list(unexpected)
     if bad:
         raise InputError(weight_file(f"{model}.pth"), f"ALIKED weights do not fit the network: {bad[:5]}")
-    return net.eval().to(device()).to(memory_format=_MEMORY_FORMATS[layout])
+    return net.eval().to(device()).to(memory_format=_memory_format(layout))
 
 
 @functools.lru_cache(maxsize=1)
 def _disk():
+    import torch
     from kornia.feature import DISK
 
     net = DISK()
@@ -103,6 +116,8 @@ def _disk():
 
 def _to_tensor(color: np.ndarray) -> torch.Tensor:
     """[H x W x 3] uint8 RGB -> [1 x 3 x H x W] float in [0, 1]."""
+    import torch
+
     return torch.from_numpy(color).permute(2, 0, 1)[None].float().div(255.0).to(device())
 
 
@@ -111,7 +126,9 @@ def _empty(w: int, h: int, dim: int) -> Features:
 
 
 def _extract_aliked(color: np.ndarray, conf: dict) -> Features:
-    memory_format = _MEMORY_FORMATS[conf["layout"]]
+    import torch
+
+    memory_format = _memory_format(conf["layout"])
     net = _aliked(conf["model"], conf["max_keypoints"], conf["detection_threshold"], conf["nms_radius"], conf["layout"])
     with torch.inference_mode():
         f = net(_to_tensor(color).contiguous(memory_format=memory_format))[0]
@@ -124,6 +141,8 @@ def _extract_aliked(color: np.ndarray, conf: dict) -> Features:
 
 
 def _extract_disk(color: np.ndarray, conf: dict) -> Features:
+    import torch
+
     net = _disk()
     with torch.inference_mode():
         f = net(_to_tensor(color), n=conf["max_keypoints"], window_size=conf["window_size"], pad_if_not_divisible=True)[

@@ -6,7 +6,6 @@ import functools
 
 import cv2
 import numpy as np
-import torch
 
 from ..config import FeatureConfig
 from ..errors import InputError
@@ -28,6 +27,7 @@ def matcher_settings(conf: FeatureConfig) -> dict:
 
 @functools.lru_cache(maxsize=2)
 def _lightglue(features: str, filter_threshold: float, depth_confidence: float, width_confidence: float):
+    import torch
     from kornia.feature import LightGlue
 
     # Adaptive depth/width pruning (LightGlue's defaults) halves CPU time; one pair at a time it is deterministic.
@@ -61,6 +61,8 @@ def _lightglue(features: str, filter_threshold: float, depth_confidence: float, 
 
 
 def _match_lightglue(f0: Features, f1: Features, features: str, conf: dict):
+    import torch  # as the extractors: SIFT's ratio test needs none of it
+
     net = _lightglue(features, conf["filter_threshold"], conf["depth_confidence"], conf["width_confidence"])
     dev = device()
 
