@@ -19,11 +19,10 @@ from ..config import FeatureConfig
 from ..errors import InputError
 from .weights import weight_file
 
+# torch is imported where a learned extractor runs, not here: a run with SIFT features never
+# imports it (1.9 s of each such process's start).
 if TYPE_CHECKING:
     import torch
-
-# torch is imported by the learned extractors when they run: a run with SIFT features does not
-# import it (1.7 s of each process's start, and nothing of it is used).
 
 EXTRACTORS: dict[str, dict] = {
     "aliked": {
