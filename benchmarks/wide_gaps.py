@@ -143,6 +143,7 @@ def main():
     ap.add_argument("--reuse", default="", help="labels whose run folders to copy (pairs cached)")
     ap.add_argument("--config", type=Path, default=None, help="a YAML of settings for every run")
     args = ap.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)  # the synthetic rooms are rendered into it, the runs run in it
     env = dict(os.environ)
     if args.code is not None:
         env["PYTHONPATH"] = str(args.code)
