@@ -17,7 +17,6 @@ import argparse
 import json
 import pickle
 import platform
-import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -72,27 +71,26 @@ def record(out: Path, sequences: list[Path], walk: bool, orbit: bool) -> int:
         )
         return report
 
+    def sift(objects: str = "none"):
+        conf = preset("tum")
+        conf.stride, conf.mesh = 1, False
+        conf.features.extractor = "sift"
+        conf.objects.source = objects
+        return conf
+
     energy.Problem.solve_robust = recording
-    conf = preset("tum")
-    conf.stride, conf.mesh = 1, False
-    conf.features.extractor = "sift"
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         for k, seq in enumerate(sequences):
-            run(conf, open_sequence(seq), work / f"run{k}")
+            run(sift(), open_sequence(seq), work / f"run{k}")
         if walk:  # the wide-gap test's room, about two rounds of it at 1 Hz
             room = SynthConfig(scene_seed=7, frames=30, fps=1.0, speed=0.4, width=320, height=240, fx=262.5, fy=262.5)
             generate(room, work / "walk")
-            run(conf, open_sequence(work / "walk"), work / "walk-run")
+            run(sift(), open_sequence(work / "walk"), work / "walk-run")
         if orbit:  # furniture with ground-truth objects: the object blocks and variables
             furnished = SynthConfig(scene_seed=6, frames=5, fps=1.0, speed=1.1, path="orbit", width=320, height=240)
             generate(furnished, work / "orbit")
-            with_objects = preset("tum")
-            with_objects.stride, with_objects.mesh = 1, False
-            with_objects.features.extractor = "sift"
-            with_objects.objects.source = "gt"
-            run(with_objects, open_sequence(work / "orbit"), work / "orbit-run")
-        shutil.rmtree(work, ignore_errors=True)
+            run(sift("gt"), open_sequence(work / "orbit"), work / "orbit-run")
     energy.Problem.solve_robust = solve_robust
     with open(out, "wb") as f:
         pickle.dump(problems, f)
