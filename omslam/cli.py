@@ -375,9 +375,12 @@ def run_cmd(
     )
     full, K = _open_data(data, intrinsics, depth_scale, fps, poses)
     from .data.inspect import describe
+    from .pipeline.run import keyframe_spacing_warning
 
     for warning in describe(full, depth_frames=4).warnings:  # the ones omslam info gives, before a long run
         _warn(f"{data}: {warning}")
+    if spacing := keyframe_spacing_warning(full, conf):
+        _warn(f"{data}: {spacing}")
     _run_and_write(conf, full, out or Path("runs") / f"{full.name}-{conf.stride}", K, force, "yes" if rerun else "no")
 
 

@@ -175,6 +175,27 @@ def test_run_warns_before_a_long_run(tmp_path):
     assert "the depth scale is probably wrong" in res.output
 
 
+def test_run_warns_when_the_stride_puts_keyframes_seconds_apart(tmp_path):
+    """A capture at 0.5 Hz and stride 2: keyframes 4 s apart get a warning naming the stride that
+    keeps one a second (the default stride 30 on a 1.5 Hz capture left 2 keyframes 20 s apart and
+    a run that registered one of them, without a word). The run still goes ahead; at stride 1 there
+    is nothing smaller to suggest, and keyframes a second apart get no warning."""
+    from omslam.config import preset
+    from omslam.pipeline.run import keyframe_spacing_warning
+
+    sparse = tmp_path / "sparse"
+    generate(SynthConfig(**{**SMALL, "frames": 3, "fps": 0.5}), sparse)
+    args = ["run", str(sparse), "--stride", "2", "--matcher", "sift", "--no-mesh", "--no-refine"]
+    res = runner.invoke(app, [*args, "--out", str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    assert "keyframes are 4 s apart (stride 2 of frames 2 s apart)" in res.output
+    assert "stride 1 keeps one a second" in res.output
+    conf = preset("tum")
+    for seq, stride in ((open_sequence(sparse), 1), (open_sequence(FR1), 30), (open_sequence(FR1), 2)):
+        conf.stride = stride
+        assert keyframe_spacing_warning(seq, conf) is None, (seq.root, stride)
+
+
 def test_open_sequence_refuses_depth_scale_for_scannet(layouts):
     with pytest.raises(OmslamError, match="does not apply"):
         open_sequence(layouts / "scannet", depth_scale=1000.0)

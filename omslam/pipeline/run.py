@@ -150,16 +150,44 @@ def select_keyframes(seq: Sequence, conf: RunConfig) -> Sequence:
     return sub
 
 
+def median_spacing(timestamps: np.ndarray) -> float | None:
+    """The median time between consecutive stamps (None where the timestamps do not say)."""
+    dt = np.diff(np.asarray(timestamps, float))
+    dt = dt[np.isfinite(dt) & (dt > 0)]
+    return float(np.median(dt)) if len(dt) else None
+
+
 def frame_rate_hint(timestamps: np.ndarray) -> str:
     """What stride gives a keyframe a second, from the frames' median spacing ("" where the
     timestamps do not say): the default stride (30) is TUM's 30 Hz, and a capture at another
     rate (omslam synth writes 1 Hz) needs its own."""
-    dt = np.diff(np.asarray(timestamps, float))
-    dt = dt[np.isfinite(dt) & (dt > 0)]
-    if not len(dt):
+    spacing = median_spacing(timestamps)
+    if spacing is None:
         return ""
-    spacing = float(np.median(dt))
     return f" (the frames are {spacing:.3g} s apart: stride {max(1, round(1.0 / spacing))} keeps one a second)"
+
+
+# Keyframes further apart than this (median, seconds) get a warning before the run. The presets are
+# tuned at about 1 s (the paper's 1 Hz); the default stride 30 on a capture at 1.5 Hz put them 20 s
+# apart, and the run registered 1 of 2 keyframes without saying why.
+WIDE_KEYFRAME_SPACING = 3.0
+
+
+def keyframe_spacing_warning(seq: Sequence, conf: RunConfig) -> str | None:
+    """A warning where ``conf``'s stride puts the keyframes of ``seq`` more than
+    WIDE_KEYFRAME_SPACING seconds apart and a smaller stride would not (None otherwise, and where
+    the settings leave too few keyframes: the run refuses those itself)."""
+    try:
+        spacing = median_spacing(select_keyframes(seq, conf).timestamps)
+    except (ConfigError, InputError):
+        return None
+    frames = median_spacing(seq.timestamps)
+    if spacing is None or frames is None or spacing <= WIDE_KEYFRAME_SPACING or conf.stride == 1:
+        return None
+    return (
+        f"keyframes are {spacing:.3g} s apart (stride {conf.stride} of frames {frames:.3g} s apart), far wider "
+        f"than the about 1 s the presets are tuned for: stride {max(1, round(1.0 / frames))} keeps one a second"
+    )
 
 
 @dataclass
