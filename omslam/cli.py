@@ -948,18 +948,7 @@ def batch_cmd(
         mine = batch.shard_jobs(job_list, index, count)
         console.print(f"{len(mine)} of {len(job_list)} jobs" + (f" (shard {index}/{count})" if count > 1 else ""))
 
-        def done(r):
-            console.print(
-                f"{r.status:8s} {r.name}"
-                + (
-                    f": {r.error}"
-                    if r.error
-                    else (f"  ATE {r.ate_rmse_m * 100:.2f} cm" if r.ate_rmse_m is not None else "")
-                ),
-                highlight=False,
-            )
-
-        results = batch.run_batch(mine, out, jobs, done)
+        results = batch.run_batch(mine, out, jobs, lambda r: console.print(batch.job_line(r), highlight=False))
         batch.write_summary(out, results, stem)
     failed = [r for r in results if r.status == "failed"]
     console.print(f"{len(results) - len(failed)} ok/skipped, {len(failed)} failed; summary in {out}")

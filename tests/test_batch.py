@@ -6,7 +6,7 @@ from typer.testing import CliRunner
 
 from omslam.cli import app
 from omslam.errors import OmslamError
-from omslam.pipeline.batch import expand_grid, read_manifest, shard_from_env, shard_jobs
+from omslam.pipeline.batch import JobResult, expand_grid, job_line, read_manifest, shard_from_env, shard_jobs
 from omslam.synth.generate import SynthConfig, generate
 
 runner = CliRunner()
@@ -63,6 +63,7 @@ def test_batch_runs_skips_and_reports(manifest, tmp_path):
     for name, problem in BAD_ROWS.items():
         assert s[name]["status"] == "failed" and problem in s[name]["error"], s[name]
     assert not (out / "quote").exists() and (out / "summary.csv").is_file()
+    assert f"ok       desk  ATE {float(s['desk']['ate_rmse_m']) * 100:.2f} cm\n" in res.output  # as each job ends
     assert s["row-8"]["status"] == "failed" and "name 'desk' is already job 1's" in s["row-8"]["error"]
     md = (out / "summary.md").read_text().splitlines()
     desk_row = next(line for line in md if line.startswith("| desk |"))
@@ -209,6 +210,18 @@ def test_a_summary_that_is_not_batchs_is_not_overwritten(tmp_path):
     assert "nowhere: does not exist (a relative path is taken from " in rows(out / "summary.csv")["x"]["error"]
     res = runner.invoke(app, ["batch", str(manifest), "--out", str(out)])  # its own summary is rewritten
     assert res.exit_code == 1 and "not a batch summary" not in res.output
+
+
+def test_the_line_of_a_job_says_how_many_keyframes_it_registered_where_not_all():
+    """A job that registered 1 of its 2 keyframes (no ATE: one pose) printed "ok  cab" alone."""
+    whole = JobResult("desk", "ok", ate_rmse_m=0.0015, frames=3, registered=3)
+    assert job_line(whole) == "ok       desk  ATE 0.15 cm"
+    assert job_line(JobResult("cab", "ok", frames=20, registered=9, ate_rmse_m=0.0059)).endswith(
+        "ATE 0.59 cm (9 of 20)"
+    )
+    assert job_line(JobResult("cab", "ok", frames=2, registered=1)) == "ok       cab  1 of 2 keyframes registered"
+    assert job_line(JobResult("own", "ok", frames=5, registered=5)) == "ok       own"  # no ground truth
+    assert job_line(JobResult("bad", "failed", error="/x: does not exist")) == "failed   bad: /x: does not exist"
 
 
 def test_a_setting_run_twice_on_one_sequence_shows_one_jobs_ate_with_its_own_coverage():

@@ -407,6 +407,20 @@ def _coverage(r: JobResult) -> str:
     return f" ({r.registered} of {r.frames})"
 
 
+def job_line(r: JobResult) -> str:
+    """The line ``omslam batch`` prints as a job ends: its status and name, then the error, or the
+    ATE and how many keyframes it covers where that is not all of them. A run that registered 1 of
+    its 2 keyframes read "ok  cab", as if nothing were amiss."""
+    head = f"{r.status:8s} {r.name}"
+    if r.error:
+        return f"{head}: {r.error}"
+    if r.ate_rmse_m is not None:
+        return f"{head}  ATE {r.ate_rmse_m * 100:.2f} cm{_coverage(r)}"
+    if _coverage(r):
+        return f"{head}  {r.registered} of {r.frames} keyframes registered"
+    return head
+
+
 def _cell(text: str) -> str:
     return text.replace("|", "\\|").replace("\n", " ")
 
