@@ -176,8 +176,8 @@ def test_run_warns_before_a_long_run(tmp_path):
 
 
 def test_run_warns_when_the_stride_puts_keyframes_seconds_apart(tmp_path):
-    """A capture at 0.5 Hz and stride 2: keyframes 4 s apart get a warning naming the stride that
-    keeps one a second (the default stride 30 on a 1.5 Hz capture left 2 keyframes 20 s apart and
+    """A capture at 0.5 Hz and stride 2: keyframes 4 s apart get a warning naming the stride nearest
+    to one a second (the default stride 30 on a 1.5 Hz capture left 2 keyframes 20 s apart and
     a run that registered one of them, without a word). The run still goes ahead; at stride 1 there
     is nothing smaller to suggest, and keyframes a second apart get no warning."""
     from omslam.config import preset
@@ -189,7 +189,7 @@ def test_run_warns_when_the_stride_puts_keyframes_seconds_apart(tmp_path):
     res = runner.invoke(app, [*args, "--out", str(tmp_path / "r")])
     assert res.exit_code == 0, res.output
     assert "keyframes are 4 s apart (stride 2 of frames 2 s apart)" in res.output
-    assert "stride 1 keeps one a second" in res.output
+    assert "stride 1 keeps one every 2 s" in res.output
     conf = preset("tum")
     for seq, stride in ((open_sequence(sparse), 1), (open_sequence(FR1), 30), (open_sequence(FR1), 2)):
         conf.stride = stride

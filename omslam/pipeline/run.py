@@ -174,9 +174,9 @@ WIDE_KEYFRAME_SPACING = 3.0
 
 
 def keyframe_spacing_warning(seq: Sequence, conf: RunConfig) -> str | None:
-    """A warning where ``conf``'s stride puts the keyframes of ``seq`` more than
-    WIDE_KEYFRAME_SPACING seconds apart and a smaller stride would not (None otherwise, and where
-    the settings leave too few keyframes: the run refuses those itself)."""
+    """A warning where a stride over 1 puts the keyframes of ``seq`` more than
+    WIDE_KEYFRAME_SPACING seconds apart, with the stride nearest to one a second (None otherwise,
+    and where the settings leave too few keyframes: the run refuses those itself)."""
     try:
         spacing = median_spacing(select_keyframes(seq, conf).timestamps)
     except (ConfigError, InputError):
@@ -184,9 +184,10 @@ def keyframe_spacing_warning(seq: Sequence, conf: RunConfig) -> str | None:
     frames = median_spacing(seq.timestamps)
     if spacing is None or frames is None or spacing <= WIDE_KEYFRAME_SPACING or conf.stride == 1:
         return None
+    suggested = max(1, round(1.0 / frames))
     return (
         f"keyframes are {spacing:.3g} s apart (stride {conf.stride} of frames {frames:.3g} s apart), far wider "
-        f"than the about 1 s the presets are tuned for: stride {max(1, round(1.0 / frames))} keeps one a second"
+        f"than the about 1 s the presets are tuned for: stride {suggested} keeps one every {suggested * frames:.3g} s"
     )
 
 
