@@ -445,7 +445,7 @@ def test_a_rerun_that_cannot_start_leaves_the_earlier_run_as_it_was(tmp_path):
     res = runner.invoke(app, [*args, "--stride", "100"])
     assert res.exit_code == 2 and "leaves 1 of 9 frames" in res.output, res.output
     # fr1_desk9's frames are TUM's, 30 Hz apart (0.032 s here): the hint gives the stride for 1 Hz
-    assert "0.032 s apart: stride 31 keeps one a second" in " ".join(res.output.split()), res.output
+    assert "0.032 s apart: stride 31 keeps one every 0.992 s" in " ".join(res.output.split()), res.output
     assert {name: (out / name).read_bytes() for name in before} == before
     holder = subprocess.Popen(  # another process writing into the folder: it holds the lock
         [sys.executable, "-c", HOLD_LOCK, str(out / LOCK_FILE)], stdout=subprocess.PIPE, text=True

@@ -164,7 +164,14 @@ def frame_rate_hint(timestamps: np.ndarray) -> str:
     spacing = median_spacing(timestamps)
     if spacing is None:
         return ""
-    return f" (the frames are {spacing:.3g} s apart: stride {max(1, round(1.0 / spacing))} keeps one a second)"
+    return f" (the frames are {spacing:.3g} s apart: {stride_near_a_second(spacing)})"
+
+
+def stride_near_a_second(frame_spacing: float) -> str:
+    """The stride whose keyframes come nearest to a second apart, and what it keeps (at frames 2 s
+    apart, stride 1 keeps one every 2 s, not one a second)."""
+    stride = max(1, round(1.0 / frame_spacing))
+    return f"stride {stride} keeps one every {stride * frame_spacing:.3g} s"
 
 
 # Keyframes further apart than this (median, seconds) get a warning before the run. The presets are
@@ -184,10 +191,9 @@ def keyframe_spacing_warning(seq: Sequence, conf: RunConfig) -> str | None:
     frames = median_spacing(seq.timestamps)
     if spacing is None or frames is None or spacing <= WIDE_KEYFRAME_SPACING or conf.stride == 1:
         return None
-    suggested = max(1, round(1.0 / frames))
     return (
         f"keyframes are {spacing:.3g} s apart (stride {conf.stride} of frames {frames:.3g} s apart), far wider "
-        f"than the about 1 s the presets are tuned for: stride {suggested} keeps one every {suggested * frames:.3g} s"
+        f"than the about 1 s the presets are tuned for: {stride_near_a_second(frames)}"
     )
 
 
