@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -191,9 +192,18 @@ def test_run_warns_when_the_stride_puts_keyframes_seconds_apart(tmp_path):
     assert "keyframes are 4 s apart (stride 2 of frames 2 s apart)" in res.output
     assert "stride 1 keeps one every 2 s" in res.output
     conf = preset("tum")
-    for seq, stride in ((open_sequence(sparse), 1), (open_sequence(FR1), 30), (open_sequence(FR1), 2)):
+    # fr1_desk9 retimed: frames 0.5 s apart with three 3.5 s gaps, so stride 2's keyframes are 4 s
+    # apart, and stride 2 is already the one nearest to a second: nothing smaller to suggest.
+    desk = open_sequence(FR1)
+    stamps = [0, 0.5, 1, 1.5, 5, 5.5, 9, 9.5, 13]
+    gaps = dataclasses.replace(
+        desk, records=[dataclasses.replace(r, timestamp=t) for r, t in zip(desk.records, stamps)]
+    )
+    for seq, stride in ((open_sequence(sparse), 1), (desk, 30), (desk, 2), (gaps, 2)):
         conf.stride = stride
         assert keyframe_spacing_warning(seq, conf) is None, (seq.root, stride)
+    conf.stride = 4  # keyframes 5 and 8 s apart: stride 2 comes nearer to a second
+    assert "stride 2 keeps one every 1 s" in keyframe_spacing_warning(gaps, conf)
 
 
 def test_open_sequence_refuses_depth_scale_for_scannet(layouts):

@@ -164,13 +164,17 @@ def frame_rate_hint(timestamps: np.ndarray) -> str:
     spacing = median_spacing(timestamps)
     if spacing is None:
         return ""
-    return f" (the frames are {spacing:.3g} s apart: {stride_near_a_second(spacing)})"
+    return f" (the frames are {spacing:.3g} s apart: {keeps(stride_near_a_second(spacing), spacing)})"
 
 
-def stride_near_a_second(frame_spacing: float) -> str:
-    """The stride whose keyframes come nearest to a second apart, and what it keeps (at frames 2 s
-    apart, stride 1 keeps one every 2 s, not one a second)."""
-    stride = max(1, round(1.0 / frame_spacing))
+def stride_near_a_second(frame_spacing: float) -> int:
+    """The stride whose keyframes come nearest to a second apart."""
+    return max(1, round(1.0 / frame_spacing))
+
+
+def keeps(stride: int, frame_spacing: float) -> str:
+    """What ``stride`` keeps, said as it is (at frames 2 s apart, stride 1 keeps one every 2 s,
+    not one a second)."""
     return f"stride {stride} keeps one every {stride * frame_spacing:.3g} s"
 
 
@@ -181,19 +185,23 @@ WIDE_KEYFRAME_SPACING = 3.0
 
 
 def keyframe_spacing_warning(seq: Sequence, conf: RunConfig) -> str | None:
-    """A warning where a stride over 1 puts the keyframes of ``seq`` more than
-    WIDE_KEYFRAME_SPACING seconds apart, with the stride nearest to one a second (None otherwise,
-    and where the settings leave too few keyframes: the run refuses those itself)."""
+    """A warning where the stride puts the keyframes of ``seq`` more than WIDE_KEYFRAME_SPACING
+    seconds apart and a smaller one comes nearer to a second, naming it (None otherwise: at stride
+    1, or where frames lost in the middle made the gaps; and where the settings leave too few
+    keyframes, which the run refuses itself)."""
     try:
         spacing = median_spacing(select_keyframes(seq, conf).timestamps)
     except (ConfigError, InputError):
         return None
     frames = median_spacing(seq.timestamps)
-    if spacing is None or frames is None or spacing <= WIDE_KEYFRAME_SPACING or conf.stride == 1:
+    if spacing is None or frames is None or spacing <= WIDE_KEYFRAME_SPACING:
+        return None
+    suggested = stride_near_a_second(frames)
+    if suggested >= conf.stride:
         return None
     return (
         f"keyframes are {spacing:.3g} s apart (stride {conf.stride} of frames {frames:.3g} s apart), far wider "
-        f"than the about 1 s the presets are tuned for: {stride_near_a_second(frames)}"
+        f"than the about 1 s the presets are tuned for: {keeps(suggested, frames)}"
     )
 
 
