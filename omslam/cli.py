@@ -355,7 +355,8 @@ def run_cmd(
         False, "--rerun", help="Also write run.rrd for the Rerun viewer (the viewer extra: omslam\\[viewer])."
     ),
 ):
-    # Long only by its options (one typer parameter each); the body is five calls.
+    # Long only by its options (one typer parameter each); the body builds the config, opens the
+    # data, prints the warnings it gives before a long run and runs.
     """Register a sequence at a low frame rate: trajectory, pose graph, edges, ATE report (and
     segments/: verified keyframes that nothing links to the trajectory, each on its own).
 
